@@ -1,0 +1,430 @@
+"""The one typed scenario every process loads.
+
+A scenario is a tree of frozen dataclasses built from a TOML file. Unknown keys are rejected with
+their full dotted path named; missing required keys and wrong types are named the same way. The
+same tree is serialised with msgpack so a process started with only an id can fetch it from the bus.
+
+World and agents both read this module; neither imports the other (see docs/architecture.md).
+All angles are radians, distances metres, times seconds, velocities m/s and rad/s.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import msgpack
+import numpy as np
+
+__all__ = [
+    "ScenarioError",
+    "Pose2D",
+    "Landmark",
+    "Segment",
+    "LeaderSpec",
+    "RobotSpec",
+    "ClockSpec",
+    "WorldNoise",
+    "SensorSpec",
+    "PFParams",
+    "UKFParams",
+    "ControlParams",
+    "BusSpec",
+    "Scenario",
+    "load",
+    "loads",
+    "from_dict",
+    "to_dict",
+    "to_msgpack",
+    "from_msgpack",
+    "shipped",
+    "shipped_path",
+    "SCENARIO_DIR",
+]
+
+SCENARIO_DIR = Path(__file__).resolve().parent.parent / "deploy" / "scenarios"
+
+
+class ScenarioError(ValueError):
+    """A scenario file or dict is malformed; the message names the offending key."""
+
+
+@dataclass(frozen=True, slots=True)
+class Pose2D:
+    x_m: float
+    y_m: float
+    theta_rad: float
+
+
+@dataclass(frozen=True, slots=True)
+class Landmark:
+    id: int
+    x_m: float
+    y_m: float
+
+
+@dataclass(frozen=True, slots=True)
+class Segment:
+    """Piecewise-constant leader input on [t_start_s, t_end_s)."""
+
+    t_start_s: float
+    t_end_s: float
+    v_mps: float
+    w_radps: float
+
+
+@dataclass(frozen=True, slots=True)
+class LeaderSpec:
+    """How the leader moves: a velocity profile (Eq. 37) or waypoints tracked on its PF estimate."""
+
+    mode: Literal["profile", "waypoints"] = "profile"
+    profile: tuple[Segment, ...] = ()
+    waypoints: tuple[tuple[float, float], ...] = ()
+    waypoint_speed_mps: float = 0.4
+    waypoint_radius_m: float = 0.2
+    waypoint_gain: float = 1.5
+
+
+@dataclass(frozen=True, slots=True)
+class RobotSpec:
+    """One robot. `id` is its MAVLink system id (1..200). A follower names its leader."""
+
+    id: int
+    role: Literal["leader", "follower"]
+    initial: Pose2D
+    leader_id: int = 0
+    rho_des_m: float = 0.0
+    phi_des_rad: float = 0.0
+    # The follower UKF's initial guess of rho (the paper's s(0)); phi and alpha start from the
+    # first measurement, as a real robot would (the paper's s(0) angles contradict Eq. 38).
+    rho0_guess_m: float = 0.45
+
+
+@dataclass(frozen=True, slots=True)
+class ClockSpec:
+    dt_s: float = 0.01
+    duration_s: float = 16.0
+    mode: Literal["lockstep", "realtime"] = "lockstep"
+    # Lockstep: how long the world waits for a live robot's command before holding the last one.
+    deadline_s: float = 0.5
+
+
+@dataclass(frozen=True, slots=True)
+class WorldNoise:
+    """The world's TRUE process noise, per integration step, set apart from what filters assume."""
+
+    process_std: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+
+@dataclass(frozen=True, slots=True)
+class SensorSpec:
+    bearing_std_rad: float = 0.05
+    phi_std_rad: float = 0.01
+    alpha_std_rad: float = 0.01
+    # Optional field of view (full angle, centred on the heading) and maximum range; None = unlimited.
+    fov_rad: float | None = None
+    range_m: float | None = None
+
+
+@dataclass(frozen=True, slots=True)
+class PFParams:
+    n_particles: int = 500
+    # Per-step std of the random walk the filter assumes on [x, y, theta].
+    process_std: tuple[float, float, float] = (0.05, 0.05, 0.05)
+    bearing_std_rad: float = 0.05
+    resample_ess_ratio: float = 0.5
+    init_std: tuple[float, float, float] = (0.1, 0.1, 0.05)
+    # Initial guess of the leader pose (the filter's prior mean).
+    init_mean: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+
+@dataclass(frozen=True, slots=True)
+class UKFParams:
+    # Process-noise variances per step on [rho, phi, alpha] and measurement variances on [phi, alpha].
+    q: tuple[float, float, float] = (1e-4, 3.0e-2, 3.0e-2)
+    r: tuple[float, float] = (3.0e-2, 3.0e-2)
+    p0: tuple[float, float, float] = (1.13, 1.13, 1.13)
+    alpha: float = 0.1
+    beta: float = 2.0
+    kappa: float = 0.0
+
+
+@dataclass(frozen=True, slots=True)
+class ControlParams:
+    k1: float = 0.85
+    k2: float = 0.15
+    v_min_mps: float = 0.0  # the paper's forward-only assumption
+    v_max_mps: float = 2.0
+    w_max_radps: float = 3.0
+    # |cos(phi)| below this is treated as the singularity of M (det M = cos phi) and held there.
+    cos_phi_min: float = 0.1
+    # Collision guard: below this estimated range the follower will not drive forward.
+    rho_min_m: float = 0.15
+
+
+@dataclass(frozen=True, slots=True)
+class BusSpec:
+    swarm: str = "formation"
+    signing: bool = True
+    key_file: str | None = None
+
+
+@dataclass(frozen=True, slots=True)
+class Scenario:
+    name: str
+    seed: int = 0
+    description: str = ""
+    clock: ClockSpec = field(default_factory=ClockSpec)
+    world: WorldNoise = field(default_factory=WorldNoise)
+    sensors: SensorSpec = field(default_factory=SensorSpec)
+    landmarks: tuple[Landmark, ...] = ()
+    leader: LeaderSpec = field(default_factory=LeaderSpec)
+    robots: tuple[RobotSpec, ...] = ()
+    pf: PFParams = field(default_factory=PFParams)
+    ukf: UKFParams = field(default_factory=UKFParams)
+    control: ControlParams = field(default_factory=ControlParams)
+    bus: BusSpec = field(default_factory=BusSpec)
+
+    # ---- derived views -------------------------------------------------------------------------
+    @property
+    def n_steps(self) -> int:
+        return int(round(self.clock.duration_s / self.clock.dt_s))
+
+    @property
+    def leader_robot(self) -> RobotSpec:
+        return next(r for r in self.robots if r.role == "leader")
+
+    @property
+    def followers(self) -> tuple[RobotSpec, ...]:
+        return tuple(r for r in self.robots if r.role == "follower")
+
+    def robot(self, robot_id: int) -> RobotSpec:
+        for r in self.robots:
+            if r.id == robot_id:
+                return r
+        raise ScenarioError(
+            f"no robot with id {robot_id} in scenario {self.name!r} (ids: {[r.id for r in self.robots]})"
+        )
+
+    def leader_input(self, t_s: float) -> tuple[float, float]:
+        """Profile-mode leader input (v, w) at time t; (0, 0) outside every segment."""
+        for seg in self.leader.profile:
+            if seg.t_start_s <= t_s < seg.t_end_s:
+                return seg.v_mps, seg.w_radps
+        return 0.0, 0.0
+
+    def replace(self, **changes: Any) -> Scenario:
+        return dataclasses.replace(self, **changes)
+
+    def seed_sequence(self, stream: str, robot_id: int = 0) -> np.random.SeedSequence:
+        """The one place random streams are derived: world process noise, world sensor noise and
+        each agent's own filter get independent, reproducible streams from `seed`."""
+        if stream not in _STREAMS:
+            raise ScenarioError(f"unknown random stream {stream!r} (known: {sorted(_STREAMS)})")
+        return np.random.SeedSequence([self.seed, _STREAMS[stream], robot_id])
+
+    def rng(self, stream: str, robot_id: int = 0) -> np.random.Generator:
+        return np.random.Generator(np.random.PCG64(self.seed_sequence(stream, robot_id)))
+
+
+_STREAMS = {"world.process": 1, "world.sensor": 2, "agent": 3, "agent.init": 4}
+
+
+# ---- validation ---------------------------------------------------------------------------------
+
+
+def _validate(s: Scenario) -> Scenario:
+    def bad(msg: str) -> ScenarioError:
+        return ScenarioError(f"scenario {s.name!r}: {msg}")
+
+    if not (s.clock.dt_s > 0 and math.isfinite(s.clock.dt_s)):
+        raise bad(f"clock.dt_s must be a positive number, got {s.clock.dt_s}")
+    if not (s.clock.duration_s > 0 and math.isfinite(s.clock.duration_s)):
+        raise bad(f"clock.duration_s must be positive, got {s.clock.duration_s}")
+    if s.clock.mode not in ("lockstep", "realtime"):
+        raise bad(f"clock.mode must be 'lockstep' or 'realtime', got {s.clock.mode!r}")
+    if s.leader.mode not in ("profile", "waypoints"):
+        raise bad(f"leader.mode must be 'profile' or 'waypoints', got {s.leader.mode!r}")
+    ids = [r.id for r in s.robots]
+    if len(set(ids)) != len(ids):
+        raise bad(f"robots: duplicate ids {ids}")
+    for r in s.robots:
+        if not 1 <= r.id <= 200:
+            raise bad(f"robots: id {r.id} outside the robot system-id range 1..200")
+        if r.role not in ("leader", "follower"):
+            raise bad(f"robots[id={r.id}].role must be 'leader' or 'follower', got {r.role!r}")
+    leaders = [r for r in s.robots if r.role == "leader"]
+    if s.robots and len(leaders) != 1:
+        raise bad(f"exactly one robot must have role 'leader', found {len(leaders)}")
+    for r in s.robots:
+        if r.role == "follower":
+            if r.leader_id not in ids or r.leader_id == r.id:
+                raise bad(f"robots[id={r.id}].leader_id = {r.leader_id} is not another robot's id")
+            if r.rho_des_m <= 0:
+                raise bad(f"robots[id={r.id}].rho_des_m must be > 0, got {r.rho_des_m}")
+    # The leader graph must be a tree rooted at the leader (no cycles).
+    by_id = {r.id: r for r in s.robots}
+    for r in s.robots:
+        seen, cur = set(), r
+        while cur.role == "follower":
+            if cur.id in seen:
+                raise bad(f"robots: leader chain from id {r.id} has a cycle")
+            seen.add(cur.id)
+            cur = by_id[cur.leader_id]
+    lm_ids = [lm.id for lm in s.landmarks]
+    if len(set(lm_ids)) != len(lm_ids):
+        raise bad(f"landmarks: duplicate ids {lm_ids}")
+    if s.pf.n_particles < 1:
+        raise bad(f"pf.n_particles must be >= 1, got {s.pf.n_particles}")
+    if not 0 < s.pf.resample_ess_ratio <= 1:
+        raise bad(f"pf.resample_ess_ratio must be in (0, 1], got {s.pf.resample_ess_ratio}")
+    if s.control.v_max_mps < s.control.v_min_mps:
+        raise bad("control.v_max_mps must be >= control.v_min_mps")
+    if not s.bus.swarm or any(c in s.bus.swarm for c in "/*$?#"):
+        raise bad(f"bus.swarm must be a non-empty key chunk without / * $ ? #, got {s.bus.swarm!r}")
+    return s
+
+
+# ---- dict <-> dataclass -------------------------------------------------------------------------
+
+
+def _convert(tp: Any, value: Any, path: str) -> Any:
+    origin = typing.get_origin(tp)
+    args = typing.get_args(tp)
+    if tp is Any:
+        return value
+    if origin in (typing.Union, types.UnionType):
+        if value is None and type(None) in args:
+            return None
+        errors = []
+        for a in args:
+            if a is type(None):
+                continue
+            try:
+                return _convert(a, value, path)
+            except ScenarioError as e:
+                errors.append(str(e))
+        raise ScenarioError(errors[0] if errors else f"{path}: unexpected value {value!r}")
+    if origin is Literal:
+        if value not in args:
+            raise ScenarioError(f"{path}: must be one of {list(args)}, got {value!r}")
+        return value
+    if origin is tuple:
+        if not isinstance(value, (list, tuple)):
+            raise ScenarioError(f"{path}: expected a list, got {type(value).__name__}")
+        if len(args) == 2 and args[1] is Ellipsis:
+            return tuple(_convert(args[0], v, f"{path}[{i}]") for i, v in enumerate(value))
+        if len(value) != len(args):
+            raise ScenarioError(f"{path}: expected {len(args)} values, got {len(value)}")
+        return tuple(_convert(a, v, f"{path}[{i}]") for i, (a, v) in enumerate(zip(args, value)))
+    if dataclasses.is_dataclass(tp):
+        return _build(tp, value, path)
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ScenarioError(f"{path}: expected a number, got {value!r}")
+        f = float(value)
+        if not math.isfinite(f):
+            raise ScenarioError(f"{path}: must be finite, got {value!r}")
+        return f
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ScenarioError(f"{path}: expected an integer, got {value!r}")
+        return value
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise ScenarioError(f"{path}: expected true or false, got {value!r}")
+        return value
+    if tp is str:
+        if not isinstance(value, str):
+            raise ScenarioError(f"{path}: expected a string, got {value!r}")
+        return value
+    raise ScenarioError(f"{path}: unsupported type {tp!r}")  # pragma: no cover
+
+
+def _build(cls: type, data: Any, path: str) -> Any:
+    if not isinstance(data, dict):
+        raise ScenarioError(f"{path or 'scenario'}: expected a table, got {type(data).__name__}")
+    hints = typing.get_type_hints(cls)
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - set(fields))
+    if unknown:
+        where = f"{path}." if path else ""
+        raise ScenarioError(
+            f"unknown key{'s' if len(unknown) > 1 else ''} {', '.join(where + k for k in unknown)}"
+            f" (allowed in {path or 'the top level'}: {', '.join(sorted(fields))})"
+        )
+    kwargs = {}
+    for name, f in fields.items():
+        sub = f"{path}.{name}" if path else name
+        if name in data:
+            kwargs[name] = _convert(hints[name], data[name], sub)
+        elif f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
+            raise ScenarioError(f"missing required key {sub}")
+    return cls(**kwargs)
+
+
+def from_dict(data: dict[str, Any]) -> Scenario:
+    """Build and validate a Scenario from plain data (as parsed from TOML or msgpack)."""
+    return _validate(_build(Scenario, data, ""))
+
+
+def to_dict(s: Scenario) -> dict[str, Any]:
+    """Plain-data form (lists instead of tuples) that `from_dict` reads back to an equal Scenario."""
+
+    def plain(v: Any) -> Any:
+        if dataclasses.is_dataclass(v):
+            return {f.name: plain(getattr(v, f.name)) for f in dataclasses.fields(v)}
+        if isinstance(v, (tuple, list)):
+            return [plain(x) for x in v]
+        return v
+
+    return plain(s)
+
+
+def loads(text: str, source: str = "<string>") -> Scenario:
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        raise ScenarioError(f"{source}: not valid TOML: {e}") from None
+    try:
+        return from_dict(data)
+    except ScenarioError as e:
+        raise ScenarioError(f"{source}: {e}") from None
+
+
+def load(path: str | Path) -> Scenario:
+    """Load a scenario from a TOML file path, or a shipped scenario by name (e.g. 'paper_2lm')."""
+    p = Path(path)
+    if not p.exists() and not p.suffix and (SCENARIO_DIR / f"{p}.toml").exists():
+        p = SCENARIO_DIR / f"{p}.toml"
+    if not p.is_file():
+        raise ScenarioError(
+            f"scenario file not found: {path} (shipped scenarios: {', '.join(shipped())})"
+        )
+    return loads(p.read_text(encoding="utf-8"), source=str(p))
+
+
+def shipped() -> list[str]:
+    return sorted(p.stem for p in SCENARIO_DIR.glob("*.toml"))
+
+
+def shipped_path(name: str) -> Path:
+    return SCENARIO_DIR / f"{name}.toml"
+
+
+def to_msgpack(s: Scenario) -> bytes:
+    return msgpack.packb(to_dict(s), use_bin_type=True)
+
+
+def from_msgpack(payload: bytes) -> Scenario:
+    try:
+        data = msgpack.unpackb(payload, raw=False)
+    except Exception as e:  # msgpack raises several unrelated types
+        raise ScenarioError(f"scenario payload is not valid msgpack: {e}") from None
+    return from_dict(data)

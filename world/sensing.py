@@ -1,0 +1,44 @@
+"""Pure: what each robot's sensors would see, from true poses.
+
+Leader to landmark k (Eq. 2): gamma_k = atan2(y_k - y, x_k - x) - theta, wrapped to [-pi, pi).
+Follower to its leader: phi = atan2(y_l - y_f, x_l - x_f) - theta_f (bearing of the leader in the
+follower's frame, counter-clockwise from its heading) and alpha = theta_l - theta_f, both wrapped.
+This is reading 1 of docs/conventions.md, under which the relative model is exact.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numpy.typing import NDArray
+
+from world.kinematics import wrap
+
+FloatArray = NDArray[np.float64]
+
+__all__ = ["bearings_to_landmarks", "relative_observation", "in_view"]
+
+
+def bearings_to_landmarks(pose: FloatArray, landmarks_xy: FloatArray) -> FloatArray:
+    """Noise-free bearings (K,) from pose (3,) to landmarks (K, 2)."""
+    lm = np.asarray(landmarks_xy, dtype=np.float64).reshape(-1, 2)
+    return wrap(np.arctan2(lm[:, 1] - pose[1], lm[:, 0] - pose[0]) - pose[2])
+
+
+def relative_observation(follower: FloatArray, leader: FloatArray) -> tuple[float, float, float]:
+    """Noise-free (rho, phi, alpha) of `leader` seen from `follower`."""
+    dx, dy = leader[0] - follower[0], leader[1] - follower[1]
+    rho = math.hypot(dx, dy)
+    phi = float(wrap(math.atan2(dy, dx) - follower[2]))
+    alpha = float(wrap(leader[2] - follower[2]))
+    return rho, phi, alpha
+
+
+def in_view(bearing_rad: float, range_m: float, fov_rad: float | None, max_range_m: float | None) -> bool:
+    """Whether a target at (bearing, range) lies in a sensor's field of view (centred on the heading)."""
+    if fov_rad is not None and abs(bearing_rad) > fov_rad / 2.0:
+        return False
+    if max_range_m is not None and range_m > max_range_m:
+        return False
+    return True
