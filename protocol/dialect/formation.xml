@@ -1,0 +1,105 @@
+<?xml version="1.0"?>
+<!--
+  Bearing-only leader-follower formation control (Han et al., PLoS ONE 2017).
+  Project dialect: message ids 59000-59099. Physical quantities that feed the
+  control loop are `double` so a multi-process lockstep run is bit-identical to
+  an in-process float64 run; covariances are `float`; counters are uint32.
+  Regenerate with: python -m protocol.dialect.generate
+-->
+<mavlink>
+  <include>common.xml</include>
+  <version>3</version>
+  <dialect>59</dialect>
+  <enums>
+    <enum name="FORMATION_MODE">
+      <description>Operating mode of a formation agent, reported in AGENT_STATUS.</description>
+      <entry value="0" name="FORMATION_MODE_OK">
+        <description>Estimator and controller running on fresh data.</description>
+      </entry>
+      <entry value="1" name="FORMATION_MODE_COASTING">
+        <description>Measurements or leader command stale; propagating the last estimate/command.</description>
+      </entry>
+      <entry value="2" name="FORMATION_MODE_FAILSAFE">
+        <description>Data lost beyond the failsafe timeout; commanding zero velocity.</description>
+      </entry>
+      <entry value="3" name="FORMATION_MODE_WAITING">
+        <description>Started, waiting for the scenario, the world or the leader.</description>
+      </entry>
+      <entry value="4" name="FORMATION_MODE_STOPPED">
+        <description>Stopped (end of run or operator request).</description>
+      </entry>
+    </enum>
+  </enums>
+  <messages>
+    <message id="59000" name="FORMATION_TICK">
+      <description>Simulation clock tick from the world: the measurements of step `step` follow; agents answer with UNICYCLE_COMMAND for the same step.</description>
+      <field type="uint32_t" name="step">Simulation step index k (0-based).</field>
+      <field type="double" name="sim_time_s" units="s">Simulation time at step k, seconds.</field>
+      <field type="double" name="dt_s" units="s">Step length Tc, seconds.</field>
+    </message>
+    <message id="59001" name="LANDMARK_BEARING">
+      <description>Bearing from a robot to a known landmark, in the robot body frame (what the robot's sensor sees).</description>
+      <field type="uint32_t" name="step">Simulation step index k.</field>
+      <field type="uint8_t" name="target_system">System id of the observing robot.</field>
+      <field type="uint8_t" name="landmark_id">Landmark index in the scenario.</field>
+      <field type="double" name="bearing_rad" units="rad">Bearing of the landmark in the robot body frame, radians, wrapped to [-pi, pi).</field>
+      <field type="float" name="variance_rad2">Measurement noise variance, rad^2.</field>
+      <field type="uint8_t" name="valid">1 if the landmark is in field of view and range, 0 otherwise (bearing then meaningless).</field>
+    </message>
+    <message id="59002" name="RELATIVE_OBSERVATION">
+      <description>What a follower's sensor sees of its leader: bearing phi and relative orientation alpha (Han et al. 2017).</description>
+      <field type="uint32_t" name="step">Simulation step index k.</field>
+      <field type="uint8_t" name="target_system">System id of the observing follower.</field>
+      <field type="uint8_t" name="leader_id">System id of the observed leader.</field>
+      <field type="double" name="phi_rad" units="rad">Bearing of the leader in the follower body frame, radians.</field>
+      <field type="double" name="alpha_rad" units="rad">Relative orientation theta_leader - theta_follower, radians.</field>
+      <field type="float" name="variance_phi_rad2">Noise variance of phi, rad^2.</field>
+      <field type="float" name="variance_alpha_rad2">Noise variance of alpha, rad^2.</field>
+      <field type="uint8_t" name="valid">1 if the leader is in field of view and range, 0 otherwise.</field>
+    </message>
+    <message id="59003" name="UNICYCLE_COMMAND">
+      <description>Unicycle velocity command of a robot for a step; read by the world (to move it) and by its followers.</description>
+      <field type="uint32_t" name="step">Simulation step index k the command answers.</field>
+      <field type="uint8_t" name="target_system">System id of the commanded robot (usually the sender).</field>
+      <field type="double" name="v_mps" units="m/s">Forward speed, m/s.</field>
+      <field type="double" name="w_radps" units="rad/s">Turn rate, rad/s.</field>
+    </message>
+    <message id="59004" name="POSE_ESTIMATE">
+      <description>A robot's estimate of its own pose (leader particle filter), world frame.</description>
+      <field type="uint32_t" name="step">Simulation step index k.</field>
+      <field type="double" name="x_m" units="m">Estimated x, metres.</field>
+      <field type="double" name="y_m" units="m">Estimated y, metres.</field>
+      <field type="double" name="theta_rad" units="rad">Estimated heading, radians.</field>
+      <field type="float[6]" name="covariance">Upper triangle of the 3x3 covariance of (x, y, theta), row-major: xx, xy, xtheta, yy, ytheta, thetatheta (m^2, m^2, m rad, m^2, m rad, rad^2).</field>
+      <field type="float" name="n_eff">Effective number of particles 1/sum(w^2).</field>
+      <field type="float" name="observability_sv">Smallest singular value of the observability matrix (observability index).</field>
+    </message>
+    <message id="59005" name="RELATIVE_STATE_ESTIMATE">
+      <description>A follower's estimate of its relative state to its leader (UKF): range rho, bearing phi, relative orientation alpha.</description>
+      <field type="uint32_t" name="step">Simulation step index k.</field>
+      <field type="uint8_t" name="leader_id">System id of the leader.</field>
+      <field type="double" name="rho_m" units="m">Estimated range to the leader, metres.</field>
+      <field type="double" name="phi_rad" units="rad">Estimated bearing of the leader, radians.</field>
+      <field type="double" name="alpha_rad" units="rad">Estimated relative orientation, radians.</field>
+      <field type="float[6]" name="covariance">Upper triangle of the 3x3 covariance of (rho, phi, alpha), row-major: rr, rp, ra, pp, pa, aa (m^2, m rad, m rad, rad^2, rad^2, rad^2).</field>
+    </message>
+    <message id="59006" name="AGENT_STATUS">
+      <description>Health and link counters of an agent process.</description>
+      <field type="uint8_t" name="mode" enum="FORMATION_MODE">Operating mode.</field>
+      <field type="uint32_t" name="rx_frames">Frames received and accepted.</field>
+      <field type="uint32_t" name="rx_rejected">Frames rejected (CRC, signature, replay, value checks...).</field>
+      <field type="uint32_t" name="rx_lost">Frames lost according to sequence numbers.</field>
+      <field type="uint32_t" name="tx_frames">Frames sent.</field>
+      <field type="uint32_t" name="missed_deadlines">Control steps that missed their deadline.</field>
+      <field type="uint32_t" name="last_step">Last step processed.</field>
+    </message>
+    <message id="59007" name="TRUE_POSE">
+      <description>Ground-truth pose of a robot from the world. For logging and evaluation only; never read by an agent.</description>
+      <field type="uint32_t" name="step">Simulation step index k.</field>
+      <field type="uint8_t" name="robot_id">System id of the robot.</field>
+      <field type="double" name="x_m" units="m">True x, metres.</field>
+      <field type="double" name="y_m" units="m">True y, metres.</field>
+      <field type="double" name="theta_rad" units="rad">True heading, radians.</field>
+    </message>
+  </messages>
+</mavlink>

@@ -1,0 +1,218 @@
+"""Typed messages of the formation link protocol.
+
+One frozen dataclass per MAVLink message of ``protocol/dialect/formation.xml``
+(ids 59000-59099) plus the standard HEARTBEAT. Field names are the wire field
+names; units are in the names (``_s``, ``_m``, ``_rad``, ``_mps``, ``_radps``,
+``_rad2``). ``step`` is the simulation step index k. Physical quantities that
+feed the control loop are Python floats carried as float64 on the wire
+(bit-identical round trip); variances/covariances travel as float32.
+
+``target_system`` follows MAVLink: the system the message is about/for (the
+observing or commanded robot), which is not necessarily the sender (the frame
+header's sysid, see :class:`protocol.mavlink.FrameHeader`).
+
+This module imports nothing but the standard library.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from enum import IntEnum
+from typing import ClassVar, Union
+
+# MAVLink constants used here (values from common.xml/minimal.xml; a test checks them
+# against the generated dialect so this module needs no pymavlink import).
+MAV_TYPE_GENERIC = 0
+MAV_TYPE_GCS = 6
+MAV_TYPE_GROUND_ROVER = 10
+MAV_TYPE_ONBOARD_CONTROLLER = 18
+MAV_AUTOPILOT_GENERIC = 0
+MAV_AUTOPILOT_INVALID = 8
+MAV_STATE_UNINIT = 0
+MAV_STATE_BOOT = 1
+MAV_STATE_STANDBY = 3
+MAV_STATE_ACTIVE = 4
+MAV_STATE_CRITICAL = 5
+MAV_STATE_EMERGENCY = 6
+MAV_STATE_POWEROFF = 7
+MAV_MODE_FLAG_CUSTOM_MODE_ENABLED = 1
+MAVLINK_VERSION = 3
+
+Covariance6 = tuple[float, float, float, float, float, float]
+
+
+class FormationMode(IntEnum):
+    """FORMATION_MODE enum of the dialect (AGENT_STATUS.mode)."""
+
+    OK = 0
+    COASTING = 1
+    FAILSAFE = 2
+    WAITING = 3
+    STOPPED = 4
+
+
+@dataclass(frozen=True, slots=True)
+class Tick:
+    """FORMATION_TICK (59000): world clock; measurements of step ``step`` follow."""
+
+    MSG_ID: ClassVar[int] = 59000
+    step: int
+    sim_time_s: float
+    dt_s: float
+
+
+@dataclass(frozen=True, slots=True)
+class LandmarkBearing:
+    """LANDMARK_BEARING (59001): bearing of landmark ``landmark_id`` seen by robot ``target_system``.
+
+    ``bearing_rad`` is in the robot body frame; ``valid`` is False when out of FOV/range.
+    """
+
+    MSG_ID: ClassVar[int] = 59001
+    step: int
+    target_system: int
+    landmark_id: int
+    bearing_rad: float
+    variance_rad2: float
+    valid: bool = True
+
+
+@dataclass(frozen=True, slots=True)
+class RelativeObservation:
+    """RELATIVE_OBSERVATION (59002): follower ``target_system``'s view of leader ``leader_id``.
+
+    ``phi_rad``: bearing of the leader in the follower body frame; ``alpha_rad``:
+    relative orientation theta_leader - theta_follower (Han et al. 2017).
+    """
+
+    MSG_ID: ClassVar[int] = 59002
+    step: int
+    target_system: int
+    leader_id: int
+    phi_rad: float
+    alpha_rad: float
+    variance_phi_rad2: float
+    variance_alpha_rad2: float
+    valid: bool = True
+
+
+@dataclass(frozen=True, slots=True)
+class UnicycleCommand:
+    """UNICYCLE_COMMAND (59003): (v, w) of robot ``target_system`` for step ``step``."""
+
+    MSG_ID: ClassVar[int] = 59003
+    step: int
+    target_system: int
+    v_mps: float
+    w_radps: float
+
+
+@dataclass(frozen=True, slots=True)
+class PoseEstimate:
+    """POSE_ESTIMATE (59004): a robot's estimate of its own pose (leader PF), world frame.
+
+    ``covariance``: upper triangle of the 3x3 covariance of (x, y, theta), row-major
+    (xx, xy, xtheta, yy, ytheta, thetatheta), float32 on the wire.
+    """
+
+    MSG_ID: ClassVar[int] = 59004
+    step: int
+    x_m: float
+    y_m: float
+    theta_rad: float
+    covariance: Covariance6
+    n_eff: float
+    observability_sv: float
+
+
+@dataclass(frozen=True, slots=True)
+class RelativeStateEstimate:
+    """RELATIVE_STATE_ESTIMATE (59005): follower's UKF estimate of (rho, phi, alpha) to its leader.
+
+    ``covariance``: upper triangle of the 3x3 covariance of (rho, phi, alpha), row-major.
+    """
+
+    MSG_ID: ClassVar[int] = 59005
+    step: int
+    leader_id: int
+    rho_m: float
+    phi_rad: float
+    alpha_rad: float
+    covariance: Covariance6
+
+
+@dataclass(frozen=True, slots=True)
+class AgentStatus:
+    """AGENT_STATUS (59006): health and link counters of an agent (uint32 counters)."""
+
+    MSG_ID: ClassVar[int] = 59006
+    mode: FormationMode
+    rx_frames: int
+    rx_rejected: int
+    rx_lost: int
+    tx_frames: int
+    missed_deadlines: int
+    last_step: int
+
+
+@dataclass(frozen=True, slots=True)
+class TruePose:
+    """TRUE_POSE (59007): ground truth from the world, for logging/evaluation only."""
+
+    MSG_ID: ClassVar[int] = 59007
+    step: int
+    robot_id: int
+    x_m: float
+    y_m: float
+    theta_rad: float
+
+
+@dataclass(frozen=True, slots=True)
+class Heartbeat:
+    """Standard MAVLink HEARTBEAT (0), sent at 1 Hz by every process.
+
+    Use :meth:`robot` / :meth:`ground` for the project's conventions.
+    """
+
+    MSG_ID: ClassVar[int] = 0
+    type: int
+    autopilot: int
+    base_mode: int = 0
+    custom_mode: int = 0
+    system_status: int = MAV_STATE_ACTIVE
+    mavlink_version: int = MAVLINK_VERSION
+
+    @classmethod
+    def robot(cls, mode: FormationMode = FormationMode.OK, system_status: int = MAV_STATE_ACTIVE) -> "Heartbeat":
+        """Heartbeat of a robot agent: GROUND_ROVER, autopilot GENERIC, custom_mode = FORMATION_MODE."""
+        return cls(MAV_TYPE_GROUND_ROVER, MAV_AUTOPILOT_GENERIC, MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, int(mode), system_status)
+
+    @classmethod
+    def ground(cls, onboard: bool = False, system_status: int = MAV_STATE_ACTIVE) -> "Heartbeat":
+        """Heartbeat of a non-vehicle process (world, recorder, launcher): GCS or ONBOARD_CONTROLLER."""
+        return cls(MAV_TYPE_ONBOARD_CONTROLLER if onboard else MAV_TYPE_GCS, MAV_AUTOPILOT_INVALID, 0, 0, system_status)
+
+
+Message = Union[
+    Tick,
+    LandmarkBearing,
+    RelativeObservation,
+    UnicycleCommand,
+    PoseEstimate,
+    RelativeStateEstimate,
+    AgentStatus,
+    TruePose,
+    Heartbeat,
+]
+
+ALL_MESSAGES: tuple[type, ...] = (
+    Tick,
+    LandmarkBearing,
+    RelativeObservation,
+    UnicycleCommand,
+    PoseEstimate,
+    RelativeStateEstimate,
+    AgentStatus,
+    TruePose,
+    Heartbeat,
+)
