@@ -330,7 +330,7 @@ class Codec:
                 "Debugging runs only.",
                 sysid,
             )
-        self._seq = 0
+        self._seqs: dict[str | None, int] = {}
         self._clock = SenderClock()
         self._guard = ReplayGuard(replay_window, clock)
         self.seq = SeqTracker()
@@ -343,26 +343,28 @@ class Codec:
         return self.key is not None
 
     # ----------------------------------------------------------------- encode
-    def encode(self, msg: m.Message) -> bytes:
+    def encode(self, msg: m.Message, channel: str | None = None) -> bytes:
         """Validate ``msg`` and return one signed MAVLink 2 frame; advances the sequence number.
 
-        Raises EncodeError (a ProtocolError and ValueError) naming the offending field.
+        ``channel``: sequence numbers are counted per channel (the Bus passes the Zenoh key,
+        so a receiver of one key sees a gap-free sequence). Raises EncodeError (a
+        ProtocolError and ValueError) naming the offending field.
         """
         lay = LAYOUTS.get(type(msg))
         if lay is None:
             raise EncodeError(f"not a protocol message: {type(msg).__name__}")
         payload = lay.struct.pack(*_flatten(lay, msg))
-        frame = self._frame(lay.msgid, lay.crc_extra, payload)
-        return frame
+        return self._frame(lay.msgid, lay.crc_extra, payload, channel)
 
-    def _frame(self, msgid: int, crc_extra: int, payload: bytes) -> bytes:
+    def _frame(self, msgid: int, crc_extra: int, payload: bytes, channel: str | None = None) -> bytes:
+        seq = self._seqs.get(channel, 0)
         plen = len(payload)
         while plen > 1 and payload[plen - 1] == 0:  # MAVLink 2 trailing-zero truncation
             plen -= 1
         payload = payload[:plen]
         signed = self.key is not None
         hdr = _HEADER.pack(
-            STX_V2, plen, IFLAG_SIGNED if signed else 0, 0, self._seq, self.sysid, self.compid, msgid & 0xFFFF, msgid >> 16
+            STX_V2, plen, IFLAG_SIGNED if signed else 0, 0, seq, self.sysid, self.compid, msgid & 0xFFFF, msgid >> 16
         )
         body = hdr + payload
         crc = _mcrf4xx(bytes((crc_extra,)), _mcrf4xx(body[1:]))
@@ -370,19 +372,27 @@ class Codec:
         if signed:
             frame += _SIGN_TAIL.pack(self.link_id, self._clock.next())[:7]
             frame += _sha256(self.key + frame).digest()[:6]
-        self._seq = (self._seq + 1) & 0xFF
+        self._seqs[channel] = (seq + 1) & 0xFF
         self.tx_frames += 1
         return frame
 
     # ----------------------------------------------------------------- decode
-    def decode(self, data: bytes | bytearray | memoryview, expected_sender: int | tuple[int, int] | None = None) -> Decoded:
+    def decode(
+        self,
+        data: bytes | bytearray | memoryview,
+        expected_sender: int | tuple[int, int] | None = None,
+        channel: str | None = None,
+    ) -> Decoded:
         """Parse and check one complete frame. Raises only DecodeError (``.reason`` tags it).
 
         ``expected_sender``: sysid, or (sysid, compid), that must have sent the frame.
-        Accepted frames update the per-sender sequence counters (:attr:`seq`).
+        ``channel``: the receiving subscription (the Bus passes its key). Sequence counters
+        (:attr:`seq`) are kept per (channel, sysid, compid) and the anti-replay state per
+        (channel, link_id, sysid, compid), so two overlapping subscriptions of one process
+        each accept the same genuine sample once.
         """
         try:
-            out = self._decode(data, expected_sender)
+            out = self._decode(data, expected_sender, channel)
         except DecodeError as e:
             self.rejected[e.reason] = self.rejected.get(e.reason, 0) + 1
             raise
@@ -391,10 +401,10 @@ class Codec:
             raise DecodeError("bad_value", f"unexpected {type(e).__name__}: {e}") from e
         self.rx_frames += 1
         h = out.header
-        self.seq.update((h.sysid, h.compid), h.seq)
+        self.seq.update((h.sysid, h.compid) if channel is None else (channel, h.sysid, h.compid), h.seq)  # type: ignore[arg-type]
         return out
 
-    def _decode(self, data: Any, expected_sender: Any) -> Decoded:
+    def _decode(self, data: Any, expected_sender: Any, channel: str | None) -> Decoded:
         if not isinstance(data, bytes):
             try:
                 data = bytes(data)
@@ -437,7 +447,7 @@ class Codec:
                 if not _compare(_sha256(self.key + data[:-6]).digest()[:6], data[-6:]):
                     raise SigningError("bad_signature", f"{lay.name} from {sysid}/{compid}: signature does not match the key")
                 # only an authenticated frame may touch the anti-replay state
-                why = self._guard.check((link_id, sysid, compid), ts)
+                why = self._guard.check((channel, link_id, sysid, compid), ts)  # type: ignore[arg-type]
                 if why is not None:
                     raise SigningError(why, f"{lay.name} from {sysid}/{compid} link {link_id} timestamp {ts}")
         elif not self.accept_unsigned:
@@ -469,7 +479,7 @@ class Codec:
             "lost": seq["lost"],
             "duplicated": seq["duplicated"],
             "reordered": seq["reordered"],
-            "per_sender": {f"{s}/{c}": v for (s, c), v in self.seq.counters().items()},
+            "per_sender": {"|".join(map(str, k)): v for k, v in self.seq.counters().items()},
         }
 
 

@@ -1,0 +1,642 @@
+"""Thin typed layer over ``zenoh.Session`` (eclipse-zenoh 1.10).
+
+* :func:`make_config` builds a Zenoh config: the embedded default is a peer on
+  127.0.0.1 with multicast scouting off; listen/connect endpoints, mode
+  (peer/client/router), a lease and a config file are options.
+* :meth:`Bus.publisher` encodes typed messages with the :class:`~protocol.mavlink.Codec`
+  (one signed MAVLink 2 frame per sample).
+* :meth:`Bus.subscribe` decodes each sample on Zenoh's callback thread and puts it in a
+  bounded :class:`Channel` (drops the oldest when full, counted); the caller's loop
+  drains it, or blocks in :meth:`Channel.get`/:meth:`Channel.wait` with a timeout (the
+  lockstep loop). Decode errors are counted per key and sender, logged at debug level
+  (rate-limited) and never raised into the loop.
+* liveliness tokens (:meth:`Bus.alive`) and watchers (:meth:`Bus.watch_alive`) whose
+  PUT/DELETE events go into a Channel; :meth:`Bus.serve_bytes` / :meth:`Bus.fetch_bytes`
+  for opaque blobs (the msgpack scenario); raw byte publish/subscribe for the
+  recorder and replay; :meth:`Bus.start_heartbeat` for the 1 Hz HEARTBEAT.
+
+Open it with ``with Bus.open(codec, ...) as bus:`` — an unclosed Zenoh session can hang
+the interpreter at exit.
+"""
+
+from __future__ import annotations
+
+import collections
+import json
+import logging
+import threading
+import time
+from dataclasses import dataclass
+from typing import Any, Callable, Generic, Iterable, Sequence, TypeVar
+
+import zenoh
+
+from protocol import keys as _keys
+from protocol.errors import DecodeError, ProtocolError
+from protocol.mavlink import Codec, FrameHeader
+from protocol.messages import Heartbeat, Message
+
+log = logging.getLogger(__name__)
+
+T = TypeVar("T")
+
+LOOPBACK_LISTEN = "tcp/127.0.0.1:0"
+
+
+# --------------------------------------------------------------------------- config
+
+
+def make_config(
+    *,
+    mode: str = "peer",
+    listen: Sequence[str] | None = None,
+    connect: Sequence[str] = (),
+    multicast_scouting: bool = False,
+    lease_ms: int | None = None,
+    keep_alive: int | None = None,
+    config_file: str | None = None,
+    extra: dict[str, Any] | None = None,
+) -> zenoh.Config:
+    """A Zenoh config.
+
+    Default (no file): ``mode`` peer listening on ``tcp/127.0.0.1:0`` (a free port),
+    multicast scouting off, so nothing leaves the machine and runs do not find each
+    other by accident; pass ``connect=["tcp/127.0.0.1:PORT"]`` to join a peer/router.
+
+    ``config_file``: start from a Zenoh JSON5 file (then only the explicitly given
+    options override it). ``lease_ms``: ``transport/link/tx/lease`` — set it short
+    (e.g. 1000) on processes that others must see disappear quickly when hung or
+    partitioned (a killed process's token goes at once anyway). ``extra``: more
+    ``key -> value`` pairs for ``Config.insert_json5``.
+    """
+    if mode not in ("peer", "client", "router"):
+        raise ValueError(f"zenoh mode must be peer, client or router (got {mode!r})")
+    if config_file is not None:
+        cfg = zenoh.Config.from_file(str(config_file))
+        if listen is not None:
+            cfg.insert_json5("listen/endpoints", json.dumps(list(listen)))
+        if connect:
+            cfg.insert_json5("connect/endpoints", json.dumps(list(connect)))
+    else:
+        cfg = zenoh.Config()
+        cfg.insert_json5("mode", json.dumps(mode))
+        if listen is None:
+            listen = [] if mode == "client" else [LOOPBACK_LISTEN]
+        cfg.insert_json5("listen/endpoints", json.dumps(list(listen)))
+        cfg.insert_json5("connect/endpoints", json.dumps(list(connect)))
+        cfg.insert_json5("scouting/multicast/enabled", json.dumps(bool(multicast_scouting)))
+    if lease_ms is not None:
+        if lease_ms < 100:
+            raise ValueError(f"lease_ms must be >= 100 (got {lease_ms})")
+        cfg.insert_json5("transport/link/tx/lease", json.dumps(int(lease_ms)))
+    if keep_alive is not None:
+        cfg.insert_json5("transport/link/tx/keep_alive", json.dumps(int(keep_alive)))
+    for k, v in (extra or {}).items():
+        cfg.insert_json5(k, json.dumps(v))
+    return cfg
+
+
+def free_tcp_endpoint(host: str = "127.0.0.1") -> str:
+    """``tcp/<host>:<port>`` with a port that was free a moment ago (for tests and local runs)."""
+    import socket
+
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind((host, 0))
+        return f"tcp/{host}:{s.getsockname()[1]}"
+
+
+# --------------------------------------------------------------------------- channel
+
+
+class Channel(Generic[T]):
+    """Bounded thread-safe ring: producers (Zenoh threads) ``push``, one loop consumes.
+
+    When full, the oldest item is dropped and counted in :attr:`dropped`.
+    """
+
+    def __init__(self, maxlen: int) -> None:
+        if maxlen < 1:
+            raise ValueError(f"maxlen must be >= 1 (got {maxlen})")
+        self.maxlen = maxlen
+        self._q: collections.deque[T] = collections.deque()
+        self._cv = threading.Condition(threading.Lock())
+        self.dropped = 0
+        self.pushed = 0
+        self._closed = False
+
+    def push(self, item: T) -> None:
+        with self._cv:
+            if len(self._q) >= self.maxlen:
+                self._q.popleft()
+                self.dropped += 1
+            self._q.append(item)
+            self.pushed += 1
+            self._cv.notify()
+
+    def get(self, timeout: float | None = None) -> T | None:
+        """Oldest item; wait up to ``timeout`` s (None: forever, 0: don't wait). None on timeout."""
+        with self._cv:
+            if not self._q:
+                if timeout == 0 or self._closed:
+                    return None
+                self._cv.wait_for(lambda: self._q or self._closed, timeout)
+                if not self._q:
+                    return None
+            return self._q.popleft()
+
+    def wait(self, timeout: float | None = None) -> bool:
+        """True as soon as an item is available, False on timeout (or when closed)."""
+        with self._cv:
+            return bool(self._cv.wait_for(lambda: self._q or self._closed, timeout)) and bool(self._q)
+
+    def drain(self) -> list[T]:
+        """Every queued item, oldest first, without waiting."""
+        with self._cv:
+            out = list(self._q)
+            self._q.clear()
+            return out
+
+    def latest(self) -> T | None:
+        """Newest item, discarding older ones (zero-order hold)."""
+        with self._cv:
+            if not self._q:
+                return None
+            item = self._q[-1]
+            self._q.clear()
+            return item
+
+    def close(self) -> None:
+        with self._cv:
+            self._closed = True
+            self._cv.notify_all()
+
+    def __len__(self) -> int:
+        with self._cv:
+            return len(self._q)
+
+
+# --------------------------------------------------------------------------- items
+
+
+@dataclass(frozen=True, slots=True)
+class Received:
+    """A decoded sample: the concrete key it came on, the frame header, the message."""
+
+    key: str
+    header: FrameHeader
+    msg: Message
+    recv_ns: int
+
+
+@dataclass(frozen=True, slots=True)
+class RawSample:
+    """An undecoded sample (recorder / replay)."""
+
+    key: str
+    payload: bytes
+    recv_ns: int
+
+
+@dataclass(frozen=True, slots=True)
+class AliveEvent:
+    """A liveliness token appeared (``alive=True``, Zenoh PUT) or vanished (DELETE)."""
+
+    key: str
+    alive: bool
+    sysid: int | None
+    recv_ns: int
+
+
+class _LinkStats:
+    __slots__ = ("tx", "rx", "rejected", "by_sender", "lock")
+
+    def __init__(self) -> None:
+        self.tx = 0
+        self.rx = 0
+        self.rejected: dict[str, int] = {}
+        self.by_sender: dict[int, dict[str, int]] = {}
+        self.lock = threading.Lock()
+
+    def as_dict(self) -> dict[str, Any]:
+        with self.lock:
+            return {
+                "tx": self.tx,
+                "rx": self.rx,
+                "rejected": sum(self.rejected.values()),
+                "rejected_by_reason": dict(self.rejected),
+                "rejected_by_sender": {str(k): dict(v) for k, v in self.by_sender.items()},
+            }
+
+
+# --------------------------------------------------------------------------- handles
+
+
+class Publisher:
+    """Typed publisher on one key: ``put(msg)`` encodes, signs and sends one frame."""
+
+    def __init__(self, bus: "Bus", key: str, zpub: Any, stats: _LinkStats) -> None:
+        self._bus = bus
+        self.key = key
+        self._pub = zpub
+        self._stats = stats
+
+    def put(self, msg: Message) -> bytes:
+        """Encode and send ``msg``; returns the frame sent. EncodeError on a bad message."""
+        with self._bus._tx_lock:
+            frame = self._bus.codec.encode(msg, self.key)
+            self._pub.put(frame)
+        with self._stats.lock:
+            self._stats.tx += 1
+        return frame
+
+    def undeclare(self) -> None:
+        self._pub.undeclare()
+
+
+class RawPublisher:
+    """Publisher of opaque bytes (replay of recorded frames)."""
+
+    def __init__(self, key: str, zpub: Any, stats: _LinkStats) -> None:
+        self.key = key
+        self._pub = zpub
+        self._stats = stats
+
+    def put(self, payload: bytes) -> None:
+        self._pub.put(payload)
+        with self._stats.lock:
+            self._stats.tx += 1
+
+    def undeclare(self) -> None:
+        self._pub.undeclare()
+
+
+class Subscription(Channel[T]):
+    """A :class:`Channel` fed by a Zenoh subscriber; ``close()`` undeclares it."""
+
+    def __init__(self, key: str, maxlen: int) -> None:
+        super().__init__(maxlen)
+        self.key = key
+        self._zsub: Any = None
+
+    def close(self) -> None:
+        super().close()
+        if self._zsub is not None:
+            try:
+                self._zsub.undeclare()
+            except Exception:  # session already closed
+                pass
+            self._zsub = None
+
+
+class AliveToken:
+    """A declared liveliness token; context manager, ``undeclare()`` to withdraw it."""
+
+    def __init__(self, key: str, token: Any) -> None:
+        self.key = key
+        self._token = token
+
+    def undeclare(self) -> None:
+        if self._token is not None:
+            try:
+                self._token.undeclare()
+            except Exception:
+                pass
+            self._token = None
+
+    def __enter__(self) -> "AliveToken":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.undeclare()
+
+
+class HeartbeatThread:
+    """Publishes a HEARTBEAT every ``period_s`` from a daemon thread until ``stop()``."""
+
+    def __init__(self, pub: Publisher, make: Callable[[], Heartbeat], period_s: float) -> None:
+        self._pub = pub
+        self._make = make
+        self._period = period_s
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name=f"heartbeat {pub.key}", daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            try:
+                self._pub.put(self._make())
+            except Exception as e:  # session closing, bad message: never kill the process
+                log.debug("heartbeat on %s failed: %s", self._pub.key, e)
+            self._stop.wait(self._period)
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=2.0)
+
+
+# --------------------------------------------------------------------------- bus
+
+
+class Bus:
+    """A Zenoh session plus the Codec of this process. Use as a context manager."""
+
+    def __init__(self, codec: Codec, session: zenoh.Session) -> None:
+        self.codec = codec
+        self.session = session
+        self._tx_lock = threading.Lock()
+        self._rx_lock = threading.Lock()
+        self._stats: dict[str, _LinkStats] = {}
+        self._stats_lock = threading.Lock()
+        self._closeables: list[Any] = []
+        self._last_log: dict[tuple[str, str], float] = {}
+        self._closed = False
+
+    @classmethod
+    def open(
+        cls,
+        codec: Codec,
+        config: zenoh.Config | None = None,
+        **config_kwargs: Any,
+    ) -> "Bus":
+        """Open a session from ``config``, or from :func:`make_config` ``(**config_kwargs)``."""
+        if config is None:
+            config = make_config(**config_kwargs)
+        elif config_kwargs:
+            raise TypeError("give either a zenoh.Config or make_config keyword arguments, not both")
+        return cls(codec, zenoh.open(config))
+
+    # ----------------------------------------------------------------- info
+    def _link(self, key: str) -> _LinkStats:
+        with self._stats_lock:
+            st = self._stats.get(key)
+            if st is None:
+                st = self._stats[key] = _LinkStats()
+            return st
+
+    def _rate_limited_debug(self, key: str, reason: str, text: str) -> None:
+        now = time.monotonic()
+        k = (key, reason)
+        if now - self._last_log.get(k, -1e9) >= 1.0:
+            self._last_log[k] = now
+            log.debug("rejected frame on %s: %s", key, text)
+
+    # ----------------------------------------------------------------- typed pub/sub
+    def publisher(
+        self,
+        key: str,
+        *,
+        block: bool = True,
+        express: bool = True,
+        priority: zenoh.Priority | None = None,
+    ) -> Publisher:
+        """Typed publisher. ``block``: congestion control BLOCK (lockstep loops must not lose
+        frames) rather than DROP (realtime). ``express``: send at once, no batching."""
+        zpub = self.session.declare_publisher(
+            key,
+            congestion_control=zenoh.CongestionControl.BLOCK if block else zenoh.CongestionControl.DROP,
+            express=express,
+            priority=priority,
+        )
+        self._closeables.append(zpub)
+        return Publisher(self, key, zpub, self._link(key))
+
+    def put(self, key: str, msg: Message) -> bytes:
+        """One-off typed put (declare a :meth:`publisher` for anything periodic)."""
+        with self._tx_lock:
+            frame = self.codec.encode(msg, key)
+            self.session.put(key, frame, congestion_control=zenoh.CongestionControl.BLOCK, express=True)
+        st = self._link(key)
+        with st.lock:
+            st.tx += 1
+        return frame
+
+    def subscribe(
+        self,
+        key: str,
+        maxlen: int = 64,
+        *,
+        expected_sender: int | tuple[int, int] | None | str = "auto",
+        types: tuple[type, ...] | None = None,
+    ) -> Subscription[Received]:
+        """Decode every sample on ``key`` (wildcards allowed) into a bounded channel.
+
+        ``expected_sender``: ``"auto"`` (default) derives it from each sample's concrete key
+        with :func:`protocol.keys.expected_sender` (a ``cmd`` sample on robot 3's key must
+        come from sysid 3; bearings from the world); an int / (sysid, compid) fixes it; None
+        accepts any authenticated sender. ``types``: accept only these message classes
+        (others counted as ``wrong_type``).
+        """
+        sub: Subscription[Received] = Subscription(key, maxlen)
+        stats = self._link(key)
+        codec = self.codec
+        rx_lock = self._rx_lock
+        auto = expected_sender == "auto"
+        sender_cache: dict[str, int | None] = {}
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            k = str(sample.key_expr)
+            data = sample.payload.to_bytes()
+            if auto:
+                exp = sender_cache.get(k, -1)
+                if exp == -1:
+                    try:
+                        exp = _keys.expected_sender(k)
+                    except ValueError:
+                        exp = None
+                    sender_cache[k] = exp
+            else:
+                exp = expected_sender  # type: ignore[assignment]
+            try:
+                with rx_lock:
+                    # sequence and replay state per (subscription, concrete key): the sender
+                    # numbers each key separately, and overlapping subscriptions each get
+                    # every genuine sample once
+                    out = codec.decode(data, exp, k if k == key else f"{key}|{k}")
+                if types is not None and not isinstance(out.msg, types):
+                    raise DecodeError("wrong_type", f"{type(out.msg).__name__} not in {[t.__name__ for t in types]}")
+            except DecodeError as e:
+                sender = data[5] if len(data) > 5 else -1
+                with stats.lock:
+                    stats.rejected[e.reason] = stats.rejected.get(e.reason, 0) + 1
+                    per = stats.by_sender.setdefault(sender, {})
+                    per[e.reason] = per.get(e.reason, 0) + 1
+                self._rate_limited_debug(key, e.reason, f"{e} (key {k}, {len(data)} bytes)")
+                return
+            except Exception as e:  # never let anything escape into Zenoh's thread
+                log.exception("subscriber callback on %s failed: %s", key, e)
+                return
+            with stats.lock:
+                stats.rx += 1
+            sub.push(Received(k, out.header, out.msg, time.time_ns()))
+
+        sub._zsub = self.session.declare_subscriber(key, on_sample)
+        self._closeables.append(sub)
+        return sub
+
+    # ----------------------------------------------------------------- raw bytes
+    def raw_publisher(self, key: str, *, block: bool = True, express: bool = True) -> RawPublisher:
+        zpub = self.session.declare_publisher(
+            key,
+            congestion_control=zenoh.CongestionControl.BLOCK if block else zenoh.CongestionControl.DROP,
+            express=express,
+        )
+        self._closeables.append(zpub)
+        return RawPublisher(key, zpub, self._link(key))
+
+    def put_raw(self, key: str, payload: bytes) -> None:
+        self.session.put(key, payload, congestion_control=zenoh.CongestionControl.BLOCK, express=True)
+        st = self._link(key)
+        with st.lock:
+            st.tx += 1
+
+    def subscribe_raw(self, key: str, maxlen: int = 4096) -> Subscription[RawSample]:
+        """Every sample on ``key`` as bytes, undecoded (the recorder decodes for its JSON view)."""
+        sub: Subscription[RawSample] = Subscription(key, maxlen)
+        stats = self._link(key)
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            try:
+                item = RawSample(str(sample.key_expr), sample.payload.to_bytes(), time.time_ns())
+            except Exception as e:  # pragma: no cover
+                log.exception("raw subscriber on %s failed: %s", key, e)
+                return
+            with stats.lock:
+                stats.rx += 1
+            sub.push(item)
+
+        sub._zsub = self.session.declare_subscriber(key, on_sample)
+        self._closeables.append(sub)
+        return sub
+
+    # ----------------------------------------------------------------- liveliness
+    def alive(self, key: str) -> AliveToken:
+        """Declare a liveliness token (``keys.alive(swarm, sysid)``); withdraw with ``undeclare``."""
+        tok = AliveToken(key, self.session.liveliness().declare_token(key))
+        self._closeables.append(tok)
+        return tok
+
+    def watch_alive(self, key: str, maxlen: int = 256, *, history: bool = True) -> Subscription[AliveEvent]:
+        """PUT/DELETE events of tokens matching ``key`` (e.g. ``keys.all_alive(swarm)``).
+
+        ``history``: also report tokens that already exist when the watch starts.
+        """
+        sub: Subscription[AliveEvent] = Subscription(key, maxlen)
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            k = str(sample.key_expr)
+            try:
+                sysid = _keys.parse(k).sysid
+            except ValueError:
+                sysid = None
+            sub.push(AliveEvent(k, sample.kind == zenoh.SampleKind.PUT, sysid, time.time_ns()))
+
+        sub._zsub = self.session.liveliness().declare_subscriber(key, on_sample, history=history)
+        self._closeables.append(sub)
+        return sub
+
+    def alive_now(self, key: str, timeout_s: float = 1.0) -> list[str]:
+        """Keys of the tokens alive now that match ``key`` (a liveliness query)."""
+        out = []
+        for reply in self.session.liveliness().get(key, timeout=timeout_s):
+            if reply.ok is not None:
+                out.append(str(reply.ok.key_expr))
+        return sorted(out)
+
+    # ----------------------------------------------------------------- queryable bytes
+    def serve_bytes(self, key: str, payload_fn: Callable[[], bytes]) -> Any:
+        """Answer every query on ``key`` with ``payload_fn()`` (e.g. the msgpack scenario)."""
+
+        def on_query(query: zenoh.Query) -> None:
+            try:
+                query.reply(key, payload_fn())
+            except Exception as e:
+                log.warning("serving %s failed: %s", key, e)
+                try:
+                    query.reply_err(str(e).encode())
+                except Exception:
+                    pass
+
+        q = self.session.declare_queryable(key, on_query, complete=True)
+        self._closeables.append(q)
+        return q
+
+    def fetch_bytes(self, key: str, timeout_s: float = 5.0, *, retry_until_s: float | None = None) -> bytes:
+        """Query ``key`` and return the first successful reply's bytes.
+
+        ``retry_until_s``: keep retrying (the server may not be up yet) for that long.
+        Raises TimeoutError if nothing answered.
+        """
+        deadline = time.monotonic() + (retry_until_s if retry_until_s is not None else 0.0)
+        last_err = "no reply"
+        while True:
+            for reply in self.session.get(key, timeout=timeout_s):
+                if reply.ok is not None:
+                    return reply.ok.payload.to_bytes()
+                last_err = reply.err.payload.to_string() if reply.err is not None else "error reply"
+            if time.monotonic() >= deadline:
+                raise TimeoutError(f"no answer for {key} within {timeout_s} s: {last_err}")
+            time.sleep(0.05)
+
+    # ----------------------------------------------------------------- heartbeat
+    def start_heartbeat(self, key: str, make: Callable[[], Heartbeat], period_s: float = 1.0) -> HeartbeatThread:
+        """Send ``make()`` on ``key`` every ``period_s`` (MAVLink convention: 1 Hz)."""
+        hb = HeartbeatThread(self.publisher(key, block=False), make, period_s)
+        self._closeables.append(hb)
+        return hb
+
+    # ----------------------------------------------------------------- counters
+    def counters(self) -> dict[str, Any]:
+        """Per key: tx, rx, rejected (total, by reason, by sender), ring drops; plus codec totals
+        (tx, rx, rejected by reason, lost/duplicated/reordered per sender)."""
+        with self._stats_lock:
+            links = {k: v.as_dict() for k, v in self._stats.items()}
+        for c in self._closeables:
+            if isinstance(c, Subscription) and c.key in links:
+                links[c.key]["dropped"] = links[c.key].get("dropped", 0) + c.dropped
+        with self._rx_lock, self._tx_lock:
+            codec = self.codec.counters()
+        return {"links": links, "codec": codec}
+
+    # ----------------------------------------------------------------- lifecycle
+    def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        for c in reversed(self._closeables):
+            try:
+                if isinstance(c, HeartbeatThread):
+                    c.stop()
+                elif isinstance(c, (Subscription, AliveToken)):
+                    c.close() if isinstance(c, Subscription) else c.undeclare()
+                else:
+                    c.undeclare()
+            except Exception:
+                pass
+        self._closeables.clear()
+        try:
+            self.session.close()
+        except Exception as e:  # pragma: no cover
+            log.debug("closing zenoh session: %s", e)
+
+    def __enter__(self) -> "Bus":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+__all__ = [
+    "AliveEvent",
+    "AliveToken",
+    "Bus",
+    "Channel",
+    "HeartbeatThread",
+    "ProtocolError",
+    "Publisher",
+    "RawPublisher",
+    "RawSample",
+    "Received",
+    "Subscription",
+    "free_tcp_endpoint",
+    "make_config",
+]
