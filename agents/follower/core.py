@@ -1,0 +1,94 @@
+"""Pure: one follower's per-step logic (UKF + feedback-linearising controller), no I/O.
+
+Used unchanged by the in-process run (deploy/sim.py) and by the follower process's shell. Step k:
+
+    leader_cmd = leader's command of step k-1 (its broadcast, one tick late; (0, 0) at k = 0)
+    k == 0:  s^ = [rho0_guess, phi_meas, alpha_meas], P = diag(ukf.p0)   (phi, alpha from the
+             first measurement; if it is not valid, phi_des and 0 stand in)
+    k > 0:   UKF predict from k-1 to k with u1 = leader_cmd, u2 = own command of k-1, over dt
+             (a gap of n steps is n predictions with the same held inputs)
+    if valid: UKF update with (phi, alpha)
+    command(k) = controller(s^, U1 = leader_cmd, rho_des, phi_des)
+
+The leader's command of step k is not known at step k; the one of k-1 stands in (the profile is
+piecewise constant, so this is exact except on the step where the leader's input changes).
+
+Deterministic: no random numbers are drawn.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from agents.control.feedback_linearization import FormationController
+from agents.estimation.ukf import RelativeUKF
+from protocol.scenario import Scenario
+
+FloatArray = NDArray[np.float64]
+
+__all__ = ["FollowerOutput", "FollowerCore"]
+
+
+@dataclass(frozen=True, slots=True)
+class FollowerOutput:
+    """command = (v_mps, w_radps) for step k; s (3,) = [rho_m, phi_rad, alpha_rad] and P (3, 3) the
+    UKF estimate after the step-k update (copies)."""
+
+    command: tuple[float, float]
+    s: FloatArray
+    P: FloatArray
+
+
+class FollowerCore:
+    """Per-step follower logic for `robot_id` of `scenario` (a follower)."""
+
+    def __init__(self, scenario: Scenario, robot_id: int, *, model: str = "exact") -> None:
+        spec = scenario.robot(robot_id)
+        if spec.role != "follower":
+            raise ValueError(f"robot {robot_id} is a {spec.role}, not a follower")
+        self.scenario = scenario
+        self.robot_id = robot_id
+        self.spec = spec
+        self.leader_id = spec.leader_id
+        self.dt_s = scenario.clock.dt_s
+        self.model = model
+        self.controller = FormationController(scenario.control, spec.rho_des_m, spec.phi_des_rad)
+        self.ukf: RelativeUKF | None = None
+        self._last_step: int | None = None
+        self._last_cmd: tuple[float, float] = (0.0, 0.0)
+
+    def step(self, step: int, phi_rad: float, alpha_rad: float, valid: bool,
+             leader_cmd: tuple[float, float]) -> FollowerOutput:
+        """Advance to step `step` with the measurement (phi_rad, alpha_rad, valid) of that step and
+        the leader's command of step-1; returns this step's command and estimate."""
+        if len(leader_cmd) != 2:
+            raise ValueError(f"leader_cmd must have shape (2,) (v_mps, w_radps), got {np.shape(leader_cmd)}")
+        u1 = (float(leader_cmd[0]), float(leader_cmd[1]))
+        meas_ok = bool(valid) and math.isfinite(phi_rad) and math.isfinite(alpha_rad)
+        if step == 0 or self.ukf is None:
+            if step != 0:
+                raise ValueError(f"the first step must be 0, got {step}")
+            phi0 = phi_rad if meas_ok else self.spec.phi_des_rad
+            alpha0 = alpha_rad if meas_ok else 0.0
+            p = self.scenario.ukf
+            self.ukf = RelativeUKF(p, np.array([self.spec.rho0_guess_m, phi0, alpha0]),
+                                   np.diag(p.p0), model=self.model)
+            self._last_cmd = (0.0, 0.0)
+        else:
+            assert self._last_step is not None
+            gap = step - self._last_step
+            if gap < 1:
+                raise ValueError(f"steps must increase: got {step} after {self._last_step}")
+            for _ in range(gap):
+                self.ukf.predict(u1, self._last_cmd, self.dt_s)
+        if meas_ok:
+            self.ukf.update(np.array([phi_rad, alpha_rad]))
+        s = self.ukf.x
+        cmd = self.controller.command(s, u1)
+        self._last_cmd = cmd
+        self._last_step = step
+        return FollowerOutput(command=cmd, s=np.array(s), P=np.array(self.ukf.P))
