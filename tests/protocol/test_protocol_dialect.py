@@ -1,0 +1,54 @@
+"""The committed generated dialect is exactly what mavgen makes of the committed XML."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from protocol import messages as m
+from protocol.dialect import formation as d
+from protocol.dialect.generate import OUTPUT, generate
+
+
+def test_regenerated_dialect_equals_committed(tmp_path: Path) -> None:
+    out = generate(tmp_path / "formation.py")
+    assert out.read_bytes() == OUTPUT.read_bytes(), "run: python -m protocol.dialect.generate"
+
+
+def test_generation_is_wire_protocol_2() -> None:
+    assert d.WIRE_PROTOCOL_VERSION == "2.0"
+
+
+def test_project_ids_in_reserved_range_and_match_dataclasses() -> None:
+    ours = {k: v for k, v in d.mavlink_map.items() if 59000 <= k <= 59099}
+    assert sorted(ours) == list(range(59000, 59008))
+    for cls in m.ALL_MESSAGES:
+        assert cls.MSG_ID in d.mavlink_map, cls
+    # no project message outside the range
+    names = {v.msgname for v in ours.values()}
+    assert names == {
+        "FORMATION_TICK", "LANDMARK_BEARING", "RELATIVE_OBSERVATION", "UNICYCLE_COMMAND",
+        "POSE_ESTIMATE", "RELATIVE_STATE_ESTIMATE", "AGENT_STATUS", "TRUE_POSE",
+    }
+
+
+def test_physical_quantities_are_double() -> None:
+    for cls in d.mavlink_map.values():
+        if not 59000 <= cls.id <= 59099:
+            continue
+        types = dict(zip(cls.fieldnames, cls.fieldtypes))
+        for name, t in types.items():
+            if name.endswith(("_m", "_rad", "_s", "_mps", "_radps")):
+                assert t == "double", (cls.msgname, name, t)
+
+
+def test_messages_constants_match_dialect() -> None:
+    assert m.MAV_TYPE_GROUND_ROVER == d.MAV_TYPE_GROUND_ROVER
+    assert m.MAV_TYPE_GCS == d.MAV_TYPE_GCS
+    assert m.MAV_TYPE_ONBOARD_CONTROLLER == d.MAV_TYPE_ONBOARD_CONTROLLER
+    assert m.MAV_AUTOPILOT_GENERIC == d.MAV_AUTOPILOT_GENERIC
+    assert m.MAV_AUTOPILOT_INVALID == d.MAV_AUTOPILOT_INVALID
+    assert m.MAV_STATE_ACTIVE == d.MAV_STATE_ACTIVE
+    assert m.MAV_STATE_CRITICAL == d.MAV_STATE_CRITICAL
+    assert m.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED == d.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+    for mode in m.FormationMode:
+        assert getattr(d, f"FORMATION_MODE_{mode.name}") == mode.value
