@@ -1,0 +1,106 @@
+"""A follower process: UKF on (rho, phi, alpha) and the feedback-linearising controller, on board.
+
+    python -m agents.follower --id 2 --key-file swarm.key [--connect tcp/HOST:7447]
+
+Each step k: gathers its RELATIVE_OBSERVATION of step k and its leader's UNICYCLE_COMMAND of step
+k-1 (the leader's broadcast, one tick late, is what a real follower has), runs FollowerCore, and
+publishes its own UNICYCLE_COMMAND k (read by the world and by its own followers) and
+RELATIVE_STATE_ESTIMATE k. In lockstep it waits for both inputs up to the deadline; in realtime it
+uses the newest leader command it has.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+
+from agents.follower.core import FollowerCore
+from agents.shell import AgentShell, agent_parser, run_agent
+from protocol import keys
+from protocol.bus import Bus, Waker
+from protocol.messages import RelativeObservation, RelativeStateEstimate, UnicycleCommand
+from protocol.scenario import Scenario
+
+__all__ = ["main", "make_node"]
+
+
+def _upper6(cov: np.ndarray) -> tuple[float, ...]:
+    return tuple(float(cov[i, j]) for i, j in ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2)))
+
+
+def check_role(sc: Scenario, robot_id: int) -> str | None:
+    r = next((r for r in sc.robots if r.id == robot_id), None)
+    if r is None:
+        return f"robot id {robot_id} is not in scenario {sc.name!r} (ids: {[x.id for x in sc.robots]})"
+    if r.role != "follower":
+        return f"robot {robot_id} is the {r.role} in scenario {sc.name!r}: start it with python -m agents.leader --id {robot_id}"
+    return None
+
+
+def make_node(sc: Scenario, bus: Bus, shell: AgentShell):
+    rid = shell.id
+    spec = sc.robot(rid)
+    lid = spec.leader_id
+    core = FollowerCore(sc, rid)
+    s = sc.bus.swarm
+    waker = Waker()
+    obs_sub = bus.subscribe(keys.relobs(s, rid), maxlen=256, types=(RelativeObservation,), waker=waker)
+    lead_sub = bus.subscribe(keys.cmd(s, lid), maxlen=256, types=(UnicycleCommand,), waker=waker)
+    obs: dict[int, RelativeObservation] = {}
+    lead: dict[int, tuple[float, float]] = {}
+    newest_lead = [-1, (0.0, 0.0)]
+    lockstep = sc.clock.mode == "lockstep"
+    wait_s = sc.clock.deadline_s if lockstep else 0.2 * sc.clock.dt_s
+
+    def take() -> None:
+        for rx in obs_sub.drain():
+            if rx.msg.target_system == rid:
+                obs[rx.msg.step] = rx.msg
+        for rx in lead_sub.drain():
+            c = rx.msg
+            if c.target_system == lid and math.isfinite(c.v_mps) and math.isfinite(c.w_radps):
+                lead[c.step] = (c.v_mps, c.w_radps)
+                if c.step > newest_lead[0]:
+                    newest_lead[0], newest_lead[1] = c.step, (c.v_mps, c.w_radps)
+
+    def have(k: int) -> bool:
+        return k in obs and (k == 0 or not lockstep or (k - 1) in lead)
+
+    def step(k: int, gap: bool) -> None:
+        take()
+        if not gap:
+            deadline = time.monotonic() + wait_s
+            while not have(k):
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    shell.missed += 1
+                    shell.log.warning("step %d: %s late", k, "observation" if k not in obs else f"leader {lid}'s command")
+                    break
+                waker.wait(remaining)
+                take()
+        u1 = (0.0, 0.0) if k == 0 else lead.get(k - 1, newest_lead[1])
+        o = None if gap else obs.get(k)
+        if o is None:
+            out = core.step(k, float("nan"), float("nan"), False, u1)
+        else:
+            out = core.step(k, o.phi_rad, o.alpha_rad, bool(o.valid), u1)
+        for old in [j for j in obs if j <= k]:
+            del obs[old]
+        for old in [j for j in lead if j < k - 1]:
+            del lead[old]
+        v, w = out.command
+        shell.pub_cmd.put(UnicycleCommand(k, rid, float(v), float(w)))
+        x = out.s
+        shell.pub_est.put(RelativeStateEstimate(k, lid, float(x[0]), float(x[1]), float(x[2]), _upper6(out.P)))
+
+    return step
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = agent_parser("python -m agents.follower",
+                     "Follower robot: UKF on (rho, phi, alpha) and input-output feedback-linearising control.",
+                     __doc__, id_required=True)
+    args = p.parse_args(argv)
+    return run_agent(args, f"follower{args.id}", make_node, check_role)

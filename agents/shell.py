@@ -1,0 +1,181 @@
+"""What every robot process shares: start-up, the tick loop, liveliness, heartbeats and status.
+
+A robot process is a thin shell over its pure core (agents/leader/core.py, agents/follower/core.py):
+
+    start: open the bus, fetch the scenario from the world (or --scenario FILE), declare
+           subscriptions and publishers, then the liveliness token (so whoever sees the token
+           knows our subscriptions exist);
+    loop:  wait for FORMATION_TICK k, gather this robot's inputs for step k (deadline in
+           lockstep; newest in realtime), call the core, publish command, estimate, status;
+    stop:  on the world's STOPPED status, SIGINT/SIGTERM, or the world gone for too long.
+
+Ticks skipped (realtime overload, lost frames) are stepped through with no measurement, so the
+filters predict across the gap instead of jumping.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import time
+from collections.abc import Callable
+from typing import Any
+
+from protocol import keys
+from protocol.bus import Bus
+from protocol.cli import (
+    StopRequested,
+    add_common_args,
+    agent_status,
+    die,
+    fetch_scenario,
+    install_stop_handlers,
+    open_bus,
+    resolve_scenario,
+    setup_logging,
+    signing_key,
+)
+from protocol.messages import AgentStatus, FormationMode, Heartbeat, Tick
+from protocol.scenario import Scenario
+
+__all__ = ["AgentShell", "agent_parser", "run_agent"]
+
+_ROLE_NAMES = {keys.WORLD_ID: "world", keys.RECORDER_ID: "recorder", keys.LAUNCHER_ID: "launcher"}
+
+
+def _names(ids) -> str:
+    return ", ".join(_ROLE_NAMES.get(i, f"robot {i}") for i in sorted(ids)) or "nobody"
+
+
+def agent_parser(prog: str, description: str, epilog: str, id_required: bool) -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog=prog, description=description, epilog=epilog,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--id", type=int, required=id_required, default=None if id_required else 1,
+                   help="this robot's system id (as in the scenario)" + ("" if id_required else " (default 1)"))
+    p.add_argument("--scenario", metavar="NAME|FILE",
+                   help="load the scenario from a file instead of fetching it from the world")
+    p.add_argument("--swarm", default="formation", help="swarm name, when fetching the scenario (default formation)")
+    p.add_argument("--fetch-timeout", type=float, default=120.0, metavar="S",
+                   help="how long to wait for the world to serve the scenario (default 120 s)")
+    p.add_argument("--world-timeout", type=float, default=15.0, metavar="S",
+                   help="stop after the world has been gone this long (default 15 s)")
+    add_common_args(p)
+    return p
+
+
+class AgentShell:
+    """Bus plumbing around one robot's core. The role-specific node supplies `inputs` and `step`."""
+
+    def __init__(self, sc: Scenario, bus: Bus, robot_id: int, log: logging.Logger, world_timeout_s: float) -> None:
+        self.sc = sc
+        self.bus = bus
+        self.id = robot_id
+        self.log = log
+        self.world_timeout_s = world_timeout_s
+        s = sc.bus.swarm
+        self.swarm = s
+        self.tick_sub = bus.subscribe(keys.tick(s), maxlen=256, types=(Tick,))
+        self.world_status = bus.subscribe(keys.status(s, keys.WORLD_ID), maxlen=16, types=(AgentStatus,))
+        self.alive_sub = bus.watch_alive(keys.all_alive(s))
+        self.pub_cmd = bus.publisher(keys.cmd(s, robot_id))
+        self.pub_est = bus.publisher(keys.estimate(s, robot_id))
+        self.pub_status = bus.publisher(keys.status(s, robot_id))
+        self.mode = FormationMode.WAITING
+        self.missed = 0
+        self.last_step = -1
+        self.seen: set[int] = set()
+        self.world_gone_since: float | None = None
+        self.hb = bus.start_heartbeat(keys.heartbeat(s, robot_id), lambda: Heartbeat.robot(self.mode))
+        self._last_status = 0.0
+
+    def declare_alive(self) -> None:
+        self.token = self.bus.alive(keys.alive(self.swarm, self.id))
+
+    def status(self) -> AgentStatus:
+        return agent_status(self.bus, self.mode, self.missed, max(self.last_step, 0))
+
+    def _poll_alive(self) -> None:
+        for ev in self.alive_sub.drain():
+            if ev.sysid is None or ev.sysid == self.id:
+                continue
+            if ev.alive and ev.sysid not in self.seen:
+                self.seen.add(ev.sysid)
+                self.log.info("sees %s (now: %s)", _names([ev.sysid]), _names(self.seen))
+                if ev.sysid == keys.WORLD_ID and self.world_gone_since is not None:
+                    self.log.warning("world is back")
+                    self.world_gone_since = None
+                    self.mode = FormationMode.WAITING
+            elif not ev.alive and ev.sysid in self.seen:
+                self.seen.discard(ev.sysid)
+                self.log.warning("lost %s (now: %s)", _names([ev.sysid]), _names(self.seen))
+                if ev.sysid == keys.WORLD_ID:
+                    self.world_gone_since = time.monotonic()
+                    self.mode = FormationMode.FAILSAFE
+
+    def _world_stopped(self) -> bool:
+        return any(rx.msg.mode == FormationMode.STOPPED for rx in self.world_status.drain())
+
+    def run(self, step: Callable[[int, bool], None]) -> int:
+        """Loop over ticks. `step(k, gap)` computes and publishes step k (gap: no fresh inputs)."""
+        self.declare_alive()
+        self.log.info("robot %d ready (%s clock, %d steps); waiting for the world's ticks",
+                      self.id, self.sc.clock.mode, self.sc.n_steps)
+        while True:
+            tick = self.tick_sub.get(timeout=0.2)
+            self._poll_alive()
+            if self._world_stopped():
+                self.mode = FormationMode.STOPPED
+                self.pub_status.put(self.status())
+                self.log.info("world stopped at step %d; %s", self.last_step, self._summary())
+                return 0
+            if tick is None:
+                if self.world_gone_since is not None and time.monotonic() - self.world_gone_since > self.world_timeout_s:
+                    self.log.error("world gone for %.0f s: giving up", self.world_timeout_s)
+                    return 3
+                continue
+            k = tick.msg.step
+            if k <= self.last_step:
+                if k == 0 and self.last_step > 0:
+                    self.log.warning("world restarted from step 0: ignoring (restart support is future work)")
+                continue
+            self.mode = FormationMode.OK
+            for j in range(self.last_step + 1, k):  # skipped ticks: predict through them
+                step(j, True)
+            step(k, False)
+            self.last_step = k
+            now = time.monotonic()
+            if now - self._last_status >= 1.0:
+                self.pub_status.put(self.status())
+                self._last_status = now
+
+    def _summary(self) -> str:
+        c = self.bus.counters()["codec"]
+        return f"rx {c['rx']} tx {c['tx']} rejected {c['rejected']} lost {c['lost']} missed deadlines {self.missed}"
+
+
+def run_agent(
+    args: argparse.Namespace,
+    name: str,
+    make_node: Callable[[Scenario, Bus, AgentShell], Callable[[int, bool], None]],
+    check_role: Callable[[Scenario, int], str | None],
+) -> int:
+    """Common main(): logging, signals, bus, scenario, the role check, the loop."""
+    log = setup_logging(args.log_level, name)
+    install_stop_handlers(args.exit_with_parent)
+    if not 1 <= args.id <= keys.MAX_ROBOT_ID:
+        die(f"--id must be a robot system id in 1..{keys.MAX_ROBOT_ID}, got {args.id}")
+    local = resolve_scenario(args.scenario)
+    key = signing_key(args, local)
+    try:
+        with open_bus(args, args.id, key) as bus:
+            sc = local if local is not None else fetch_scenario(
+                bus, keys.scenario(args.swarm), args.fetch_timeout)
+            problem = check_role(sc, args.id)
+            if problem:
+                die(problem)
+            shell = AgentShell(sc, bus, args.id, log, args.world_timeout)
+            step = make_node(sc, bus, shell)
+            return shell.run(step)
+    except StopRequested as e:
+        log.warning("stopped by %s", e)
+        return 130

@@ -1,0 +1,176 @@
+"""Command-line plumbing every process shares: bus options, logging, scenario source, signing key.
+
+One set of flags for every process, so a user on several hosts starts each the same way:
+
+    --connect tcp/HOST:PORT   join a Zenoh router or peer (repeatable)
+    --listen tcp/HOST:PORT    accept connections (repeatable)
+    --mode peer|client        Zenoh session mode (client for a star around a router)
+    --zenoh-config FILE       a Zenoh JSON5 config (other flags override its endpoints)
+    --key-file FILE           the swarm's 32-byte MAVLink signing key
+    --no-signing              debugging only, loudly logged
+    --log-level LEVEL
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import signal
+import sys
+from pathlib import Path
+from typing import Any, NoReturn
+
+from protocol.bus import Bus, make_config
+from protocol.mavlink import Codec
+from protocol.scenario import Scenario, ScenarioError, from_msgpack, load
+from protocol.signing import load_key
+
+__all__ = [
+    "add_bus_args",
+    "add_common_args",
+    "setup_logging",
+    "open_bus",
+    "resolve_scenario",
+    "die",
+    "install_stop_handlers",
+]
+
+log = logging.getLogger(__name__)
+
+
+class StopRequested(Exception):
+    """Raised in the main thread by SIGTERM/SIGINT handlers so `with` blocks close the bus."""
+
+
+def add_bus_args(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("bus (Zenoh)")
+    g.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
+                   help="Zenoh endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable)")
+    g.add_argument("--listen", action="append", default=None, metavar="ENDPOINT",
+                   help="Zenoh endpoint to listen on (repeatable; default tcp/127.0.0.1:0 for peers)")
+    g.add_argument("--mode", choices=("peer", "client"), default="peer",
+                   help="Zenoh session mode: 'client' for a star around a router (default: peer)")
+    g.add_argument("--zenoh-config", metavar="FILE", help="Zenoh JSON5 config file")
+    g.add_argument("--lease-ms", type=int, default=None,
+                   help="Zenoh lease: how fast others notice this process hang (default: Zenoh's 10 s)")
+    g.add_argument("--key-file", metavar="FILE", help="the swarm's 32-byte MAVLink 2 signing key")
+    g.add_argument("--no-signing", action="store_true",
+                   help="send and accept unsigned frames (debugging only; logged as a warning)")
+
+
+def add_common_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"),
+                   help="log level (default INFO)")
+    p.add_argument("--exit-with-parent", action="store_true",
+                   help="stop when the parent process dies (set by the launcher)")
+    add_bus_args(p)
+
+
+def setup_logging(level: str, name: str) -> logging.Logger:
+    logging.basicConfig(
+        level=getattr(logging, level),
+        format=f"%(asctime)s.%(msecs)03d {name} %(levelname)s %(message)s",
+        datefmt="%H:%M:%S",
+        stream=sys.stderr,
+    )
+    return logging.getLogger(name)
+
+
+def die(msg: str, code: int = 2) -> NoReturn:
+    """One-line error for a bad argument or missing file, then exit."""
+    print(f"error: {msg}", file=sys.stderr)
+    raise SystemExit(code)
+
+
+def signing_key(args: argparse.Namespace, scenario: Scenario | None = None) -> bytes | None:
+    if args.no_signing:
+        return None
+    path = args.key_file or (scenario.bus.key_file if scenario is not None else None)
+    if not path:
+        die("no signing key: pass --key-file FILE (the swarm's key) or --no-signing for a debugging run")
+    try:
+        return load_key(path)
+    except FileNotFoundError:
+        die(f"signing key file not found: {path}")
+    except (ValueError, OSError) as e:
+        die(f"bad signing key file {path}: {e}")
+
+
+def open_bus(args: argparse.Namespace, sysid: int, key: bytes | None) -> Bus:
+    codec = Codec(sysid, 1, key)
+    try:
+        cfg = make_config(
+            mode=args.mode,
+            listen=args.listen,
+            connect=args.connect,
+            lease_ms=args.lease_ms,
+            config_file=args.zenoh_config,
+        )
+    except (ValueError, OSError) as e:
+        die(f"bad Zenoh options: {e}")
+    except Exception as e:  # zenoh raises its own ZError for a bad file or endpoint
+        die(f"bad Zenoh config: {e}")
+    if args.zenoh_config and not Path(args.zenoh_config).is_file():
+        die(f"Zenoh config file not found: {args.zenoh_config}")
+    try:
+        return Bus.open(codec, cfg)
+    except Exception as e:
+        die(f"cannot open the Zenoh session ({', '.join(args.connect) or 'no --connect'}): {e}")
+
+
+def resolve_scenario(path_or_name: str | None) -> Scenario | None:
+    if path_or_name is None:
+        return None
+    try:
+        return load(path_or_name)
+    except ScenarioError as e:
+        die(str(e))
+
+
+def fetch_scenario(bus: Bus, key: str, wait_s: float) -> Scenario:
+    try:
+        payload = bus.fetch_bytes(key, timeout_s=1.0, retry_until_s=wait_s)
+    except TimeoutError:
+        die(f"no scenario served on {key} within {wait_s:.0f} s: is the world running and reachable? "
+            f"(or pass --scenario FILE)", code=3)
+    try:
+        return from_msgpack(payload)
+    except ScenarioError as e:
+        die(f"scenario fetched from {key} is invalid: {e}", code=3)
+
+
+def install_stop_handlers(exit_with_parent: bool = False) -> None:
+    """SIGTERM and SIGINT raise StopRequested in the main thread (clean close, no orphan sessions).
+
+    exit_with_parent: ask Linux for SIGTERM when the parent dies (the launcher sets it, so a killed
+    launcher leaves no orphans; a process started by hand from a shell does not want it).
+    """
+
+    def handler(signum: int, frame: Any) -> None:
+        raise StopRequested(signal.Signals(signum).name)
+
+    signal.signal(signal.SIGTERM, handler)
+    signal.signal(signal.SIGINT, handler)
+    if not exit_with_parent:
+        return
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL("libc.so.6", use_errno=True)
+        PR_SET_PDEATHSIG = 1
+        libc.prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
+        if os.getppid() == 1:  # the parent died before we asked
+            raise StopRequested("parent gone")
+    except (OSError, AttributeError):  # not Linux: the launcher's process-group kill still applies
+        pass
+
+
+def agent_status(bus: Bus, mode: Any, missed_deadlines: int, last_step: int) -> Any:
+    """AGENT_STATUS of this process from its bus's link counters."""
+    from protocol.messages import AgentStatus
+
+    c = bus.counters()["codec"]
+    clip = lambda v: int(min(max(v, 0), 0xFFFFFFFF))  # noqa: E731  (uint32 on the wire)
+    return AgentStatus(mode, clip(c["rx"]), clip(c["rejected"]), clip(c["lost"]), clip(c["tx"]),
+                       clip(missed_deadlines), clip(last_step))

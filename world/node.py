@@ -1,0 +1,298 @@
+"""The world process: serves the scenario, owns the clock, integrates the truth, publishes sensing.
+
+    python -m world --scenario paper_2lm --key-file swarm.key [--clock lockstep|realtime]
+
+Each step k it publishes, in this order: TRUE_POSE per robot (truth keys, read only by the recorder
+and the report), LANDMARK_BEARING per landmark to the leader, RELATIVE_OBSERVATION to each follower,
+then FORMATION_TICK k. Then it collects every live robot's UNICYCLE_COMMAND for step k:
+
+- lockstep: waits for each live robot's command of step k until the scenario's deadline; a miss is
+  counted and that robot's last command is held;
+- realtime: sleeps to the next wall-clock tick and uses the newest command of each robot
+  (zero-order hold); a command older than step k at that moment is counted stale.
+
+A robot whose liveliness token vanishes is no longer waited for and is stopped (v = w = 0): the
+world's failsafe for a dead controller.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import math
+import time
+from dataclasses import replace
+
+from protocol import keys
+from protocol.cli import (
+    StopRequested,
+    add_common_args,
+    agent_status,
+    die,
+    install_stop_handlers,
+    open_bus,
+    resolve_scenario,
+    setup_logging,
+    signing_key,
+)
+from protocol.messages import (
+    AgentStatus,
+    FormationMode,
+    Heartbeat,
+    LandmarkBearing,
+    RelativeObservation,
+    Tick,
+    TruePose,
+    UnicycleCommand,
+)
+from protocol.scenario import Scenario, to_msgpack
+from world.core import WorldCore
+
+log = logging.getLogger("world")
+
+DESCRIPTION = __doc__
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="python -m world",
+        description="World process: true kinematics, sensor noise, the clock. Serves the scenario on the bus.",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog=DESCRIPTION,
+    )
+    p.add_argument("--scenario", default="paper_2lm", help="shipped scenario name or TOML file (default paper_2lm)")
+    p.add_argument("--clock", choices=("lockstep", "realtime"), help="override the scenario's clock mode")
+    p.add_argument("--duration", type=float, metavar="S", help="override the scenario's duration (s)")
+    p.add_argument("--seed", type=int, help="override the scenario's seed")
+    p.add_argument("--deadline", type=float, metavar="S", help="lockstep: command deadline per step (s)")
+    p.add_argument("--start-timeout", type=float, default=120.0, metavar="S",
+                   help="how long to wait for every robot to come alive before failing (default 120 s)")
+    p.add_argument("--wait-for", type=int, action="append", default=[], metavar="SYSID",
+                   help="also wait for this process to be alive before starting (e.g. 251, the recorder)")
+    p.add_argument("--linger", type=float, default=0.5, metavar="S",
+                   help="keep serving after the last step so everyone sees STOPPED (default 0.5 s)")
+    add_common_args(p)
+    return p
+
+
+def effective_scenario(args: argparse.Namespace) -> Scenario:
+    sc = resolve_scenario(args.scenario)
+    assert sc is not None
+    clock = sc.clock
+    if args.clock:
+        clock = replace(clock, mode=args.clock)
+    if args.duration is not None:
+        if not (args.duration > 0 and math.isfinite(args.duration)):
+            die(f"--duration must be a positive number of seconds, got {args.duration}")
+        clock = replace(clock, duration_s=args.duration)
+    if args.deadline is not None:
+        if not args.deadline > 0:
+            die(f"--deadline must be positive, got {args.deadline}")
+        clock = replace(clock, deadline_s=args.deadline)
+    sc = sc.replace(clock=clock)
+    if args.seed is not None:
+        sc = sc.replace(seed=args.seed)
+    return sc
+
+
+class WorldNode:
+    def __init__(self, sc: Scenario, bus, wait_for: list[int], start_timeout_s: float) -> None:
+        self.sc = sc
+        self.bus = bus
+        self.core = WorldCore(sc)
+        self.swarm = sc.bus.swarm
+        self.robot_ids = list(self.core.ids)
+        self.wait_for = wait_for
+        self.start_timeout_s = start_timeout_s
+        s = self.swarm
+        self.payload = to_msgpack(sc)
+        bus.serve_bytes(keys.scenario(s), lambda: self.payload)
+        self.cmd_sub = bus.subscribe(keys.all_of_topic(s, keys.TOPIC_CMD), maxlen=4096, types=(UnicycleCommand,))
+        self.alive_sub = bus.watch_alive(keys.all_alive(s))
+        self.pub_tick = bus.publisher(keys.tick(s))
+        self.pub_truth = {r: bus.publisher(keys.truth(s, r)) for r in self.robot_ids}
+        self.pub_bearing = {r.id: bus.publisher(keys.bearing(s, r.id)) for r in sc.robots if r.role == "leader"}
+        self.pub_relobs = {r.id: bus.publisher(keys.relobs(s, r.id)) for r in sc.followers}
+        self.pub_status = bus.publisher(keys.status(s, keys.WORLD_ID))
+        self.alive: set[int] = set()
+        self.mode = FormationMode.WAITING
+        self.held: dict[int, tuple[float, float]] = {r: (0.0, 0.0) for r in self.robot_ids}
+        self.cmd_step: dict[int, int] = {r: -1 for r in self.robot_ids}
+        self.missed = 0
+        self.stale = 0
+        self.late_ticks = 0
+        self.latency_ns: list[int] = []
+        self._tick_sent_ns = 0
+        self.hb = bus.start_heartbeat(keys.heartbeat(s, keys.WORLD_ID), self._heartbeat)
+        self.token = bus.alive(keys.alive(s, keys.WORLD_ID))
+
+    def _heartbeat(self) -> Heartbeat:
+        return Heartbeat.ground(onboard=True)
+
+    # ---- liveliness ----------------------------------------------------------------------------
+    def _poll_alive(self) -> None:
+        for ev in self.alive_sub.drain():
+            if ev.sysid is None:
+                continue
+            if ev.alive and ev.sysid not in self.alive:
+                self.alive.add(ev.sysid)
+                log.info("sees %s alive (now: %s)", _name(ev.sysid), _names(self.alive))
+            elif not ev.alive and ev.sysid in self.alive:
+                self.alive.discard(ev.sysid)
+                log.warning("%s is gone (now: %s)", _name(ev.sysid), _names(self.alive))
+                if ev.sysid in self.held:
+                    self.held[ev.sysid] = (0.0, 0.0)  # failsafe: a robot without a controller stops
+
+    def wait_for_everyone(self) -> None:
+        need = set(self.robot_ids) | set(self.wait_for)
+        deadline = time.monotonic() + self.start_timeout_s
+        last_log = 0.0
+        while True:
+            self._poll_alive()
+            missing = need - self.alive
+            if not missing:
+                return
+            now = time.monotonic()
+            if now > deadline:
+                die(f"start timeout: {_names(missing)} never came alive within {self.start_timeout_s:.0f} s", code=4)
+            if now - last_log > 5.0:
+                log.info("waiting for %s", _names(missing))
+                last_log = now
+            self.alive_sub.wait(0.1)
+
+    # ---- commands ------------------------------------------------------------------------------
+    def _take_commands(self, k: int) -> None:
+        for rx in self.cmd_sub.drain():
+            c = rx.msg
+            rid = rx.header.sysid
+            if rid not in self.held or c.target_system != rid:
+                continue
+            if c.step < self.cmd_step[rid]:
+                continue  # older than what we hold
+            if not (math.isfinite(c.v_mps) and math.isfinite(c.w_radps)):
+                continue
+            self.held[rid] = (c.v_mps, c.w_radps)
+            self.cmd_step[rid] = c.step
+            if c.step == k and self._tick_sent_ns:
+                self.latency_ns.append(rx.recv_ns - self._tick_sent_ns)
+
+    def _collect_lockstep(self, k: int) -> None:
+        deadline = time.monotonic() + self.sc.clock.deadline_s
+        while True:
+            self._take_commands(k)
+            self._poll_alive()
+            waiting = [r for r in self.robot_ids if r in self.alive and self.cmd_step[r] < k]
+            if not waiting:
+                return
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                self.missed += len(waiting)
+                log.warning("step %d: no command from %s within %.3f s (holding last)", k, _names(waiting),
+                            self.sc.clock.deadline_s)
+                return
+            self.cmd_sub.wait(min(remaining, 0.05))
+
+    def _collect_realtime(self, k: int, t_next: float) -> None:
+        while True:
+            remaining = t_next - time.monotonic()
+            if remaining <= 0:
+                break
+            self.cmd_sub.wait(remaining)
+            self._take_commands(k)
+        self._take_commands(k)
+        self._poll_alive()
+        self.stale += sum(1 for r in self.robot_ids if r in self.alive and self.cmd_step[r] < k)
+
+    # ---- publishing ----------------------------------------------------------------------------
+    def _publish_truth(self, k: int) -> None:
+        for rid in self.robot_ids:
+            p = self.core.pose(rid)
+            self.pub_truth[rid].put(TruePose(k, rid, float(p[0]), float(p[1]), float(p[2])))
+
+    def _publish_step(self, k: int) -> None:
+        obs = self.core.observe()
+        sens = self.sc.sensors
+        self._publish_truth(k)
+        for rid, readings in obs.bearings.items():
+            for b in readings:
+                self.pub_bearing[rid].put(LandmarkBearing(k, rid, b.landmark_id, b.bearing_rad,
+                                                          sens.bearing_std_rad ** 2, b.valid))
+        for fid, r in obs.relative.items():
+            self.pub_relobs[fid].put(RelativeObservation(k, fid, r.leader_id, r.phi_rad, r.alpha_rad,
+                                                         sens.phi_std_rad ** 2, sens.alpha_std_rad ** 2, r.valid))
+        self._tick_sent_ns = time.time_ns()
+        self.pub_tick.put(Tick(k, obs.time_s, self.sc.clock.dt_s))
+
+    def status(self, mode: FormationMode) -> AgentStatus:
+        return agent_status(self.bus, mode, self.missed, max(self.core.step - 1, 0))
+
+    def run(self) -> int:
+        sc = self.sc
+        n = sc.n_steps
+        log.info("scenario %s: %d robots, %d landmarks, %d steps of %.3f s, clock %s, seed %d",
+                 sc.name, len(self.robot_ids), len(sc.landmarks), n, sc.clock.dt_s, sc.clock.mode, sc.seed)
+        self.wait_for_everyone()
+        self.mode = FormationMode.OK
+        log.info("everyone is alive: starting")
+        t_start = time.monotonic()
+        last_status = t_start
+        dt = sc.clock.dt_s
+        for k in range(n):
+            t_tick = t_start + k * dt
+            if sc.clock.mode == "realtime":
+                lag = time.monotonic() - t_tick
+                if lag > 0.2 * dt:
+                    self.late_ticks += 1
+            self._publish_step(k)
+            if sc.clock.mode == "lockstep":
+                self._collect_lockstep(k)
+            else:
+                self._collect_realtime(k, t_tick + dt)
+            self.core.advance({r: self.held[r] for r in self.robot_ids})
+            now = time.monotonic()
+            if now - last_status >= 1.0:
+                self.pub_status.put(self.status(FormationMode.OK))
+                last_status = now
+        self._publish_truth(n)
+        wall = time.monotonic() - t_start
+        self.mode = FormationMode.STOPPED
+        for _ in range(3):
+            self.pub_status.put(self.status(FormationMode.STOPPED))
+            time.sleep(0.05)
+        lat = sorted(self.latency_ns)
+        p = (lambda q: lat[min(len(lat) - 1, int(q * len(lat)))] / 1e3 if lat else float("nan"))
+        log.info(
+            "done: %d steps in %.2f s wall (%.1fx real time); missed deadlines %d, stale %d, late ticks %d; "
+            "tick->command latency p50 %.0f us p99 %.0f us",
+            n, wall, n * dt / wall if wall > 0 else float("inf"), self.missed, self.stale, self.late_ticks,
+            p(0.5), p(0.99),
+        )
+        return 0
+
+
+_ROLE_NAMES = {keys.WORLD_ID: "world", keys.RECORDER_ID: "recorder", keys.LAUNCHER_ID: "launcher"}
+
+
+def _name(sysid: int) -> str:
+    return _ROLE_NAMES.get(sysid, f"robot {sysid}")
+
+
+def _names(ids) -> str:
+    return ", ".join(_name(i) for i in sorted(ids)) or "nobody"
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    setup_logging(args.log_level, "world")
+    install_stop_handlers(args.exit_with_parent)
+    sc = effective_scenario(args)
+    key = signing_key(args, sc)
+    try:
+        with open_bus(args, keys.WORLD_ID, key) as bus:
+            node = WorldNode(sc, bus, args.wait_for, args.start_timeout)
+            rc = node.run()
+            time.sleep(args.linger)
+            return rc
+    except StopRequested as e:
+        log.warning("stopped by %s", e)
+        return 130
