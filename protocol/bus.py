@@ -108,16 +108,35 @@ def free_tcp_endpoint(host: str = "127.0.0.1") -> str:
 # --------------------------------------------------------------------------- channel
 
 
+class Waker:
+    """One wake-up shared by several channels: a loop that needs inputs from several keys sleeps
+    until any of them receives something (``wait``), then drains them all."""
+
+    def __init__(self) -> None:
+        self._ev = threading.Event()
+
+    def set(self) -> None:
+        self._ev.set()
+
+    def wait(self, timeout: float | None = None) -> bool:
+        """True if something arrived since the last wait (or within ``timeout``)."""
+        got = self._ev.wait(timeout)
+        self._ev.clear()
+        return got
+
+
 class Channel(Generic[T]):
     """Bounded thread-safe ring: producers (Zenoh threads) ``push``, one loop consumes.
 
-    When full, the oldest item is dropped and counted in :attr:`dropped`.
+    When full, the oldest item is dropped and counted in :attr:`dropped`. An optional
+    :class:`Waker` is set on every push (to wait on several channels at once).
     """
 
-    def __init__(self, maxlen: int) -> None:
+    def __init__(self, maxlen: int, waker: Waker | None = None) -> None:
         if maxlen < 1:
             raise ValueError(f"maxlen must be >= 1 (got {maxlen})")
         self.maxlen = maxlen
+        self.waker = waker
         self._q: collections.deque[T] = collections.deque()
         self._cv = threading.Condition(threading.Lock())
         self.dropped = 0
@@ -132,6 +151,8 @@ class Channel(Generic[T]):
             self._q.append(item)
             self.pushed += 1
             self._cv.notify()
+        if self.waker is not None:
+            self.waker.set()
 
     def get(self, timeout: float | None = None) -> T | None:
         """Oldest item; wait up to ``timeout`` s (None: forever, 0: don't wait). None on timeout."""
@@ -273,8 +294,8 @@ class RawPublisher:
 class Subscription(Channel[T]):
     """A :class:`Channel` fed by a Zenoh subscriber; ``close()`` undeclares it."""
 
-    def __init__(self, key: str, maxlen: int) -> None:
-        super().__init__(maxlen)
+    def __init__(self, key: str, maxlen: int, waker: Waker | None = None) -> None:
+        super().__init__(maxlen, waker)
         self.key = key
         self._zsub: Any = None
 
@@ -417,6 +438,7 @@ class Bus:
         *,
         expected_sender: int | tuple[int, int] | None | str = "auto",
         types: tuple[type, ...] | None = None,
+        waker: Waker | None = None,
     ) -> Subscription[Received]:
         """Decode every sample on ``key`` (wildcards allowed) into a bounded channel.
 
@@ -424,9 +446,9 @@ class Bus:
         with :func:`protocol.keys.expected_sender` (a ``cmd`` sample on robot 3's key must
         come from sysid 3; bearings from the world); an int / (sysid, compid) fixes it; None
         accepts any authenticated sender. ``types``: accept only these message classes
-        (others counted as ``wrong_type``).
+        (others counted as ``wrong_type``). ``waker``: set on every received item.
         """
-        sub: Subscription[Received] = Subscription(key, maxlen)
+        sub: Subscription[Received] = Subscription(key, maxlen, waker)
         stats = self._link(key)
         codec = self.codec
         rx_lock = self._rx_lock
@@ -637,6 +659,7 @@ __all__ = [
     "RawSample",
     "Received",
     "Subscription",
+    "Waker",
     "free_tcp_endpoint",
     "make_config",
 ]
