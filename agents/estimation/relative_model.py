@@ -57,9 +57,9 @@ __all__ = [
     "chord",
 ]
 
-# Smallest range the model divides by (m). A belief of rho <= 0 is meaningless; sigma points and
-# estimates are held at this floor.
-RHO_FLOOR_M = 1e-3
+# Smallest range the belief allows (m). Two robot bodies cannot be closer than this, and a belief of
+# rho -> 0 makes phi' = (...)/rho blow up: sigma points and estimates are held at this floor.
+RHO_FLOOR_M = 0.05
 
 _TWO_PI = 2.0 * math.pi
 

@@ -27,6 +27,15 @@ addition (+) wraps phi, alpha and holds rho >= RHO_FLOOR_M (the guard rho > 0). 
 the x_mean_fn / residual_x / z_mean_fn / residual_z / state_add hooks handed to filterpy in the test
 (`filterpy_hooks()`).
 
+Beyond filterpy: if P stops being positive definite (possible with the negative Wc0 of small-alpha
+points when the model is strongly nonlinear across them, e.g. a wide rho spread near the floor), it
+is symmetrised and its eigenvalues lifted before the next factorisation (`repairs` counts this).
+It never triggers in the filterpy comparison.
+
+Known limit: rho enters phi' as 1/rho. With a wide prior on rho (the paper's P = 1.13 m^2 on a
+0.45 m guess) and R matched to a 0.02 rad sensor, an update can throw rho far off in the noisy
+world and the loop runs away; docs/follower.md has the numbers. A log-range state would remove it.
+
 Units: rho in m, angles in rad, dt in s, Q per step, R in rad^2.
 """
 
@@ -143,8 +152,9 @@ class RelativeUKF:
         self.Wc = np.full(2 * _N + 1, c)
         self.Wm[0] = lam / (_N + lam)
         self.Wc[0] = lam / (_N + lam) + (1.0 - a * a + b)
-        self._sigmas_f = self.sigma_points(self._x, self._P)
-        self._predicted = False
+        self.repairs = 0  # how many times P had to be made positive definite again
+        Lc, self._P = self._factor(self._P)
+        self._sigmas_f = self._points(self._x, Lc)
 
     # -- state -------------------------------------------------------------------------------------
     @property
@@ -165,16 +175,34 @@ class RelativeUKF:
         return self._sigmas_f
 
     # -- sigma points -------------------------------------------------------------------------------
-    def sigma_points(self, x: FloatArray, P: FloatArray) -> FloatArray:
-        """(2n+1, n) Merwe points [x, x + U_k, x - U_k], U = upper Cholesky of (n + lambda) P."""
+    def _factor(self, P: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """Lower Cholesky factor of (n + lambda) P, and the P it factors.
+
+        If P has lost positive definiteness (the negative Wc0 of small-alpha Merwe points can do
+        that when the model is strongly nonlinear across the points, e.g. rho near its floor), it
+        is symmetrised and its eigenvalues lifted to >= 1e-9 first; the repaired P is returned so
+        the filter carries it on. Never triggered in normal operation (then this is filterpy's
+        cholesky exactly).
+        """
         try:
             Lc = np.linalg.cholesky(self._scale * P)
+            if math.isfinite(Lc.sum()):
+                return Lc, P
+            raise np.linalg.LinAlgError("non-finite factor")
         except np.linalg.LinAlgError:
-            # Not positive definite after rounding: symmetrise and lift the eigenvalues.
             Ps = 0.5 * (P + P.T)
-            w, V = np.linalg.eigh(Ps)
-            Ps = (V * np.maximum(w, 1e-12)) @ V.T
-            Lc = np.linalg.cholesky(self._scale * Ps)
+            w, V = np.linalg.eigh(np.nan_to_num(Ps, nan=0.0, posinf=1e6, neginf=-1e6))
+            Ps = (V * np.maximum(w, 1e-9)) @ V.T
+            self.repairs += 1
+            return np.linalg.cholesky(self._scale * Ps), Ps
+
+    def sigma_points(self, x: FloatArray, P: FloatArray) -> FloatArray:
+        """(2n+1, n) Merwe points [x, x + U_k, x - U_k], U = upper Cholesky of (n + lambda) P."""
+        Lc, _ = self._factor(P)
+        return self._points(x, Lc)
+
+    @staticmethod
+    def _points(x: FloatArray, Lc: FloatArray) -> FloatArray:
         U = Lc.T  # rows of the upper factor = columns of the lower one
         sig = np.empty((2 * _N + 1, _N))
         sig[0] = x
@@ -187,15 +215,15 @@ class RelativeUKF:
         """Propagate over dt_s (s) with leader input u1 = (v1, w1) and own input u2 = (v2, w2)."""
         if not (dt_s >= 0 and math.isfinite(dt_s)):
             raise ValueError(f"dt_s must be finite and >= 0, got {dt_s}")
-        sig = self.sigma_points(self._x, self._P)
-        sf = self._fx(sig, u1, u2, dt_s)
+        Lc, self._P = self._factor(self._P)
+        sf = self._fx(self._points(self._x, Lc), u1, u2, dt_s)
         x = state_mean(sf, self.Wm)
         d = sf - x
         d[:, 1:] = wrap(d[:, 1:])
         P = (d.T * self.Wc) @ d + self.Q
+        Lc, P = self._factor(P)
         self._x, self._P = x, P
-        self._sigmas_f = self.sigma_points(x, P)
-        self._predicted = True
+        self._sigmas_f = self._points(x, Lc)
 
     def update(self, z: FloatArray) -> None:
         """Correct with a measurement z = (phi, alpha) (rad), shape (2,)."""
