@@ -55,6 +55,7 @@ def make_config(
     lease_ms: int | None = None,
     keep_alive: int | None = None,
     config_file: str | None = None,
+    connect_timeout_ms: int | None = 10_000,
     extra: dict[str, Any] | None = None,
 ) -> zenoh.Config:
     """A Zenoh config.
@@ -66,7 +67,10 @@ def make_config(
     ``config_file``: start from a Zenoh JSON5 file (then only the explicitly given
     options override it). ``lease_ms``: ``transport/link/tx/lease`` — set it short
     (e.g. 1000) on processes that others must see disappear quickly when hung or
-    partitioned (a killed process's token goes at once anyway). ``extra``: more
+    partitioned (a killed process's token goes at once anyway).
+    ``connect_timeout_ms``: how long opening keeps retrying the ``connect`` endpoints
+    (retry every 50 ms growing to 1 s), so a client can start before its router; Zenoh's
+    default for a client is to fail at once. None keeps Zenoh's defaults. ``extra``: more
     ``key -> value`` pairs for ``Config.insert_json5``.
     """
     if mode not in ("peer", "client", "router"):
@@ -85,6 +89,11 @@ def make_config(
         cfg.insert_json5("listen/endpoints", json.dumps(list(listen)))
         cfg.insert_json5("connect/endpoints", json.dumps(list(connect)))
         cfg.insert_json5("scouting/multicast/enabled", json.dumps(bool(multicast_scouting)))
+    if connect and connect_timeout_ms is not None:
+        cfg.insert_json5("connect/timeout_ms", json.dumps(int(connect_timeout_ms)))
+        cfg.insert_json5(
+            "connect/retry", json.dumps({"period_init_ms": 50, "period_max_ms": 1000, "period_increase_factor": 2})
+        )
     if lease_ms is not None:
         if lease_ms < 100:
             raise ValueError(f"lease_ms must be >= 100 (got {lease_ms})")
