@@ -1,0 +1,229 @@
+"""Closed loop, in process, no bus: the world core, a profile leader and every FollowerCore.
+
+Step k: obs = world.observe(); leader command = scenario.leader_input(k dt) (the real LeaderCore is
+not used here); followers in chain order get the leader's command of step k-1; world.advance(all
+commands of step k). Run as a script for the figures quoted in docs/follower.md:
+
+    .venv/bin/python tests/unit/test_follower_closed_loop.py
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import pytest
+
+from agents.follower.core import FollowerCore
+from protocol.scenario import Scenario, WorldNoise, load
+from world.core import WorldCore
+from world.kinematics import wrap
+from world.sensing import relative_observation
+
+
+def chain_order(sc: Scenario) -> list[int]:
+    order, frontier = [], [sc.leader_robot.id]
+    while frontier:
+        kids = [r.id for lid in frontier for r in sorted(sc.followers, key=lambda r: r.id) if r.leader_id == lid]
+        order += kids
+        frontier = kids
+    return order
+
+
+@dataclass
+class Loop:
+    t: np.ndarray  # (n,) s
+    fids: list[int]
+    true: np.ndarray  # (n, F, 3) true [rho, phi, alpha] at step k
+    est: np.ndarray  # (n, F, 3) UKF estimate after the step-k update
+    cmd: np.ndarray  # (n, F, 2) follower commands
+    poses: np.ndarray  # (n, R, 3) true poses at step k
+    ids: tuple[int, ...]
+    behind: np.ndarray  # (n, F) follower position along its leader's heading (m), < 0 = behind
+
+
+def run_closed_loop(sc: Scenario, n_steps: int | None = None) -> Loop:
+    n = sc.n_steps if n_steps is None else n_steps
+    world = WorldCore(sc)
+    lead = sc.leader_robot.id
+    fids = chain_order(sc)
+    cores = {f: FollowerCore(sc, f) for f in fids}
+    prev = {rid: (0.0, 0.0) for rid in world.ids}
+    F = len(fids)
+    out = Loop(t=np.arange(n) * sc.clock.dt_s, fids=fids, true=np.empty((n, F, 3)), est=np.empty((n, F, 3)),
+               cmd=np.empty((n, F, 2)), poses=np.empty((n, len(world.ids), 3)), ids=world.ids,
+               behind=np.empty((n, F)))
+    for k in range(n):
+        out.poses[k] = world.poses
+        obs = world.observe()
+        cmds = {lead: sc.leader_input(k * sc.clock.dt_s)}
+        for j, f in enumerate(fids):
+            rel = obs.relative[f]
+            fo = cores[f].step(k, rel.phi_rad, rel.alpha_rad, rel.valid, prev[rel.leader_id])
+            cmds[f] = fo.command
+            pf, pl = world.pose(f), world.pose(rel.leader_id)
+            out.true[k, j] = relative_observation(pf, pl)
+            out.est[k, j] = fo.s
+            out.cmd[k, j] = fo.command
+            out.behind[k, j] = (pf[0] - pl[0]) * np.cos(pl[2]) + (pf[1] - pl[1]) * np.sin(pl[2])
+        world.advance(cmds)
+        prev = cmds
+    return out
+
+
+def figures(sc: Scenario, loop: Loop, t_settle: float = 5.0) -> dict[int, dict[str, float]]:
+    m = loop.t >= t_settle
+    res = {}
+    for j, f in enumerate(loop.fids):
+        r = sc.robot(f)
+        erho = loop.true[:, j, 0] - r.rho_des_m
+        ephi = wrap(loop.true[:, j, 1] - r.phi_des_rad)
+        est_rho = loop.est[:, j, 0] - loop.true[:, j, 0]
+        inside = np.abs(erho) <= 0.05
+        # first time after which rho stays within 5 cm (NaN if never)
+        bad = np.nonzero(~inside)[0]
+        t_in = 0.0 if bad.size == 0 else (loop.t[bad[-1] + 1] if bad[-1] + 1 < len(loop.t) else np.nan)
+        res[f] = dict(rho_rmse=float(np.sqrt(np.mean(erho[m] ** 2))), rho_maxerr=float(np.abs(erho[m]).max()),
+                      phi_rmse=float(np.sqrt(np.mean(ephi[m] ** 2))), t_within_5cm=float(t_in),
+                      est_rho_rmse=float(np.sqrt(np.mean(est_rho[m] ** 2))),
+                      min_v=float(loop.cmd[:, j, 0].min()), max_v=float(loop.cmd[:, j, 0].max()),
+                      max_abs_w=float(np.abs(loop.cmd[:, j, 1]).max()),
+                      min_rho=float(loop.true[:, j, 0].min()), max_behind=float(loop.behind[m, j].max()))
+    return res
+
+
+def _noise_free(sc: Scenario) -> Scenario:
+    """The paper gives no true process noise: the world integrates exactly; sensor noise stays."""
+    return sc.replace(world=WorldNoise((0.0, 0.0, 0.0)))
+
+
+@pytest.fixture(scope="module")
+def paper_loop():
+    sc = _noise_free(load("paper_2lm"))
+    return sc, run_closed_loop(sc)
+
+
+def test_rho_within_5cm_within_5s(paper_loop):
+    sc, lp = paper_loop
+    after = lp.t >= 5.0
+    for j, f in enumerate(lp.fids):
+        err = np.abs(lp.true[after, j, 0] - sc.robot(f).rho_des_m)
+        assert err.max() <= 0.05, f"robot {f}: |rho - rho_des| up to {err.max():.3f} m after 5 s"
+
+
+def test_paper_rho0_guesses_miss_the_5s_target():
+    """Documents the observability limit: with the paper's s(0) ranges (0.4474, 0.4360, 0.4126 m
+    against true 0.18, 0.35, 0.20 m) and the paper's P = 1.13, R2's range error does not settle
+    before the turn at t = 9 s, because the formation moves rigidly (no motion across the line of
+    sight). The shipped scenario therefore starts the filter from the Eq. 38 placement."""
+    import dataclasses
+    sc = _noise_free(load("paper_2lm"))
+    guesses = {2: 0.4474, 3: 0.4360, 4: 0.4126}
+    robots = tuple(dataclasses.replace(r, rho0_guess_m=guesses.get(r.id, r.rho0_guess_m)) for r in sc.robots)
+    sc = sc.replace(robots=robots, ukf=dataclasses.replace(sc.ukf, p0=(1.13, 1.13, 1.13)))
+    lp = run_closed_loop(sc)
+    j = lp.fids.index(2)
+    window = (lp.t >= 5.0) & (lp.t < 9.0)
+    assert np.abs(lp.true[window, j, 0] - sc.robot(2).rho_des_m).min() > 0.05
+
+
+def test_forward_only_and_within_limits(paper_loop):
+    sc, lp = paper_loop
+    c = sc.control
+    assert lp.cmd[..., 0].min() >= 0.0
+    assert lp.cmd[..., 0].max() <= c.v_max_mps and np.abs(lp.cmd[..., 1]).max() <= c.w_max_radps
+    assert np.isfinite(lp.cmd).all()
+
+
+def test_followers_end_up_behind_their_leaders(paper_loop):
+    sc, lp = paper_loop
+    after = lp.t >= 5.0
+    assert (lp.behind[after] < 0.0).all(), lp.behind[after].max(axis=0)
+    # and on the desired side of the singularity: cos(phi) > 0 (leader ahead)
+    assert (np.cos(lp.true[after, :, 1]) > 0.0).all()
+
+
+def test_r3_r4_leave_the_singularity():
+    """Eq. 38: R3 and R4 start exactly at phi = -pi/2 from their leaders (cos phi = 0)."""
+    sc = _noise_free(load("paper_2lm"))
+    lp = run_closed_loop(sc, n_steps=300)
+    for f in (3, 4):
+        j = lp.fids.index(f)
+        assert abs(np.cos(lp.true[0, j, 1])) < 1e-12
+        assert np.cos(lp.true[-1, j, 1]) > 0.3
+
+
+def test_seeded_runs_are_bit_identical():
+    sc = load("paper_2lm")  # with the world's process and sensor noise
+    a, b = run_closed_loop(sc, n_steps=400), run_closed_loop(sc, n_steps=400)
+    for name in ("true", "est", "cmd", "poses"):
+        assert np.array_equal(getattr(a, name), getattr(b, name)), name
+    c = run_closed_loop(sc.replace(seed=sc.seed + 1), n_steps=400)
+    assert not np.array_equal(a.est, c.est)
+
+
+def test_noisy_world_stays_safe_and_forward():
+    """Shipped world noise (0.005 m per step on each robot's x, y): rho is unobservable while the
+    formation moves rigidly, so the 5 cm figure is out of reach (docs/follower.md); still, no
+    follower may drive backwards, leave its limits or touch its leader."""
+    sc = load("paper_2lm")
+    for seed in (1, 2, 3):
+        lp = run_closed_loop(sc.replace(seed=seed))
+        assert lp.cmd[..., 0].min() >= 0.0 and np.isfinite(lp.est).all()
+        assert lp.true[..., 0].min() > 0.05
+
+
+# ---- FollowerCore semantics ------------------------------------------------------------------------
+
+
+def test_core_initialises_from_first_measurement_and_guess():
+    sc = load("paper_2lm")
+    core = FollowerCore(sc, 2)
+    out = core.step(0, 0.9, 0.05, True, (0.0, 0.0))
+    assert out.s[0] == pytest.approx(sc.robot(2).rho0_guess_m, abs=1e-3)
+    assert out.s[1] == pytest.approx(0.9, abs=1e-6) and out.s[2] == pytest.approx(0.05, abs=1e-6)
+    assert out.P.shape == (3, 3) and out.s.shape == (3,)
+    assert out.P[1, 1] < sc.ukf.r[0]  # the update brought the measurement in
+    # leader's command (0, 0) at k = 0: the follower does not need to move forward
+    assert out.command[0] >= 0.0
+
+
+def test_core_predicts_with_leader_cmd_and_own_previous_command():
+    sc = load("paper_2lm")
+    core = FollowerCore(sc, 2)
+    o0 = core.step(0, 0.9, 0.0, True, (0.0, 0.0))
+    o1 = core.step(1, 0.9, 0.0, False, (0.4, 0.1))  # no update: pure prediction
+    from agents.estimation.relative_model import step_exact
+    expect = step_exact(o0.s, (0.4, 0.1), o0.command, sc.clock.dt_s)
+    np.testing.assert_allclose(o1.s, expect, atol=2e-4)  # UT mean of a near-linear map
+    assert o1.P[0, 0] > o0.P[0, 0]
+    o3 = core.step(3, 0.9, 0.0, False, (0.4, 0.1))  # a gap of two steps: two predictions
+    assert o3.P[0, 0] > o1.P[0, 0] + sc.ukf.q[0]
+
+
+def test_core_rejects_bad_input():
+    sc = load("paper_2lm")
+    with pytest.raises(ValueError, match="not a follower"):
+        FollowerCore(sc, 1)
+    core = FollowerCore(sc, 3)
+    with pytest.raises(ValueError, match="first step must be 0"):
+        core.step(5, 0.0, 0.0, True, (0.0, 0.0))
+    core.step(0, 0.0, 0.0, True, (0.0, 0.0))
+    with pytest.raises(ValueError, match=r"leader_cmd must have shape \(2,\)"):
+        core.step(1, 0.0, 0.0, True, (0.0,))
+    core.step(1, 0.0, 0.0, True, (0.0, 0.0))
+    with pytest.raises(ValueError, match="steps must increase"):
+        core.step(1, 0.0, 0.0, True, (0.0, 0.0))
+    assert core.step(0, 0.1, 0.0, True, (0.0, 0.0)).s[1] == pytest.approx(0.1, abs=1e-6)  # 0 restarts
+
+
+if __name__ == "__main__":
+    import sys
+    names = sys.argv[1:] or ["paper_2lm"]
+    for name in names:
+        sc = load(name)
+        for label, s in (("world noise", sc), ("noise-free world", sc.replace(world=WorldNoise((0.0, 0.0, 0.0))))):
+            lp = run_closed_loop(s)
+            print(f"== {name} ({label})")
+            for f, d in figures(s, lp).items():
+                print(f, " ".join(f"{k}={v:.4f}" for k, v in d.items()))
