@@ -1,0 +1,271 @@
+"""Bus over real Zenoh sessions on 127.0.0.1 (two sessions in this process, scouting off)."""
+
+from __future__ import annotations
+
+import json
+import logging
+import threading
+import time
+from typing import Callable
+
+import pytest
+import zenoh
+
+from protocol import keys
+from protocol import messages as m
+from protocol.bus import Bus, Channel, free_tcp_endpoint, make_config
+from protocol.errors import EncodeError
+from protocol.mavlink import Codec
+
+KEY = bytes(range(32))
+WRONG = bytes(range(1, 33))
+S = "bt"
+
+
+def _until(cond: Callable[[], bool], timeout: float = 5.0) -> bool:
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if cond():
+            return True
+        time.sleep(0.01)
+    return cond()
+
+
+@pytest.fixture()
+def pair():
+    ep = free_tcp_endpoint()
+    a = Bus.open(Codec(keys.WORLD_ID, 1, KEY), listen=[ep])
+    b = Bus.open(Codec(3, 1, KEY), listen=[], connect=[ep])
+    try:
+        yield a, b, ep
+    finally:
+        b.close()
+        a.close()
+
+
+def _settle(pub_put: Callable[[], object], sub, timeout: float = 5.0) -> None:
+    """Publish until the subscriber sees something (subscriptions propagate asynchronously)."""
+    assert _until(lambda: (pub_put(), sub.wait(0.05))[1], timeout), "subscription never connected"
+    sub.drain()
+
+
+def test_typed_pubsub_round_trip_and_counters(pair) -> None:
+    a, b, _ = pair
+    sub = a.subscribe(keys.cmd(S, 3), maxlen=1000)
+    pub = b.publisher(keys.cmd(S, 3))
+    _settle(lambda: pub.put(m.UnicycleCommand(0, 3, 0.0, 0.0)), sub)
+    sent = [m.UnicycleCommand(i, 3, 0.1 * i, -0.2 * i) for i in range(1, 201)]
+    for msg in sent:
+        pub.put(msg)
+    assert _until(lambda: len(sub) == 200)
+    got = sub.drain()
+    assert [r.msg for r in got] == sent
+    assert all(r.key == keys.cmd(S, 3) and r.header.sysid == 3 and r.header.signed for r in got)
+    c = a.counters()
+    link = c["links"][keys.cmd(S, 3)]
+    assert link["rejected"] == 0 and link["dropped"] == 0 and link["rx"] >= 200
+    assert c["codec"]["lost"] == 0 and c["codec"]["reordered"] == 0
+    assert b.counters()["links"][keys.cmd(S, 3)]["tx"] >= 201
+
+
+def test_encode_error_raises_at_the_publisher(pair) -> None:
+    _, b, _ = pair
+    with pytest.raises(EncodeError, match="v_mps is NaN"):
+        b.publisher(keys.cmd(S, 3)).put(m.UnicycleCommand(1, 3, float("nan"), 0.0))
+
+
+def test_wrong_key_and_wrong_sender_counted_never_raised(pair, caplog) -> None:
+    a, b, ep = pair
+    sub = a.subscribe(keys.all_of_topic(S, "cmd"))
+    good = b.publisher(keys.cmd(S, 3))
+    _settle(lambda: good.put(m.UnicycleCommand(0, 3, 0.0, 0.0)), sub)
+    spoof = b.publisher(keys.cmd(S, 4))  # robot 3 publishing on robot 4's key
+    with Bus.open(Codec(3, 1, WRONG), listen=[], connect=[ep]) as evil, caplog.at_level(logging.DEBUG, "protocol.bus"):
+        forged = evil.publisher(keys.cmd(S, 3))
+        raw = evil.raw_publisher(keys.cmd(S, 3))
+        assert _until(lambda: (forged.put(m.UnicycleCommand(1, 3, 9.0, 9.0)),
+                               a.counters()["links"][keys.all_of_topic(S, "cmd")]["rejected"] >= 1)[1])
+        for _ in range(20):
+            forged.put(m.UnicycleCommand(1, 3, 9.0, 9.0))
+            raw.put(b"\xfd\x00garbage")
+            spoof.put(m.UnicycleCommand(1, 3, 9.0, 9.0))
+        good.put(m.UnicycleCommand(2, 3, 0.5, 0.5))
+        assert _until(lambda: any(r.msg.step == 2 for r in sub.drain()))
+        link = a.counters()["links"][keys.all_of_topic(S, "cmd")]
+        assert link["rejected_by_reason"]["bad_signature"] >= 21
+        assert link["rejected_by_reason"]["truncated"] == 20
+        assert link["rejected_by_reason"]["wrong_sender"] == 20
+        assert sub.drain() == []
+    # rate-limited debug logging: far fewer lines than rejected frames
+    lines = [r for r in caplog.records if "rejected frame" in r.getMessage()]
+    assert 1 <= len(lines) <= 10
+
+
+def test_channel_drops_oldest_and_counts() -> None:
+    ch: Channel[int] = Channel(3)
+    for i in range(10):
+        ch.push(i)
+    assert ch.dropped == 7 and ch.drain() == [7, 8, 9]
+    t0 = time.monotonic()
+    assert ch.get(timeout=0.1) is None
+    assert 0.08 < time.monotonic() - t0 < 1.0
+    assert ch.get(timeout=0) is None
+    assert not ch.wait(0.01)
+    threading.Timer(0.05, lambda: ch.push(42)).start()
+    assert ch.get(timeout=2.0) == 42
+    for i in range(3):
+        ch.push(i)
+    assert ch.latest() == 2 and len(ch) == 0
+
+
+def test_subscription_ring_overflow_counted(pair) -> None:
+    a, b, _ = pair
+    sub = a.subscribe(keys.tick(S), maxlen=5)
+    w = Codec(keys.WORLD_ID, 1, KEY)
+    raw = b.raw_publisher(keys.tick(S))
+    _settle(lambda: raw.put(w.encode(m.Tick(0, 0.0, 0.1))), sub)
+    for i in range(1, 51):
+        raw.put(w.encode(m.Tick(i, 0.0, 0.1)))
+    assert _until(lambda: a.counters()["links"][keys.tick(S)]["rx"] >= 51)
+    items = sub.drain()
+    assert [r.msg.step for r in items] == [46, 47, 48, 49, 50]
+    assert a.counters()["links"][keys.tick(S)]["dropped"] >= 45
+
+
+def test_blocking_get_for_a_lockstep_loop(pair) -> None:
+    a, b, _ = pair
+    ticks = b.subscribe(keys.tick(S))
+    cmds = a.subscribe(keys.cmd(S, 3))
+    tick = a.publisher(keys.tick(S))
+    cmd = b.publisher(keys.cmd(S, 3))
+    _settle(lambda: tick.put(m.Tick(0, 0.0, 0.1)), ticks)
+    _settle(lambda: cmd.put(m.UnicycleCommand(0, 3, 0.0, 0.0)), cmds)
+    stop = threading.Event()
+
+    def robot() -> None:
+        while not stop.is_set():
+            r = ticks.get(timeout=0.2)
+            if r is not None:
+                cmd.put(m.UnicycleCommand(r.msg.step, 3, float(r.msg.step), 0.0))
+
+    th = threading.Thread(target=robot)
+    th.start()
+    try:
+        for k in range(1, 101):
+            tick.put(m.Tick(k, 0.1 * k, 0.1))
+            r = cmds.get(timeout=2.0)
+            assert r is not None and r.msg.step == k and r.msg.v_mps == float(k)
+    finally:
+        stop.set()
+        th.join()
+
+
+def test_overlapping_subscriptions_each_get_the_sample_once(pair) -> None:
+    a, b, _ = pair
+    s1 = a.subscribe(keys.cmd(S, 3))
+    s2 = a.subscribe(keys.all_of_topic(S, "cmd"))
+    pub = b.publisher(keys.cmd(S, 3))
+    _settle(lambda: pub.put(m.UnicycleCommand(0, 3, 0.0, 0.0)), s1)
+    s2.drain()
+    pub.put(m.UnicycleCommand(7, 3, 1.0, 0.0))
+    assert _until(lambda: len(s1) == 1 and len(s2) == 1)
+    assert s1.get(0).msg == s2.get(0).msg
+    assert a.counters()["links"][keys.all_of_topic(S, "cmd")]["rejected"] == 0
+
+
+def test_types_filter(pair) -> None:
+    a, b, _ = pair
+    sub = a.subscribe(keys.status(S, 3), types=(m.AgentStatus,))
+    pub = b.publisher(keys.status(S, 3))
+    st = m.AgentStatus(m.FormationMode.OK, 1, 0, 0, 1, 0, 5)
+    _settle(lambda: pub.put(st), sub)
+    pub.put(m.UnicycleCommand(1, 3, 0.0, 0.0))
+    pub.put(st)
+    assert _until(lambda: len(sub) == 1)
+    assert a.counters()["links"][keys.status(S, 3)]["rejected_by_reason"]["wrong_type"] == 1
+
+
+def test_liveliness_put_and_delete(pair) -> None:
+    a, b, _ = pair
+    watch = a.watch_alive(keys.all_alive(S))
+    tok = b.alive(keys.alive(S, 3))
+    assert _until(lambda: len(watch) >= 1)
+    ev = watch.get(0)
+    assert ev.alive and ev.sysid == 3 and ev.key == keys.alive(S, 3)
+    assert a.alive_now(keys.all_alive(S)) == [keys.alive(S, 3)]
+    with b.alive(keys.alive(S, 4)):
+        assert _until(lambda: len(watch) >= 1)
+        assert watch.get(0).sysid == 4
+    assert _until(lambda: len(watch) >= 1)
+    ev = watch.get(0)
+    assert not ev.alive and ev.sysid == 4
+    tok.undeclare()
+    assert _until(lambda: len(watch) >= 1)
+    ev = watch.get(0)
+    assert (ev.key, ev.alive, ev.sysid) == (keys.alive(S, 3), False, 3)
+
+
+def test_liveliness_history_reports_existing_tokens(pair) -> None:
+    a, b, _ = pair
+    b.alive(keys.alive(S, 5))
+    assert _until(lambda: a.alive_now(keys.all_alive(S)) == [keys.alive(S, 5)])
+    watch = a.watch_alive(keys.all_alive(S), history=True)
+    assert _until(lambda: len(watch) >= 1)
+    ev = watch.get(0)
+    assert ev.alive and ev.sysid == 5
+
+
+def test_serve_and_fetch_bytes(pair) -> None:
+    a, b, _ = pair
+    blob = bytes(range(256)) * 40
+    a.serve_bytes(keys.scenario(S), lambda: blob)
+    assert b.fetch_bytes(keys.scenario(S), timeout_s=2.0, retry_until_s=5.0) == blob
+    with pytest.raises(TimeoutError):
+        b.fetch_bytes(keys.scenario("nobody"), timeout_s=0.3)
+
+
+def test_raw_pubsub(pair) -> None:
+    a, b, _ = pair
+    sub = a.subscribe_raw(keys.everything(S))
+    raw = b.raw_publisher(keys.truth(S, 2))
+    _settle(lambda: raw.put(b"x"), sub)
+    frame = Codec(keys.WORLD_ID, 1, KEY).encode(m.TruePose(1, 2, 1.0, 2.0, 3.0))
+    raw.put(frame)
+    b.put_raw(keys.cmd(S, 2), b"y")
+    assert _until(lambda: len(sub) >= 2)
+    items = sub.drain()
+    assert (items[0].key, items[0].payload) == (keys.truth(S, 2), frame)
+    assert (items[1].key, items[1].payload) == (keys.cmd(S, 2), b"y")
+
+
+def test_heartbeat_thread(pair) -> None:
+    a, b, _ = pair
+    sub = a.subscribe(keys.heartbeat(S, 3))
+    hb = b.start_heartbeat(keys.heartbeat(S, 3), m.Heartbeat.robot, period_s=0.02)
+    assert _until(lambda: len(sub) >= 5)
+    hb.stop()
+    r = sub.get(0)
+    assert r.msg.type == m.MAV_TYPE_GROUND_ROVER and r.msg.autopilot == m.MAV_AUTOPILOT_GENERIC
+
+
+def test_make_config_options(tmp_path) -> None:
+    c = make_config(lease_ms=1000, connect=["tcp/127.0.0.1:7447"])
+    assert json.loads(c.get_json("transport/link/tx/lease")) == 1000
+    assert json.loads(c.get_json("scouting/multicast/enabled")) is False
+    assert json.loads(c.get_json("mode")) == "peer"
+    assert json.loads(c.get_json("listen/endpoints")) == ["tcp/127.0.0.1:0"]
+    assert json.loads(make_config(mode="client", connect=["tcp/127.0.0.1:1"]).get_json("mode")) == "client"
+    f = tmp_path / "z.json5"
+    f.write_text('{ mode: "peer", scouting: { multicast: { enabled: false } } }')
+    c2 = make_config(config_file=str(f), listen=["tcp/127.0.0.1:0"], lease_ms=2000)
+    assert json.loads(c2.get_json("transport/link/tx/lease")) == 2000
+    with pytest.raises(ValueError):
+        make_config(mode="bogus")
+    with pytest.raises(ValueError):
+        make_config(lease_ms=10)
+
+
+def test_short_lease_session_opens() -> None:
+    with Bus.open(Codec(9, 1, KEY), lease_ms=500) as bus:
+        assert not bus.session.is_closed()
+    assert bus.session.is_closed()
