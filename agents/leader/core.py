@@ -1,0 +1,177 @@
+"""Pure per-step logic of the leader, shared by the in-process simulation and the leader process.
+
+At step k (time t_k = k dt):
+
+1. if k > 0: the filter predicts with the leader's OWN previous command u_{k-1} over dt;
+2. update with the step-k bearings (landmark_id, bearing_rad, valid);
+3. command u_k: profile mode, ``scenario.leader_input(k dt)``; waypoints mode, heading
+   P-control on the PF estimate toward the current waypoint (see ``waypoint_command``);
+4. online observability index: smallest singular value of the windowed observability matrix over
+   the last ``obs_window`` estimated poses and commands (agents/observability.py).
+
+No I/O, no clock, no global RNG: the filter's generator is passed in (scenario.rng('agent', id)).
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass
+from typing import Literal, Sequence
+
+import numpy as np
+from numpy.typing import NDArray
+
+from agents.estimation.ekf import BearingEIF, BearingEKF
+from agents.estimation.leader_model import wrap
+from agents.estimation.particle_filter import BearingParticleFilter
+from agents.observability import windowed_observability_sv
+from protocol.scenario import Scenario
+
+FloatArray = NDArray[np.float64]
+
+__all__ = ["LeaderOutput", "LeaderCore", "waypoint_command"]
+
+
+@dataclass(frozen=True, slots=True)
+class LeaderOutput:
+    """One step's result. command (v m/s, w rad/s); mean (3,) [m, m, rad]; cov (3, 3);
+    n_eff: effective sample size (the filter's N for EKF/EIF); obs_sv: online observability index."""
+
+    command: tuple[float, float]
+    mean: FloatArray
+    cov: FloatArray
+    n_eff: float
+    obs_sv: float
+
+
+def waypoint_command(
+    estimate: FloatArray,
+    waypoints: Sequence[tuple[float, float]],
+    index: int,
+    speed_mps: float,
+    radius_m: float,
+    gain: float,
+    w_max_radps: float,
+) -> tuple[tuple[float, float], int]:
+    """Heading P-control toward waypoints[index] from the estimated pose (3,).
+
+    Advances the index while the estimate is within radius_m of the current waypoint. Returns
+    ((v, w), new_index); after the last waypoint (index == len) the command is (0, 0).
+    v = speed max(0, cos e) (forward only, slows while turning), w = clip(gain e, +-w_max),
+    e = wrap(atan2(dy, dx) - theta_hat).
+    """
+    x, y, th = float(estimate[0]), float(estimate[1]), float(estimate[2])
+    while index < len(waypoints) and math.hypot(waypoints[index][0] - x, waypoints[index][1] - y) < radius_m:
+        index += 1
+    if index >= len(waypoints):
+        return (0.0, 0.0), index
+    tx, ty = waypoints[index]
+    e = wrap(math.atan2(ty - y, tx - x) - th)
+    v = speed_mps * max(0.0, math.cos(e))
+    w = max(-w_max_radps, min(w_max_radps, gain * e))
+    return (float(v), float(w)), index
+
+
+class LeaderCore:
+    """Leader step logic: filter + command + observability index.
+
+    Args:
+        scenario: the typed scenario (landmarks, pf params, clock, leader mode/waypoints, control).
+        robot_id: the leader's id.
+        rng: the filter's generator, normally scenario.rng('agent', robot_id).
+        filter_kind: "pf" (default, the paper's choice), "ekf" or "eif".
+        n_particles: overrides scenario.pf.n_particles.
+        obs_window: steps in the online observability window (default 0.5 s worth).
+        pf_options: keyword options for BearingParticleFilter (proposal, jitter_bandwidth).
+    """
+
+    def __init__(
+        self,
+        scenario: Scenario,
+        robot_id: int,
+        rng: np.random.Generator,
+        *,
+        filter_kind: Literal["pf", "ekf", "eif"] = "pf",
+        n_particles: int | None = None,
+        obs_window: int | None = None,
+        pf_options: dict | None = None,
+    ) -> None:
+        self.scenario = scenario
+        self.robot_id = robot_id
+        self.dt_s = scenario.clock.dt_s
+        lms = sorted(scenario.landmarks, key=lambda l: l.id)
+        self.landmark_ids = tuple(lm.id for lm in lms)
+        self._lm_index = {lid: j for j, lid in enumerate(self.landmark_ids)}
+        self.landmarks_xy = np.array([[lm.x_m, lm.y_m] for lm in lms], dtype=np.float64).reshape(-1, 2)
+        self.filter_kind = filter_kind
+        if filter_kind == "pf":
+            self.filter = BearingParticleFilter(scenario.pf, self.landmarks_xy, rng, n_particles=n_particles,
+                                                **(pf_options or {}))
+        elif filter_kind == "ekf":
+            self.filter = BearingEKF.from_pf_params(scenario.pf, self.landmarks_xy)
+        elif filter_kind == "eif":
+            self.filter = BearingEIF.from_pf_params(scenario.pf, self.landmarks_xy)
+        else:
+            raise ValueError(f"filter_kind must be 'pf', 'ekf' or 'eif', got {filter_kind!r}")
+        self._last_command: tuple[float, float] = (0.0, 0.0)
+        self._last_step: int | None = None
+        self._wp_index = 0
+        win = obs_window if obs_window is not None else max(3, int(round(0.5 / self.dt_s)))
+        self._hist_pose: deque[FloatArray] = deque(maxlen=win)
+        self._hist_u: deque[tuple[float, float]] = deque(maxlen=win)
+        self._hist_valid: deque[FloatArray] = deque(maxlen=win)
+
+    @property
+    def waypoint_index(self) -> int:
+        return self._wp_index
+
+    def _bearing_arrays(self, bearings: Sequence[tuple[int, float, bool]]) -> tuple[FloatArray, FloatArray]:
+        k = len(self.landmark_ids)
+        z = np.zeros(k)
+        valid = np.zeros(k, dtype=bool)
+        for item in bearings:
+            if len(item) != 3:
+                raise ValueError(f"each bearing must be (landmark_id, bearing_rad, valid), got {item!r}")
+            lid, b, ok = item
+            if lid not in self._lm_index:
+                raise ValueError(f"bearing for unknown landmark id {lid} (known: {list(self.landmark_ids)})")
+            j = self._lm_index[lid]
+            ok = bool(ok) and math.isfinite(b)
+            z[j] = b if ok else 0.0
+            valid[j] = ok
+        return z, valid
+
+    def step(self, step: int, bearings: Sequence[tuple[int, float, bool]]) -> LeaderOutput:
+        """Run step k: predict (k > 0) with the previous own command, update, command, index."""
+        if step < 0 or (self._last_step is not None and step != self._last_step + 1) or (
+            self._last_step is None and step != 0
+        ):
+            expected = 0 if self._last_step is None else self._last_step + 1
+            raise ValueError(f"steps must run 0, 1, 2, ...: expected step {expected}, got {step}")
+        z, valid = self._bearing_arrays(bearings)
+        if step > 0:
+            v, w = self._last_command
+            self.filter.predict(v, w, self.dt_s)
+        if z.size:
+            self.filter.update(z, valid)
+        mean, cov = self.filter.estimate()
+        lead = self.scenario.leader
+        if lead.mode == "profile":
+            cmd = tuple(float(c) for c in self.scenario.leader_input(step * self.dt_s))
+        else:
+            cmd, self._wp_index = waypoint_command(
+                mean, lead.waypoints, self._wp_index, lead.waypoint_speed_mps, lead.waypoint_radius_m,
+                lead.waypoint_gain, self.scenario.control.w_max_radps,
+            )
+        self._hist_pose.append(mean)
+        self._hist_u.append(cmd)
+        self._hist_valid.append(valid)
+        obs_sv = windowed_observability_sv(
+            np.array(self._hist_pose), np.array(self._hist_u), self.dt_s, self.landmarks_xy,
+            np.array(self._hist_valid).reshape(len(self._hist_valid), -1),
+        )
+        self._last_command = (float(cmd[0]), float(cmd[1]))
+        self._last_step = step
+        n_eff = float(getattr(self.filter, "n_eff", 1.0))
+        return LeaderOutput(command=self._last_command, mean=mean, cov=cov, n_eff=n_eff, obs_sv=obs_sv)
