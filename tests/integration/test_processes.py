@@ -1,0 +1,96 @@
+"""World and robots as separate OS processes over real Zenoh on 127.0.0.1."""
+
+from __future__ import annotations
+
+import dataclasses
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from deploy.sim import run_in_process
+from protocol.scenario import load
+
+from _procs import ROOT, Procs, TruthTap
+
+DURATION_S = 3.0
+
+
+def _scenario(duration_s: float = DURATION_S, mode: str = "lockstep"):
+    sc = load("paper_2lm")
+    return sc.replace(clock=dataclasses.replace(sc.clock, duration_s=duration_s, mode=mode))
+
+
+def _run_processes(tmp_path, world_first: bool, mode: str = "lockstep", duration_s: float = DURATION_S):
+    sc = _scenario(duration_s, mode)
+    procs = Procs(tmp_path)
+    # The test's own session listens; every process connects to it (as on several hosts, where
+    # each process is told where the router is). The tap also records the truth.
+    tap = TruthTap(procs, listen=True)
+    world_args = ["--scenario", "paper_2lm", "--duration", str(duration_s), "--clock", mode]
+    try:
+        if world_first:
+            procs.start("world", "world", *world_args)
+            time.sleep(0.5)
+            procs.start_all_robots([(r.id, r.role) for r in reversed(sc.robots)])
+        else:
+            procs.start_all_robots([(r.id, r.role) for r in sc.robots])
+            time.sleep(1.5)  # robots wait for the scenario; the world comes last
+            procs.start("world", "world", *world_args)
+        deadline = time.monotonic() + 60 + 3 * duration_s
+        while time.monotonic() < deadline and procs.procs["world"].poll() is None:
+            tap.collect()
+            time.sleep(0.05)
+        codes = procs.wait(20)
+        truth = tap.array(tuple(sorted(r.id for r in sc.robots)), sc.n_steps)
+    finally:
+        tap.close()
+        procs.kill_all()
+    return sc, procs, codes, truth
+
+
+@pytest.mark.parametrize("world_first", [True, False], ids=["world-first", "world-last"])
+def test_lockstep_processes_match_in_process_bit_for_bit(tmp_path, world_first):
+    sc, procs, codes, truth = _run_processes(tmp_path, world_first)
+    assert all(c == 0 for c in codes.values()), f"exit codes {codes}\n{procs.logs()}"
+    assert not np.isnan(truth).any(), "some TRUE_POSE frames never arrived"
+    ref = run_in_process(sc)
+    assert np.array_equal(truth, ref.poses), (
+        f"max difference {np.nanmax(np.abs(truth - ref.poses))}: multi-process lockstep is not bit-identical"
+    )
+    assert "missed deadlines 0" in procs.log("world")
+
+
+def test_realtime_processes_run_and_keep_up(tmp_path):
+    sc, procs, codes, truth = _run_processes(tmp_path, True, mode="realtime", duration_s=3.0)
+    assert all(c == 0 for c in codes.values()), f"exit codes {codes}\n{procs.logs()}"
+    assert not np.isnan(truth).any()
+    # Realtime holds the newest command: the truth differs from lockstep, but the run is sane.
+    li = 0
+    assert truth[-1, li, 0] > 0.8 * 0.4 * sc.clock.duration_s  # the leader drove ~0.4 m/s forward
+
+
+def test_bad_arguments_give_one_line_errors(tmp_path):
+    def run(*argv):
+        return subprocess.run([sys.executable, "-m", *argv], capture_output=True, text=True, cwd=ROOT, timeout=60)
+
+    r = run("world", "--scenario", str(tmp_path / "missing.toml"), "--no-signing")
+    assert r.returncode == 2 and "scenario file not found" in r.stderr and "Traceback" not in r.stderr
+    r = run("agents.follower", "--id", "2", "--key-file", str(tmp_path / "nokey"), "--scenario", "paper_2lm")
+    assert r.returncode == 2 and "signing key file not found" in r.stderr and "Traceback" not in r.stderr
+    r = run("agents.follower", "--id", "1", "--scenario", "paper_2lm", "--no-signing")
+    assert r.returncode == 2 and "is the leader" in r.stderr
+    r = run("agents.follower", "--id", "7", "--scenario", "paper_2lm", "--no-signing")
+    assert r.returncode == 2 and "robot id 7 is not in scenario" in r.stderr
+    r = run("world", "--duration", "-1", "--no-signing")
+    assert r.returncode == 2 and "--duration must be a positive" in r.stderr
+    bad = tmp_path / "bad.toml"
+    bad.write_text(load("paper_2lm").__class__.__name__ and (ROOT / "deploy/scenarios/paper_2lm.toml").read_text()
+                   .replace("k2 = 0.15", "k2 = 0.15\nkk = 3"))
+    r = run("deploy.launch", "--scenario", str(bad), "--out", str(tmp_path / "o"))
+    assert r.returncode == 2 and "unknown key control.kk" in r.stderr
+    for mod in ("world", "agents.leader", "agents.follower", "deploy.launch", "deploy.router"):
+        r = run(mod, "--help")
+        assert r.returncode == 0 and "usage:" in r.stdout
