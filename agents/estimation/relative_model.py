@@ -141,12 +141,11 @@ def step_exact(s: FloatArray, u1: tuple[float, float], u2: tuple[float, float], 
     rho, phi, alpha = s[..., 0], s[..., 1], s[..., 2]
     c1, c2 = chord(v1, w1, dt_s), chord(v2, w2, dt_s)
     h1, h2 = 0.5 * w1 * dt_s, 0.5 * w2 * dt_s
-    a1 = alpha + h1
-    rx = rho * np.cos(phi) + c1 * np.cos(a1) - c2 * math.cos(h2)
-    ry = rho * np.sin(phi) + c1 * np.sin(a1) - c2 * math.sin(h2)
+    # r as a complex number: one exp per angle instead of a cos and a sin.
+    r = rho * np.exp(1j * phi) + (c1 * np.exp(1j * (alpha + h1)) - complex(c2 * math.cos(h2), c2 * math.sin(h2)))
     out = np.empty_like(s)
-    out[..., 0] = np.maximum(np.hypot(rx, ry), RHO_FLOOR_M)
-    out[..., 1] = wrap(np.arctan2(ry, rx) - 2.0 * h2)
+    out[..., 0] = np.maximum(np.abs(r), RHO_FLOOR_M)
+    out[..., 1] = wrap(np.angle(r) - 2.0 * h2)
     out[..., 2] = wrap(alpha + (w1 - w2) * dt_s)
     return out
 

@@ -184,17 +184,26 @@ class RelativeUKF:
         the filter carries it on. Never triggered in normal operation (then this is filterpy's
         cholesky exactly).
         """
-        try:
-            Lc = np.linalg.cholesky(self._scale * P)
-            if math.isfinite(Lc.sum()):
-                return Lc, P
-            raise np.linalg.LinAlgError("non-finite factor")
-        except np.linalg.LinAlgError:
-            Ps = 0.5 * (P + P.T)
-            w, V = np.linalg.eigh(np.nan_to_num(Ps, nan=0.0, posinf=1e6, neginf=-1e6))
-            Ps = (V * np.maximum(w, 1e-9)) @ V.T
-            self.repairs += 1
-            return np.linalg.cholesky(self._scale * Ps), Ps
+        s = self._scale
+        (a00, _, _), (a10, a11, _), (a20, a21, a22) = P.tolist()
+        # 3 x 3 Cholesky of s P (lower triangle, as LAPACK's potrf reads it) in scalar floats:
+        # a third of the cost of np.linalg.cholesky at this size.
+        d0 = s * a00
+        if d0 > 0.0:
+            l00 = math.sqrt(d0)
+            l10, l20 = s * a10 / l00, s * a20 / l00
+            d1 = s * a11 - l10 * l10
+            if d1 > 0.0:
+                l11 = math.sqrt(d1)
+                l21 = (s * a21 - l20 * l10) / l11
+                d2 = s * a22 - l20 * l20 - l21 * l21
+                if d2 > 0.0 and math.isfinite(d2):
+                    return np.array([[l00, 0.0, 0.0], [l10, l11, 0.0], [l20, l21, math.sqrt(d2)]]), P
+        Ps = 0.5 * (P + P.T)
+        w, V = np.linalg.eigh(np.nan_to_num(Ps, nan=0.0, posinf=1e6, neginf=-1e6))
+        Ps = (V * np.maximum(w, 1e-9)) @ V.T
+        self.repairs += 1
+        return np.linalg.cholesky(self._scale * Ps), Ps
 
     def sigma_points(self, x: FloatArray, P: FloatArray) -> FloatArray:
         """(2n+1, n) Merwe points [x, x + U_k, x - U_k], U = upper Cholesky of (n + lambda) P."""
@@ -237,7 +246,11 @@ class RelativeUKF:
         dx = sf - self._x
         dx[:, 1:] = wrap(dx[:, 1:])
         Pxz = (dx.T * self.Wc) @ e
-        K = Pxz @ np.linalg.inv(S)
+        # S^-1 of the 2 x 2 innovation covariance in closed form (np.linalg.inv costs ~5 us here).
+        a, b, c, d = S[0, 0], S[0, 1], S[1, 0], S[1, 1]
+        det = a * d - b * c
+        Si = np.array([[d, -b], [-c, a]]) / det
+        K = Pxz @ Si
         y = wrap(z - zp)
         self._x = state_add(self._x, K @ y)
         self._P = self._P - K @ S @ K.T

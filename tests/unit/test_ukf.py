@@ -117,3 +117,15 @@ def test_bad_shapes():
         f.update(np.zeros(3))
     with pytest.raises(ValueError, match=r"u1 must have shape \(2,\)"):
         f.predict((1.0,), (0.0, 0.0), 0.01)
+
+
+def test_indefinite_covariance_is_repaired():
+    f = RelativeUKF(UKFParams(), np.array([0.45, 0.5, 0.0]), np.diag([0.01, 0.01, 0.01]))
+    assert f.repairs == 0
+    f._P = np.array([[0.01, 0.02, 0.0], [0.02, 0.01, 0.0], [0.0, 0.0, 0.01]])  # eigenvalue -0.01
+    f.predict((0.4, 0.0), (0.4, 0.0), 0.01)
+    assert f.repairs >= 1
+    assert np.linalg.eigvalsh(f.P).min() > 0 and np.isfinite(f.x).all()
+    f._P = np.full((3, 3), np.nan)
+    f.predict((0.4, 0.0), (0.4, 0.0), 0.01)
+    assert np.isfinite(f.P).all() and np.isfinite(f.x).all()
