@@ -1,0 +1,276 @@
+"""Report of a run from its MCAP log alone: figures (PNG) and ``metrics.json``.
+
+    python -m deploy.report run.mcap --out DIR
+
+The run is rebuilt with :func:`deploy.logread.load_run` (the same RunResult the in-process runner
+returns), so :func:`deploy.metrics.run_metrics` and the paper figures (:mod:`deploy.figures`) give
+the same numbers as the in-process reproduction of the same seed. The report adds:
+
+- ``bus``: ticks, missed_deadlines (the world's last AGENT_STATUS), frames per key, lost (MAVLink
+  sequence gaps), rejected (the recorder's decoder), recorder drops, tick->command latency
+  p50/p99 from the recorder's receive times, liveliness events (:func:`deploy.logread.bus_health`);
+- ``log``: the file, whether it was finished (summary present), the run/versions metadata.
+
+Figures: ``paths.png``, ``leader_errors.png``, ``formation_errors.png``, ``estimation_errors.png``
+(follower rho/phi/alpha estimate minus truth), ``observability.png`` (POSE_ESTIMATE.observability_sv),
+``bus_health.png`` (latency, frames/losses/rejects per key), and the paper's ``fig5_leader.png``
+and ``fig6_formation.png``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import sys
+from pathlib import Path
+from typing import Any
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from deploy.logread import LogData, LogError, bus_health, load_log, run_from_log  # noqa: E402
+from deploy.sim import RunResult  # noqa: E402
+from protocol import keys  # noqa: E402
+
+log = logging.getLogger("report")
+
+__all__ = ["make_report", "main"]
+
+
+def _wrap(a: np.ndarray) -> np.ndarray:
+    return (np.asarray(a) + np.pi) % (2 * np.pi) - np.pi
+
+
+def _clean(d: Any) -> Any:
+    """JSON-ready: NaN/inf as strings, numpy scalars as Python numbers."""
+    if isinstance(d, dict):
+        return {str(k): _clean(v) for k, v in d.items()}
+    if isinstance(d, (list, tuple)):
+        return [_clean(v) for v in d]
+    if isinstance(d, np.generic):
+        d = d.item()
+    if isinstance(d, float) and not math.isfinite(d):
+        return str(d)
+    return d
+
+
+def _save(fig: Any, path: Path) -> str:
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path.name
+
+
+# --------------------------------------------------------------------------- figures
+
+
+def fig_paths(run: RunResult, out: Path) -> str:
+    sc = run.scenario
+    fig, ax = plt.subplots(figsize=(8, 7))
+    for i, rid in enumerate(run.ids):
+        p = run.poses[:, i]
+        ax.plot(p[:, 0], p[:, 1], lw=1.8 if rid == sc.leader_robot.id else 1.2, label=f"R{rid} true")
+        ax.plot(p[0, 0], p[0, 1], "o", color=ax.lines[-1].get_color(), ms=4)
+    ax.plot(run.leader_mean[:, 0], run.leader_mean[:, 1], "k--", lw=1, label=f"R{sc.leader_robot.id} PF estimate")
+    for lm in sc.landmarks:
+        ax.plot(lm.x_m, lm.y_m, "k^", ms=9)
+        ax.annotate(f"L{lm.id}", (lm.x_m, lm.y_m), textcoords="offset points", xytext=(5, 5))
+    ax.set(title=f"Paths ({sc.name}, seed {sc.seed})", xlabel="x (m)", ylabel="y (m)", aspect="equal")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    return _save(fig, out / "paths.png")
+
+
+def fig_leader_errors(run: RunResult, out: Path) -> str:
+    li = run.ids.index(run.scenario.leader_robot.id)
+    true = run.poses[:-1, li]
+    e = run.leader_mean - true
+    e[:, 2] = _wrap(e[:, 2])
+    sd = np.sqrt(np.maximum(np.stack([run.leader_cov[:, i, i] for i in range(3)], axis=1), 0.0))
+    fig, ax = plt.subplots(3, 1, figsize=(9, 8), sharex=True)
+    for i, (name, unit) in enumerate((("x", "m"), ("y", "m"), ("theta", "rad"))):
+        ax[i].plot(run.t_s, e[:, i], lw=1, label=f"{name} error")
+        ax[i].fill_between(run.t_s, -3 * sd[:, i], 3 * sd[:, i], alpha=0.2, label="+-3 sigma (PF)")
+        ax[i].set(ylabel=f"{name} ({unit})")
+        ax[i].grid(alpha=0.3)
+        ax[i].legend(fontsize=8, loc="upper right")
+    ax[0].set_title("Leader estimation error (PF mean - truth)")
+    ax[-1].set(xlabel="t (s)")
+    return _save(fig, out / "leader_errors.png")
+
+
+def fig_formation_errors(run: RunResult, out: Path) -> str:
+    sc = run.scenario
+    fig, ax = plt.subplots(2, 1, figsize=(9, 6), sharex=True)
+    for j, fid in enumerate(run.follower_ids):
+        spec = sc.robot(fid)
+        ax[0].plot(run.t_s, run.follower_true[:, j, 0] - spec.rho_des_m, lw=1, label=f"R{fid}")
+        ax[1].plot(run.t_s, _wrap(run.follower_true[:, j, 1] - spec.phi_des_rad), lw=1, label=f"R{fid}")
+    ax[0].set(title="Formation error (true - desired)", ylabel="rho - rho_des (m)")
+    ax[1].set(xlabel="t (s)", ylabel="phi - phi_des (rad)")
+    for a in ax:
+        a.grid(alpha=0.3)
+        a.legend(fontsize=8)
+    return _save(fig, out / "formation_errors.png")
+
+
+def fig_estimation_errors(run: RunResult, out: Path) -> str:
+    fig, ax = plt.subplots(3, 1, figsize=(9, 8), sharex=True)
+    err = run.follower_s - run.follower_true
+    err[:, :, 1:] = _wrap(err[:, :, 1:])
+    for j, fid in enumerate(run.follower_ids):
+        for i in range(3):
+            ax[i].plot(run.t_s, err[:, j, i], lw=1, label=f"R{fid}")
+    for i, name in enumerate(("rho (m)", "phi (rad)", "alpha (rad)")):
+        ax[i].set(ylabel=f"{name} error")
+        ax[i].grid(alpha=0.3)
+        ax[i].legend(fontsize=8)
+    ax[0].set_title("Follower UKF estimation error (estimate - truth)")
+    ax[-1].set(xlabel="t (s)")
+    return _save(fig, out / "estimation_errors.png")
+
+
+def fig_observability(run: RunResult, out: Path) -> str:
+    fig, ax = plt.subplots(2, 1, figsize=(9, 5), sharex=True)
+    ax[0].plot(run.t_s, run.leader_obs_sv, lw=1)
+    ax[0].set(title="Leader observability index (POSE_ESTIMATE.observability_sv)", ylabel="smallest sv")
+    ax[1].plot(run.t_s, run.leader_n_eff, lw=1, color="tab:green")
+    ax[1].set(xlabel="t (s)", ylabel="PF effective sample size")
+    for a in ax:
+        a.grid(alpha=0.3)
+    return _save(fig, out / "observability.png")
+
+
+def fig_bus(logd: LogData, bus: dict[str, Any], out: Path, swarm: str) -> str:
+    fig, ax = plt.subplots(1, 2, figsize=(15, 6))
+    tick_ns: dict[int, int] = {}
+    for f in logd.frames.get(keys.tick(swarm), ()):
+        tick_ns.setdefault(getattr(f.msg, "step", -1), f.log_ns)
+    for key, frames in sorted(logd.of_kind(keys.TOPIC_CMD).items()):
+        ks, lat = [], []
+        for f in frames:
+            k = getattr(f.msg, "step", None)
+            if k in tick_ns:
+                ks.append(k)
+                lat.append((f.log_ns - tick_ns[k]) / 1e3)
+        if ks:
+            ax[0].plot(ks, lat, ".", ms=2, label=f"R{keys.parse(key).sysid}")
+    lt = bus["latency_tick_to_cmd_us"]
+    ax[0].set(title=f"tick -> command latency at the recorder (p50 {lt['p50']:.0f} us, p99 {lt['p99']:.0f} us)",
+              xlabel="step", ylabel="us")
+    ax[0].set_yscale("log")
+    ax[0].grid(alpha=0.3)
+    ax[0].legend(fontsize=8, markerscale=4)
+    names = list(bus["frames"])
+    y = np.arange(len(names))
+    ax[1].barh(y, [bus["frames"][k] for k in names], color="tab:blue", label="frames")
+    lost = [bus["lost_by_key"].get(k, {}).get("lost", 0) for k in names]
+    rej = [sum(bus["rejected_by_key"].get(k, {}).values()) for k in names]
+    ax[1].barh(y, lost, color="tab:red", label="lost (seq gaps)")
+    ax[1].barh(y, rej, left=lost, color="tab:orange", label="rejected")
+    ax[1].set_yticks(y, [n.split("/", 2)[-1] for n in names], fontsize=7)
+    ax[1].set_xscale("symlog")
+    ax[1].set(title=f"frames per key: {bus['frames_total']} total, lost {bus['lost']}, rejected {bus['rejected']}, "
+                    f"missed deadlines {bus['missed_deadlines']}")
+    ax[1].legend(fontsize=8)
+    return _save(fig, out / "bus_health.png")
+
+
+# --------------------------------------------------------------------------- report
+
+
+def make_report(mcap_path: str | Path, out_dir: str | Path) -> dict[str, Any]:
+    """Rebuild the run from ``mcap_path``, write the figures and ``metrics.json`` in ``out_dir``.
+
+    Returns the metrics dict (JSON-ready): :func:`deploy.metrics.run_metrics` of the rebuilt run,
+    plus ``bus``, ``log`` and ``figures``. A log without truth or scenario (e.g. a bus capture of
+    something else) still gets the ``bus`` section; ``run_error`` then says why there is no run.
+    """
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    logd = load_log(mcap_path)
+    figs: list[str] = []
+    metrics: dict[str, Any] = {}
+    run: RunResult | None = None
+    try:
+        run = run_from_log(logd)
+    except (LogError, ValueError, KeyError) as e:
+        metrics["run_error"] = str(e)
+    sc = run.scenario if run is not None else None
+    bus = bus_health(logd, sc)
+    swarm = sc.bus.swarm if sc is not None else (logd.swarm() or "formation")
+    if run is not None:
+        from deploy.metrics import run_metrics
+
+        metrics.update(run_metrics(run))
+        for fn in (fig_paths, fig_leader_errors, fig_formation_errors, fig_estimation_errors, fig_observability):
+            try:
+                figs.append(fn(run, out))
+            except Exception as e:  # a figure must not cost the numbers
+                log.warning("figure %s failed: %s", fn.__name__, e)
+        try:
+            from deploy import figures
+
+            figs.append(Path(figures.plot_leader({str(len(sc.landmarks)): [run]}, out / "fig5_leader.png",
+                                                 title=f"{sc.name} (from the log)")).name)
+            if run.follower_ids:
+                figs.append(Path(figures.plot_formation(run, out / "fig6_formation.png",
+                                                        title=f"{sc.name} (from the log)")).name)
+        except Exception as e:
+            log.warning("paper figures failed: %s", e)
+    try:
+        figs.append(fig_bus(logd, bus, out, swarm))
+    except Exception as e:
+        log.warning("bus figure failed: %s", e)
+    metrics["bus"] = bus
+    md = logd.metadata
+    metrics["log"] = {
+        "path": str(mcap_path),
+        "complete": logd.complete,
+        "error": logd.error,
+        "run": md.get("run", {}),
+        "versions": md.get("versions", {}),
+        "launcher": md.get("launcher", {}),
+        "recovery": md.get("recovery", {}),
+        "scenario_source": md.get("scenario", {}).get("source"),
+    }
+    metrics["figures"] = figs
+    metrics = _clean(metrics)
+    (out / "metrics.json").write_text(json.dumps(metrics, indent=1))
+    return metrics
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m deploy.report", description=__doc__.split("\n\n")[0],
+                                epilog=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("mcap", help="the run's MCAP log (finished, or cut: then what was written is used)")
+    p.add_argument("--out", required=True, metavar="DIR", help="directory for the PNGs and metrics.json")
+    p.add_argument("--log-level", default="WARNING", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
+    args = p.parse_args(argv)
+    logging.basicConfig(level=getattr(logging, args.log_level), stream=sys.stderr,
+                        format="%(asctime)s report %(levelname)s %(message)s")
+    if not Path(args.mcap).is_file():
+        print(f"error: no such file: {args.mcap}", file=sys.stderr)
+        return 2
+    m = make_report(args.mcap, args.out)
+    b = m["bus"]
+    print(f"wrote {len(m['figures'])} figures and metrics.json to {args.out}")
+    if "run_error" in m:
+        print(f"no run in the log: {m['run_error']}")
+    else:
+        f = m.get("formation", {})
+        print(f"leader rmse_xy {m['leader']['rmse_xy_m']} m; formation rmse_rho {f.get('rmse_rho_m')} m, "
+              f"rmse_phi {f.get('rmse_phi_rad')} rad")
+    print(f"bus: {b['frames_total']} frames, {b['ticks']} ticks, lost {b['lost']}, rejected {b['rejected']}, "
+          f"missed deadlines {b['missed_deadlines']}, latency p50 {b['latency_tick_to_cmd_us']['p50']} us "
+          f"p99 {b['latency_tick_to_cmd_us']['p99']} us")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
