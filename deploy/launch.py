@@ -227,8 +227,11 @@ class Launcher:
                             bar.update(rx.msg.step + 1 - done_steps)
                             done_steps = rx.msg.step + 1
                     for c in self.children:
-                        if c is not world and c.poll() is not None:
-                            # Nothing may end before the world has finished the run.
+                        if c is world or c.poll() is None:
+                            continue
+                        # A robot exits 0 only once it has seen the world's STOPPED status; anything
+                        # else ending before the world is a failure.
+                        if c.returncode != 0 or c.name in ("router", "recorder"):
                             self._report_death(c, f"exited with code {c.returncode} before the world finished")
                             return 1
                     if world.poll() is not None:
