@@ -197,9 +197,14 @@ class Launcher:
                  self.endpoint, self.out)
         rc = self.supervise(t0)
         self.finish_recorder()
-        if rc == 0 and not self.args.no_report:
-            rc = self.report(time.monotonic() - t0)
+        wall = time.monotonic() - t0
         self.stop_all()
+        if rc == 0 and any(c.returncode != 0 for c in self.children):
+            bad = {c.name: c.returncode for c in self.children if c.returncode != 0}
+            log.error("processes did not stop cleanly: %s", bad)
+            rc = 1
+        if rc == 0 and not self.args.no_report:
+            rc = self.report(wall)
         return rc
 
     def supervise(self, t0: float) -> int:
