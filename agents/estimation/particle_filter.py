@@ -46,6 +46,13 @@ BoolArray = NDArray[np.bool_]
 
 __all__ = ["BearingParticleFilter"]
 
+_TWO_PI = 2.0 * math.pi
+
+
+def _wrap_fast(a: FloatArray) -> FloatArray:
+    """Wrap residuals to [-pi, pi] with one rint (cheaper than a float modulo)."""
+    return a - _TWO_PI * np.rint(a * (1.0 / _TWO_PI))
+
 Proposal = Literal["bootstrap", "linearized", "gaussian_sum"]
 
 
@@ -104,6 +111,7 @@ class BearingParticleFilter:
         self.particles: FloatArray = mean0 + math.sqrt(split) * std0 * rng.standard_normal((self.n, 3))
         self.particles[:, 2] = wrap(self.particles[:, 2])
         self.weights: FloatArray = np.full(self.n, 1.0 / self.n)
+        self._logw: FloatArray = np.zeros(self.n)  # log weights up to a constant (max 0 after update)
         self._noise_pending = False
         self.n_eff: float = float(self.n)
         self.resample_count = 0
@@ -118,10 +126,15 @@ class BearingParticleFilter:
             mean, _ = self._moments(self.particles, self.weights)
             F = motion_jacobian(mean, v, w, dt_s)
             self.P = F @ self.P @ F.T + np.diag(self.q_var)
-            step_many(self.particles, v, w, dt_s, out=self.particles)
-            return
-        step_many(self.particles, v, w, dt_s, out=self.particles)
-        self._noise_pending = True
+        # f(x, u) in place; headings are left unwrapped here (every later use wraps them).
+        x = self.particles
+        dth = w * dt_s
+        chord = v * dt_s if abs(dth) < 1e-9 else 2.0 * v / w * math.sin(dth / 2.0)
+        mid = x[:, 2] + dth / 2.0
+        x[:, 0] += chord * np.cos(mid)
+        x[:, 1] += chord * np.sin(mid)
+        x[:, 2] += dth
+        self._noise_pending = self.proposal != "gaussian_sum"
 
     def update(self, z_rad: FloatArray, valid: BoolArray | None = None) -> None:
         """Weight (and, for the linearised proposal, move) particles with bearings z (K,) rad.
@@ -150,12 +163,15 @@ class BearingParticleFilter:
         else:
             self._apply_pending_noise()
             pred = np.arctan2(lm[None, :, 1] - self.particles[:, 1:2], lm[None, :, 0] - self.particles[:, 0:1])
-            nu = wrap(zv[None, :] - pred + self.particles[:, 2:3])
+            nu = _wrap_fast(zv[None, :] - pred + self.particles[:, 2:3])
             loglik = (-0.5 / self.r_var) * np.einsum("ij,ij->i", nu, nu)
-        logw = np.log(self.weights) + loglik
+        logw = self._logw + loglik
         logw -= logw.max()
         w = np.exp(logw)
-        w /= w.sum()
+        total = w.sum()
+        w /= total
+        logw -= math.log(total)
+        self._logw = logw
         self.weights = w
         self.n_eff = float(1.0 / np.dot(w, w))
         if self.n_eff < self.ess_ratio * self.n:
@@ -164,7 +180,6 @@ class BearingParticleFilter:
     def _apply_pending_noise(self) -> None:
         if self._noise_pending:
             self.particles += self.q_std * self.rng.standard_normal((self.n, 3))
-            self.particles[:, 2] = wrap(self.particles[:, 2])
             self._noise_pending = False
 
     def _linearized_move(self, z: FloatArray, lm: FloatArray) -> FloatArray:
@@ -174,7 +189,7 @@ class BearingParticleFilter:
         dx = lm[None, :, 0] - m[:, 0:1]  # (N, K)
         dy = lm[None, :, 1] - m[:, 1:2]
         r2 = dx * dx + dy * dy
-        nu = wrap(z[None, :] - np.arctan2(dy, dx) + m[:, 2:3])  # (N, K)
+        nu = _wrap_fast(z[None, :] - np.arctan2(dy, dx) + m[:, 2:3])  # (N, K)
         # H rows [dy/r2, -dx/r2, -1];  HQ = H * q  (N, K, 3)
         hx, hy = dy / r2, -dx / r2
         qx, qy, qt = self.q_var
@@ -211,7 +226,7 @@ class BearingParticleFilter:
         # x = m + q + Q H^T coef
         m[:, 0] += q[:, 0] + qx * np.einsum("ij,ij->i", hx, coef)
         m[:, 1] += q[:, 1] + qy * np.einsum("ij,ij->i", hy, coef)
-        m[:, 2] = wrap(m[:, 2] + q[:, 2] - qt * coef.sum(axis=1))
+        m[:, 2] += q[:, 2] - qt * coef.sum(axis=1)
         self._noise_pending = False
         return -0.5 * (quad + logdet)
 
@@ -223,7 +238,7 @@ class BearingParticleFilter:
         dx = lm[None, :, 0] - m[:, 0:1]
         dy = lm[None, :, 1] - m[:, 1:2]
         r2 = dx * dx + dy * dy
-        nu = wrap(z[None, :] - np.arctan2(dy, dx) + m[:, 2:3])  # (N, K)
+        nu = _wrap_fast(z[None, :] - np.arctan2(dy, dx) + m[:, 2:3])  # (N, K)
         H = np.stack((dy / r2, -dx / r2, -np.ones_like(r2)), axis=2)  # (N, K, 3)
         HP = H @ self.P  # (N, K, 3)
         S = np.einsum("nki,nji->nkj", HP, H)
@@ -242,7 +257,6 @@ class BearingParticleFilter:
             logdet = np.linalg.slogdet(S)[1]
         b = np.einsum("nkj,nj->nk", Si, nu)  # S^-1 nu
         m += np.einsum("nki,nk->ni", HP, b)  # x += P H^T S^-1 nu
-        m[:, 2] = wrap(m[:, 2])
         Hm = bearing_jacobian(mean_prior, lm)
         Sm = Hm @ self.P @ Hm.T + self.r_var * np.eye(kk)
         G = np.linalg.solve(Sm, Hm @ self.P).T
@@ -257,12 +271,15 @@ class BearingParticleFilter:
         idx = systematic_resample(self.weights, self.rng)
         self.particles = self.particles[idx]
         self.weights = np.full(self.n, 1.0 / self.n)
+        self._logw = np.zeros(self.n)
         self.resample_count += 1
         if not (self.preserve_moments or self.jitter_bandwidth > 0.0):
+            self.particles[:, 2] = wrap(self.particles[:, 2])
             return
         try:
             L_pre = np.linalg.cholesky(cov_pre)
         except np.linalg.LinAlgError:
+            self.particles[:, 2] = wrap(self.particles[:, 2])
             return
         if self.preserve_moments:
             # Undo the resampling's loss of spread ("genetic drift"): map the resampled cloud's sample
