@@ -99,9 +99,9 @@ class FormationController:
 
     def terms(self, s: FloatArray, u1: tuple[float, float]) -> ControlTerms:
         """Evaluate the law at estimate s = [rho, phi, alpha] (3,) with leader input u1 = (v1, w1)."""
-        if len(s) != 3:
+        if np.shape(s) != (3,):
             raise ValueError(f"s must have shape (3,), got {np.shape(s)}")
-        if len(u1) != 2:
+        if np.shape(u1) != (2,):
             raise ValueError(f"u1 must have shape (2,) (v1, w1), got {np.shape(u1)}")
         p = self.params
         rho = float(s[0])

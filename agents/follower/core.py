@@ -65,7 +65,7 @@ class FollowerCore:
              leader_cmd: tuple[float, float]) -> FollowerOutput:
         """Advance to step `step` with the measurement (phi_rad, alpha_rad, valid) of that step and
         the leader's command of step-1; returns this step's command and estimate."""
-        if len(leader_cmd) != 2:
+        if np.shape(leader_cmd) != (2,):
             raise ValueError(f"leader_cmd must have shape (2,) (v_mps, w_radps), got {np.shape(leader_cmd)}")
         u1 = (float(leader_cmd[0]), float(leader_cmd[1]))
         meas_ok = bool(valid) and math.isfinite(phi_rad) and math.isfinite(alpha_rad)
