@@ -10,8 +10,9 @@ Sources (only frames the recorder accepted; rejected ones are listed on ``_recor
 
 - poses[k]            TRUE_POSE (step k, robot_id) on ``truth/<id>``; k = n is the final state
 - commands[k]         UNICYCLE_COMMAND step k on ``<id>/cmd`` (sent by robot id)
-- leader_mean/cov/..  POSE_ESTIMATE step k on the leader's ``estimate`` (covariance: float32 on
-                      the wire, so it matches the in-process run to float32 precision only)
+- leader_mean/cov/..  POSE_ESTIMATE step k on the leader's ``estimate`` (covariance, n_eff and
+                      observability_sv are float32 on the wire, so they match the in-process
+                      run to float32 precision only; the mean is float64, exact)
 - leader_bearings     LANDMARK_BEARING on the leader's ``bearing`` (NaN where not valid)
 - follower_s/P        RELATIVE_STATE_ESTIMATE on each follower's ``estimate``
 - follower_meas       RELATIVE_OBSERVATION on each follower's ``relobs``
