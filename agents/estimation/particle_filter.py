@@ -123,8 +123,7 @@ class BearingParticleFilter:
             raise ValueError(f"predict needs finite v, w and dt_s > 0, got v={v}, w={w}, dt_s={dt_s}")
         self._apply_pending_noise()
         if self.proposal == "gaussian_sum":
-            mean, _ = self._moments(self.particles, self.weights)
-            F = motion_jacobian(mean, v, w, dt_s)
+            F = motion_jacobian(self._mean(self.particles, self.weights), v, w, dt_s)
             self.P = F @ self.P @ F.T + np.diag(self.q_var)
         # f(x, u) in place; headings are left unwrapped here (every later use wraps them).
         x = self.particles
@@ -231,38 +230,53 @@ class BearingParticleFilter:
         return -0.5 * (quad + logdet)
 
     def _kernel_update(self, z: FloatArray, lm: FloatArray) -> FloatArray:
-        """Gaussian-sum update: EKF step of every kernel mean with the shared P; returns log N(nu; 0, S_i)."""
+        """Gaussian-sum update: EKF step of every kernel mean with the shared P; returns log N(nu; 0, S_i).
+
+        Per particle i and landmark k: h_ik = [a, b, -1] (a = dy/r^2, b = -dx/r^2), (P h^T)_ik = hp,
+        S_i = [hp_ik . h_ij] + R, x_i += sum_k hp_ik (S_i^-1 nu_i)_k. Written element-wise (no einsum).
+        """
         m = self.particles
         kk = lm.shape[0]
-        mean_prior, _ = self._moments(m, self.weights)
+        mean_prior = self._mean(m, self.weights)
         dx = lm[None, :, 0] - m[:, 0:1]
         dy = lm[None, :, 1] - m[:, 1:2]
         r2 = dx * dx + dy * dy
         nu = _wrap_fast(z[None, :] - np.arctan2(dy, dx) + m[:, 2:3])  # (N, K)
-        H = np.stack((dy / r2, -dx / r2, -np.ones_like(r2)), axis=2)  # (N, K, 3)
-        HP = H @ self.P  # (N, K, 3)
-        S = np.einsum("nki,nji->nkj", HP, H)
-        S[:, np.arange(kk), np.arange(kk)] += self.r_var
+        a, b = dy / r2, -dx / r2
+        P = self.P
+        hp0 = a * P[0, 0] + b * P[1, 0] - P[2, 0]
+        hp1 = a * P[0, 1] + b * P[1, 1] - P[2, 1]
+        hp2 = a * P[0, 2] + b * P[1, 2] - P[2, 2]
         if kk == 1:
-            Si = 1.0 / S
-            logdet = np.log(S[:, 0, 0])
+            s = hp0[:, 0] * a[:, 0] + hp1[:, 0] * b[:, 0] - hp2[:, 0] + self.r_var
+            c = (nu[:, 0] / s)[:, None]
+            quad = nu[:, 0] * c[:, 0]
+            logdet = np.log(s)
         elif kk == 2:
-            det = S[:, 0, 0] * S[:, 1, 1] - S[:, 0, 1] * S[:, 1, 0]
-            Si = np.empty_like(S)
-            Si[:, 0, 0], Si[:, 1, 1] = S[:, 1, 1] / det, S[:, 0, 0] / det
-            Si[:, 0, 1], Si[:, 1, 0] = -S[:, 0, 1] / det, -S[:, 1, 0] / det
+            s00 = hp0[:, 0] * a[:, 0] + hp1[:, 0] * b[:, 0] - hp2[:, 0] + self.r_var
+            s11 = hp0[:, 1] * a[:, 1] + hp1[:, 1] * b[:, 1] - hp2[:, 1] + self.r_var
+            s01 = hp0[:, 0] * a[:, 1] + hp1[:, 0] * b[:, 1] - hp2[:, 0]
+            det = s00 * s11 - s01 * s01
+            c = np.empty_like(nu)
+            c[:, 0] = (s11 * nu[:, 0] - s01 * nu[:, 1]) / det
+            c[:, 1] = (s00 * nu[:, 1] - s01 * nu[:, 0]) / det
+            quad = nu[:, 0] * c[:, 0] + nu[:, 1] * c[:, 1]
             logdet = np.log(det)
         else:
-            Si = np.linalg.inv(S)
+            S = hp0[:, :, None] * a[:, None, :] + hp1[:, :, None] * b[:, None, :] - hp2[:, :, None]
+            S[:, np.arange(kk), np.arange(kk)] += self.r_var
+            c = np.linalg.solve(S, nu[:, :, None])[:, :, 0]
+            quad = np.einsum("nk,nk->n", nu, c)
             logdet = np.linalg.slogdet(S)[1]
-        b = np.einsum("nkj,nj->nk", Si, nu)  # S^-1 nu
-        m += np.einsum("nki,nk->ni", HP, b)  # x += P H^T S^-1 nu
+        m[:, 0] += (hp0 * c).sum(axis=1)
+        m[:, 1] += (hp1 * c).sum(axis=1)
+        m[:, 2] += (hp2 * c).sum(axis=1)
         Hm = bearing_jacobian(mean_prior, lm)
-        Sm = Hm @ self.P @ Hm.T + self.r_var * np.eye(kk)
-        G = np.linalg.solve(Sm, Hm @ self.P).T
+        Sm = Hm @ P @ Hm.T + self.r_var * np.eye(kk)
+        G = np.linalg.solve(Sm, Hm @ P).T
         IKH = np.eye(3) - G @ Hm
-        self.P = IKH @ self.P @ IKH.T + self.r_var * (G @ G.T)
-        return -0.5 * (np.einsum("nk,nk->n", nu, b) + logdet)
+        self.P = IKH @ P @ IKH.T + self.r_var * (G @ G.T)
+        return -0.5 * (quad + logdet)
 
     def _resample(self) -> None:
         """Systematic resampling, then (optionally) moment restoration and kernel jitter."""
@@ -303,6 +317,12 @@ class BearingParticleFilter:
         self.particles[:, 2] = wrap(self.particles[:, 2])
 
     # ---- read-out -------------------------------------------------------------------------------
+    @staticmethod
+    def _mean(x: FloatArray, w: FloatArray) -> FloatArray:
+        s, c = w @ np.sin(x[:, 2]), w @ np.cos(x[:, 2])
+        xy = w @ x[:, :2]
+        return np.array([xy[0], xy[1], math.atan2(s, c)])
+
     @staticmethod
     def _moments(x: FloatArray, w: FloatArray) -> tuple[FloatArray, FloatArray]:
         mean = np.empty(3)
