@@ -99,7 +99,9 @@ def _noise_free(sc: Scenario) -> Scenario:
 
 @pytest.fixture(scope="module")
 def paper_loop():
-    sc = _noise_free(load("paper_2lm"))
+    """The shipped paper scenario, world process noise (0.0002 per step) and sensor noise on."""
+    sc = load("paper_2lm")
+    assert sc.world.process_std != (0.0, 0.0, 0.0)
     return sc, run_closed_loop(sc)
 
 
@@ -113,18 +115,21 @@ def test_rho_within_5cm_within_5s(paper_loop):
 
 def test_paper_rho0_guesses_miss_the_5s_target():
     """Documents the observability limit: with the paper's s(0) ranges (0.4474, 0.4360, 0.4126 m
-    against true 0.18, 0.35, 0.20 m) and the paper's P = 1.13, R2's range error does not settle
-    before the turn at t = 9 s, because the formation moves rigidly (no motion across the line of
-    sight). The shipped scenario therefore starts the filter from the Eq. 38 placement."""
+    against true 0.18, 0.35, 0.20 m) and the paper's P = 1.13, some follower's range error does not
+    settle within 5 s, because the formation moves rigidly on the straight run (little motion across
+    the line of sight). The shipped scenario therefore starts the filter from the Eq. 38 placement."""
     import dataclasses
     sc = _noise_free(load("paper_2lm"))
     guesses = {2: 0.4474, 3: 0.4360, 4: 0.4126}
     robots = tuple(dataclasses.replace(r, rho0_guess_m=guesses.get(r.id, r.rho0_guess_m)) for r in sc.robots)
     sc = sc.replace(robots=robots, ukf=dataclasses.replace(sc.ukf, p0=(1.13, 1.13, 1.13)))
     lp = run_closed_loop(sc)
-    j = lp.fids.index(2)
-    window = (lp.t >= 5.0) & (lp.t < 9.0)
-    assert np.abs(lp.true[window, j, 0] - sc.robot(2).rho_des_m).min() > 0.05
+    settle = []
+    for j, f in enumerate(lp.fids):
+        err = np.abs(lp.true[:, j, 0] - sc.robot(f).rho_des_m)
+        bad = np.nonzero(err > 0.05)[0]
+        settle.append(lp.t[bad[-1] + 1] if bad.size and bad[-1] + 1 < len(lp.t) else (0.0 if not bad.size else np.inf))
+    assert max(settle) > 5.0, f"settle times {settle}: the paper's guesses now meet 5 s (update the docs)"
 
 
 def test_forward_only_and_within_limits(paper_loop):
