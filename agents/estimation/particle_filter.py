@@ -5,28 +5,42 @@ State x = [p_x, p_y, theta] (m, m, rad); model of agents/estimation/leader_model
     x_{k+1} = f(x_k, u_k) + q_k,  q_k ~ N(0, Q),  Q = diag(process_std^2)       (per step)
     z_k     = h(x_k) + r_k,       r_k ~ N(0, R),  R = bearing_std^2 I_K           (K landmarks)
 
-Particles X (N, 3), normalised weights w (N,). Each step:
+Particles x_i (N of them; ``particles`` is an (N, 3) view of a (3, N) structure-of-arrays store, so
+every per-component operation runs on contiguous memory), normalised weights w (N,). Each step:
 
-1. ``predict(v, w, dt_s)``: X <- f(X, u). The process noise is drawn when the step's proposal is
-   known: at the next ``update`` (or at the next ``predict``/``estimate`` if no update came).
-2. ``update(z_rad (K,), valid (K,))`` with the chosen proposal q(x_k | x_{k-1}, z_k):
+1. ``predict(v, w, dt_s)``: x_i <- f(x_i, u). For the sampling proposals the process noise is drawn
+   when the step's proposal is known: at the next ``update`` (or ``predict``/``estimate``).
+2. ``update(z_rad (K,), valid (K,))`` with one of three proposals:
 
-   * ``"bootstrap"``: x_k = f(x_{k-1}) + q_k,  w *= N(wrap(z - h(x_k)); 0, R).
-   * ``"linearized"`` (default; Doucet, Godsill, Andrieu 2000, "optimal proposal with local
-     linearisation"): per particle, m = f(x_{k-1}), H = dh/dx(m) (K, 3), S = H Q H^T + R,
-     G = Q H^T S^{-1}, nu = wrap(z - h(m)). Sample from N(m + G nu, (I - G H) Q) by the
-     perturbed-observation identity x = m + q + G (nu - H q - r), q ~ N(0, Q), r ~ N(0, R)
-     (exact for the linearised model, no Cholesky per particle), and weight by the predictive
-     likelihood  w *= N(nu; 0, S)  (Eq. 22-24 of that paper).
+   * ``"bootstrap"``: x_i = f(x_i) + q_i,  w_i *= N(wrap(z - h(x_i)); 0, R).
+   * ``"linearized"`` (Doucet, Godsill, Andrieu 2000, optimal proposal with local linearisation):
+     per particle m = f(x_i), H = dh/dx(m) (K, 3), S = H Q H^T + R, G = Q H^T S^-1,
+     nu = wrap(z - h(m)); sample N(m + G nu, (I - G H) Q) by the perturbed-observation identity
+     x = m + q + G (nu - H q - r), q ~ N(0, Q), r ~ N(0, R) (exact for the linearised model, no
+     Cholesky per particle), and weight by the predictive likelihood w_i *= N(nu; 0, S).
+   * ``"gaussian_sum"`` (default; Gaussian-sum particle filter, Kotecha & Djuric 2003, with a
+     shared kernel covariance): particle i is the mean of a kernel N(x_i, P). The prior
+     N(m0, P0) is split into particle spread s P0 and kernel (1 - s) P0 (s = ``prior_split``).
+     predict: x_i <- f(x_i), P <- F P F^T + Q (F at the weighted mean);
+     update: each kernel takes the EKF step with its own H_i, S_i = H_i P H_i^T + R,
+     x_i <- x_i + P H_i^T S_i^-1 nu_i, w_i *= N(nu_i; 0, S_i); P <- Joseph update at the mean.
+     Mean = sum w_i x_i (circular for theta); covariance = P + sum w_i (x_i - mean)(x_i - mean)^T.
+     Why: with process noise this small (0.005 per step) against a posterior spread of ~0.15 m, a
+     sampling PF needs ~(0.15 / 0.005)^2 = 900 steps to re-diversify, and its weighted cloud
+     random-walks in the weakly observed (range) direction: 500 bootstrap particles end 1.2-1.3x
+     above the bound with a cloud too narrow. The kernels carry that near-Gaussian part exactly;
+     the particles keep the non-Gaussian part (the spread of kernel means, resampled).
 
-3. N_eff = 1 / sum(w^2); if N_eff < ratio N, systematic resampling (resampling.py). After a resample
-   the particles can be regularised (``jitter_bandwidth`` h > 0, Musso-Oudjane-Le Gland regularised
-   PF with Liu-West shrinkage so the cloud keeps its mean and covariance):
-   x_i <- a x_i + (1 - a) xbar + h L eps_i,  a = sqrt(1 - h^2),  L L^T = cov(X),  eps ~ N(0, I).
+3. N_eff = 1 / sum(w^2); if N_eff < ratio N, systematic resampling (resampling.py), then
+   (``preserve_moments``, default on) the resampled cloud is mapped affinely back onto the weighted
+   mean and covariance it was drawn from (x <- mu + L_pre L_post^-1 (x - m)), which undoes the
+   resampling's loss of spread; optionally (``jitter_bandwidth`` h > 0) a regularised-PF kernel
+   with Liu-West shrinkage, x <- mu + a (x - mu) + h L eps, a = sqrt(1 - h^2), L L^T = cov.
 
-``estimate()`` returns the weighted mean (theta: circular mean) and the weighted covariance with the
-theta residuals wrapped about that mean.  With K = 0 landmarks (or no valid bearing) the filter only
-predicts.  Randomness comes only from the `rng` passed in; a seeded filter repeats bit for bit.
+``estimate()`` returns (mean (3,), cov (3, 3)): weighted mean with the circular mean of theta, and
+the weighted covariance of residuals wrapped about it. Particle headings are kept unwrapped between
+resamples (only residuals and read-outs wrap). K = 0 landmarks (or no valid bearing): prediction
+only. Randomness comes only from the `rng` passed in; a seeded filter repeats bit for bit.
 """
 
 from __future__ import annotations
@@ -37,7 +51,7 @@ from typing import Literal
 import numpy as np
 from numpy.typing import NDArray
 
-from agents.estimation.leader_model import bearing_jacobian, check_shape, motion_jacobian, step_many, wrap
+from agents.estimation.leader_model import bearing_jacobian, check_shape, motion_jacobian, wrap
 from agents.estimation.resampling import systematic_resample
 from protocol.scenario import PFParams
 
@@ -46,14 +60,15 @@ BoolArray = NDArray[np.bool_]
 
 __all__ = ["BearingParticleFilter"]
 
+Proposal = Literal["bootstrap", "linearized", "gaussian_sum"]
+
 _TWO_PI = 2.0 * math.pi
 
 
 def _wrap_fast(a: FloatArray) -> FloatArray:
-    """Wrap residuals to [-pi, pi] with one rint (cheaper than a float modulo)."""
-    return a - _TWO_PI * np.rint(a * (1.0 / _TWO_PI))
-
-Proposal = Literal["bootstrap", "linearized", "gaussian_sum"]
+    """Wrap residuals to [-pi, pi] with one rint (cheaper than a float modulo); in place."""
+    a -= _TWO_PI * np.rint(a * (1.0 / _TWO_PI))
+    return a
 
 
 class BearingParticleFilter:
@@ -61,12 +76,16 @@ class BearingParticleFilter:
 
     Args:
         params: PFParams (n_particles, process_std per step, bearing_std_rad, resample_ess_ratio,
-            init_mean, init_std). Initial particles ~ N(init_mean, diag(init_std^2)), equal weights.
+            init_mean, init_std). Initial particles ~ N(init_mean, diag(init_std^2)), equal weights
+            (for "gaussian_sum", the spread part of that prior; see module docstring).
         landmarks_xy: (K, 2) landmark positions (m); K = 0 gives a prediction-only filter.
         rng: the filter's own generator (scenario.rng('agent', robot_id)).
         n_particles: overrides params.n_particles.
-        proposal: "linearized" (default) or "bootstrap" (see module docstring).
-        jitter_bandwidth: regularisation bandwidth h in [0, 1) applied after each resample; 0 = off.
+        proposal: "gaussian_sum" (default), "linearized" or "bootstrap".
+        jitter_bandwidth: regularisation bandwidth h in [0, 1) after each resample; 0 = off.
+        preserve_moments: restore the weighted mean/covariance after each resample.
+        prior_split: share s in (0, 1] of the prior covariance carried by the particle spread
+            ("gaussian_sum" only; the kernels carry 1 - s).
     """
 
     def __init__(
@@ -85,10 +104,10 @@ class BearingParticleFilter:
         self.landmarks_xy = check_shape("landmarks_xy", lm.reshape(0, 2) if lm.size == 0 else lm, (None, 2))
         if proposal not in ("bootstrap", "linearized", "gaussian_sum"):
             raise ValueError(f"proposal must be 'bootstrap', 'linearized' or 'gaussian_sum', got {proposal!r}")
-        if not 0.0 < prior_split <= 1.0:
-            raise ValueError(f"prior_split must be in (0, 1], got {prior_split}")
         if not 0.0 <= jitter_bandwidth < 1.0:
             raise ValueError(f"jitter_bandwidth must be in [0, 1), got {jitter_bandwidth}")
+        if not 0.0 < prior_split <= 1.0:
+            raise ValueError(f"prior_split must be in (0, 1], got {prior_split}")
         self.n = int(params.n_particles if n_particles is None else n_particles)
         if self.n < 1:
             raise ValueError(f"n_particles must be >= 1, got {self.n}")
@@ -104,39 +123,53 @@ class BearingParticleFilter:
         self.ess_ratio = float(params.resample_ess_ratio)
         mean0 = np.asarray(params.init_mean, dtype=np.float64)
         std0 = np.asarray(params.init_std, dtype=np.float64)
-        # Gaussian-sum mode: each particle is the mean of a kernel N(x_i, P) with one shared P; the
-        # prior N(m0, P0) is split into particle spread prior_split * P0 plus kernel (1 - split) P0.
         split = prior_split if proposal == "gaussian_sum" else 1.0
-        self.P: FloatArray = np.diag((1.0 - split) * std0**2)
-        self.particles: FloatArray = mean0 + math.sqrt(split) * std0 * rng.standard_normal((self.n, 3))
-        self.particles[:, 2] = wrap(self.particles[:, 2])
+        self.P: FloatArray = np.diag((1.0 - split) * std0**2)  # shared kernel covariance (0 unless GS)
+        x0 = mean0 + math.sqrt(split) * std0 * rng.standard_normal((self.n, 3))
+        x0[:, 2] = wrap(x0[:, 2])
+        self._X: FloatArray = np.ascontiguousarray(x0.T)  # (3, N)
         self.weights: FloatArray = np.full(self.n, 1.0 / self.n)
-        self._logw: FloatArray = np.zeros(self.n)  # log weights up to a constant (max 0 after update)
+        self._logw: FloatArray = np.zeros(self.n)  # log weights up to a constant
         self._noise_pending = False
+        self._mean_cache: FloatArray | None = None
         self.n_eff: float = float(self.n)
         self.resample_count = 0
 
-    # ---- steps ----------------------------------------------------------------------------------
+    # ---- particles as (N, 3) ----------------------------------------------------------------------
+    @property
+    def particles(self) -> FloatArray:
+        """(N, 3) view of the particle states [p_x, p_y, theta] (theta possibly unwrapped)."""
+        return self._X.T
+
+    @particles.setter
+    def particles(self, value: FloatArray) -> None:
+        self._X = np.ascontiguousarray(check_shape("particles", value, (self.n, 3)).T)
+        self._mean_cache = None
+
+    # ---- steps ------------------------------------------------------------------------------------
     def predict(self, v: float, w: float, dt_s: float) -> None:
         """Propagate every particle through f over dt with input (v m/s, w rad/s)."""
         if not (math.isfinite(v) and math.isfinite(w) and dt_s > 0):
             raise ValueError(f"predict needs finite v, w and dt_s > 0, got v={v}, w={w}, dt_s={dt_s}")
         self._apply_pending_noise()
-        if self.proposal == "gaussian_sum":
-            F = motion_jacobian(self._mean(self.particles, self.weights), v, w, dt_s)
-            self.P = F @ self.P @ F.T + np.diag(self.q_var)
-        # f(x, u) in place; headings are left unwrapped here (every later use wraps them).
-        x = self.particles
         dth = w * dt_s
+        gs = self.proposal == "gaussian_sum"
+        if gs:
+            mean = self._mean()
+            F = motion_jacobian(mean, v, w, dt_s)
+            self.P = F @ self.P @ F.T + np.diag(self.q_var)
+        x, y, th = self._X
         chord = v * dt_s if abs(dth) < 1e-9 else 2.0 * v / w * math.sin(dth / 2.0)
-        mid = x[:, 2] + dth / 2.0
-        x[:, 0] += chord * np.cos(mid)
-        x[:, 1] += chord * np.sin(mid)
-        x[:, 2] += dth
-        self._noise_pending = self.proposal != "gaussian_sum"
+        mid = th + dth / 2.0
+        x += chord * np.cos(mid)
+        y += chord * np.sin(mid)
+        th += dth
+        # Every heading turns by the same dth, so the circular mean does too (no sin/cos pass).
+        self._mean_cache = (np.array([self.weights @ x, self.weights @ y, wrap(mean[2] + dth)]) if gs else None)
+        self._noise_pending = not gs
 
     def update(self, z_rad: FloatArray, valid: BoolArray | None = None) -> None:
-        """Weight (and, for the linearised proposal, move) particles with bearings z (K,) rad.
+        """Weight (and, for "linearized"/"gaussian_sum", move) particles with bearings z (K,) rad.
 
         `valid` (K,) bool marks which bearings were seen; invalid entries are ignored (their z may be
         anything, NaN included). No valid bearing: only the pending process noise is applied.
@@ -161,16 +194,21 @@ class BearingParticleFilter:
             loglik = self._linearized_move(zv, lm)
         else:
             self._apply_pending_noise()
-            pred = np.arctan2(lm[None, :, 1] - self.particles[:, 1:2], lm[None, :, 0] - self.particles[:, 0:1])
-            nu = _wrap_fast(zv[None, :] - pred + self.particles[:, 2:3])
-            loglik = (-0.5 / self.r_var) * np.einsum("ij,ij->i", nu, nu)
-        logw = self._logw + loglik
+            x, y, th = self._X
+            loglik = np.zeros(self.n)
+            for j in range(lm.shape[0]):
+                nu = _wrap_fast(zv[j] - np.arctan2(lm[j, 1] - y, lm[j, 0] - x) + th)
+                nu *= nu
+                loglik -= nu
+            loglik *= 0.5 / self.r_var
+        self._mean_cache = None
+        logw = self._logw
+        logw += loglik
         logw -= logw.max()
         w = np.exp(logw)
         total = w.sum()
         w /= total
         logw -= math.log(total)
-        self._logw = logw
         self.weights = w
         self.n_eff = float(1.0 / np.dot(w, w))
         if self.n_eff < self.ess_ratio * self.n:
@@ -178,99 +216,88 @@ class BearingParticleFilter:
 
     def _apply_pending_noise(self) -> None:
         if self._noise_pending:
-            self.particles += self.q_std * self.rng.standard_normal((self.n, 3))
+            self._X += self.q_std[:, None] * self.rng.standard_normal((3, self.n))
             self._noise_pending = False
+            self._mean_cache = None
+
+    def _geometry(self, lm: FloatArray):
+        """Per landmark j (lists of (N,) arrays): a_j = dy/r^2, b_j = -dx/r^2 (H row [a, b, -1]) and
+        the bearing h_j without the -theta term."""
+        x, y, _ = self._X
+        a, b, ang = [], [], []
+        for j in range(lm.shape[0]):
+            dx = lm[j, 0] - x
+            dy = lm[j, 1] - y
+            r2 = dx * dx
+            r2 += dy * dy
+            a.append(dy / r2)
+            b.append(dx / r2)
+            b[-1] *= -1.0
+            ang.append(np.arctan2(dy, dx))
+        return a, b, ang
 
     def _linearized_move(self, z: FloatArray, lm: FloatArray) -> FloatArray:
         """Sample the locally linearised optimal proposal; return log predictive likelihoods (N,)."""
-        m = self.particles
         kk = lm.shape[0]
-        dx = lm[None, :, 0] - m[:, 0:1]  # (N, K)
-        dy = lm[None, :, 1] - m[:, 1:2]
-        r2 = dx * dx + dy * dy
-        nu = _wrap_fast(z[None, :] - np.arctan2(dy, dx) + m[:, 2:3])  # (N, K)
-        # H rows [dy/r2, -dx/r2, -1];  HQ = H * q  (N, K, 3)
-        hx, hy = dy / r2, -dx / r2
+        th = self._X[2]
+        a, b, ang = self._geometry(lm)
+        nu = [_wrap_fast(z[j] - ang[j] + th) for j in range(kk)]
         qx, qy, qt = self.q_var
-        hqx, hqy = hx * qx, hy * qy
-        # S = H Q H^T + R  (N, K, K)
-        S = (hqx[:, :, None] * hx[:, None, :] + hqy[:, :, None] * hy[:, None, :] + qt)
-        S[:, np.arange(kk), np.arange(kk)] += self.r_var
-        eps = self.rng.standard_normal((self.n, 3))
-        q = eps * self.q_std
-        r = self.rng.standard_normal((self.n, kk)) * self.r_std
-        hq = hx * q[:, 0:1] + hy * q[:, 1:2] - q[:, 2:3]  # H q  (N, K)
-        if kk == 1:
-            s = S[:, 0, 0]
-            a = (nu[:, 0] - hq[:, 0] - r[:, 0]) / s  # S^-1 (nu - H q - r)
-            b = nu[:, 0] / s
-            quad = nu[:, 0] * b
-            logdet = np.log(s)
-            coef = a[:, None]
-        elif kk == 2:
-            s00, s01, s11 = S[:, 0, 0], S[:, 0, 1], S[:, 1, 1]
-            det = s00 * s11 - s01 * s01
-            e0, e1 = nu[:, 0] - hq[:, 0] - r[:, 0], nu[:, 1] - hq[:, 1] - r[:, 1]
-            coef = np.stack(((s11 * e0 - s01 * e1) / det, (s00 * e1 - s01 * e0) / det), axis=1)
-            b0 = (s11 * nu[:, 0] - s01 * nu[:, 1]) / det
-            b1 = (s00 * nu[:, 1] - s01 * nu[:, 0]) / det
-            quad = nu[:, 0] * b0 + nu[:, 1] * b1
-            logdet = np.log(det)
-        else:
-            inn = nu - hq - r
-            coef = np.linalg.solve(S, inn[:, :, None])[:, :, 0]
-            b = np.linalg.solve(S, nu[:, :, None])[:, :, 0]
-            quad = np.einsum("ij,ij->i", nu, b)
-            logdet = np.linalg.slogdet(S)[1]
-        # x = m + q + Q H^T coef
-        m[:, 0] += q[:, 0] + qx * np.einsum("ij,ij->i", hx, coef)
-        m[:, 1] += q[:, 1] + qy * np.einsum("ij,ij->i", hy, coef)
-        m[:, 2] += q[:, 2] - qt * coef.sum(axis=1)
+        q = self.q_std[:, None] * self.rng.standard_normal((3, self.n))
+        r = self.r_std * self.rng.standard_normal((kk, self.n))
+        # S_jl = q_x a_j a_l + q_y b_j b_l + q_t (+ R on the diagonal);  H q = a q0 + b q1 - q2
+        S = [[qx * a[j] * a[l] + qy * b[j] * b[l] + qt + (self.r_var if j == l else 0.0) for l in range(kk)]
+             for j in range(kk)]
+        e = [nu[j] - (a[j] * q[0] + b[j] * q[1] - q[2]) - r[j] for j in range(kk)]
+        coef, c_nu, logdet = self._solve_small(S, e, nu)
+        quad = sum(nu[j] * c_nu[j] for j in range(kk))
+        X = self._X
+        X += q
+        X[0] += qx * sum(a[j] * coef[j] for j in range(kk))
+        X[1] += qy * sum(b[j] * coef[j] for j in range(kk))
+        X[2] -= qt * sum(coef[j] for j in range(kk))
         self._noise_pending = False
         return -0.5 * (quad + logdet)
 
-    def _kernel_update(self, z: FloatArray, lm: FloatArray) -> FloatArray:
-        """Gaussian-sum update: EKF step of every kernel mean with the shared P; returns log N(nu; 0, S_i).
-
-        Per particle i and landmark k: h_ik = [a, b, -1] (a = dy/r^2, b = -dx/r^2), (P h^T)_ik = hp,
-        S_i = [hp_ik . h_ij] + R, x_i += sum_k hp_ik (S_i^-1 nu_i)_k. Written element-wise (no einsum).
-        """
-        m = self.particles
-        kk = lm.shape[0]
-        mean_prior = self._mean(m, self.weights)
-        dx = lm[None, :, 0] - m[:, 0:1]
-        dy = lm[None, :, 1] - m[:, 1:2]
-        r2 = dx * dx + dy * dy
-        nu = _wrap_fast(z[None, :] - np.arctan2(dy, dx) + m[:, 2:3])  # (N, K)
-        a, b = dy / r2, -dx / r2
-        P = self.P
-        hp0 = a * P[0, 0] + b * P[1, 0] - P[2, 0]
-        hp1 = a * P[0, 1] + b * P[1, 1] - P[2, 1]
-        hp2 = a * P[0, 2] + b * P[1, 2] - P[2, 2]
+    @staticmethod
+    def _solve_small(S, e, nu):
+        """Per particle, S^-1 e and S^-1 nu for K x K blocks given as nested lists of (N,) arrays;
+        closed form for K <= 2, batched numpy otherwise. Returns (S^-1 e, S^-1 nu, log det S)."""
+        kk = len(nu)
         if kk == 1:
-            s = hp0[:, 0] * a[:, 0] + hp1[:, 0] * b[:, 0] - hp2[:, 0] + self.r_var
-            c = (nu[:, 0] / s)[:, None]
-            quad = nu[:, 0] * c[:, 0]
-            logdet = np.log(s)
-        elif kk == 2:
-            s00 = hp0[:, 0] * a[:, 0] + hp1[:, 0] * b[:, 0] - hp2[:, 0] + self.r_var
-            s11 = hp0[:, 1] * a[:, 1] + hp1[:, 1] * b[:, 1] - hp2[:, 1] + self.r_var
-            s01 = hp0[:, 0] * a[:, 1] + hp1[:, 0] * b[:, 1] - hp2[:, 0]
+            s = S[0][0]
+            return [e[0] / s], [nu[0] / s], np.log(s)
+        if kk == 2:
+            s00, s01, s11 = S[0][0], S[0][1], S[1][1]
             det = s00 * s11 - s01 * s01
-            c = np.empty_like(nu)
-            c[:, 0] = (s11 * nu[:, 0] - s01 * nu[:, 1]) / det
-            c[:, 1] = (s00 * nu[:, 1] - s01 * nu[:, 0]) / det
-            quad = nu[:, 0] * c[:, 0] + nu[:, 1] * c[:, 1]
-            logdet = np.log(det)
-        else:
-            S = hp0[:, :, None] * a[:, None, :] + hp1[:, :, None] * b[:, None, :] - hp2[:, :, None]
-            S[:, np.arange(kk), np.arange(kk)] += self.r_var
-            c = np.linalg.solve(S, nu[:, :, None])[:, :, 0]
-            quad = np.einsum("nk,nk->n", nu, c)
-            logdet = np.linalg.slogdet(S)[1]
-        m[:, 0] += (hp0 * c).sum(axis=1)
-        m[:, 1] += (hp1 * c).sum(axis=1)
-        m[:, 2] += (hp2 * c).sum(axis=1)
+            ie = [(s11 * e[0] - s01 * e[1]) / det, (s00 * e[1] - s01 * e[0]) / det]
+            inu = [(s11 * nu[0] - s01 * nu[1]) / det, (s00 * nu[1] - s01 * nu[0]) / det]
+            return ie, inu, np.log(det)
+        Sm = np.moveaxis(np.array(S), 2, 0)  # (N, K, K)
+        rhs = np.stack((np.array(e).T, np.array(nu).T), axis=2)  # (N, K, 2)
+        sol = np.linalg.solve(Sm, rhs)
+        return list(sol[:, :, 0].T), list(sol[:, :, 1].T), np.linalg.slogdet(Sm)[1]
+
+    def _kernel_update(self, z: FloatArray, lm: FloatArray) -> FloatArray:
+        """Gaussian-sum update: EKF step of every kernel mean with the shared P.
+
+        Per particle i and landmark j: h_ij = [a, b, -1], (P h^T)_ij = hp_ij (3 components),
+        S_i = [hp_ij . h_il] + R, x_i += sum_j hp_ij (S_i^-1 nu_i)_j. Returns log N(nu_i; 0, S_i).
+        """
+        kk = lm.shape[0]
+        mean_prior = self._mean()
+        th = self._X[2]
+        a, b, ang = self._geometry(lm)
+        nu = [_wrap_fast(z[j] - ang[j] + th) for j in range(kk)]
+        P = self.P
+        hp = [[a[j] * P[0, c] + b[j] * P[1, c] - P[2, c] for c in range(3)] for j in range(kk)]
+        S = [[hp[j][0] * a[l] + hp[j][1] * b[l] - hp[j][2] + (self.r_var if j == l else 0.0) for l in range(kk)]
+             for j in range(kk)]
+        c_nu, _, logdet = self._solve_small(S, nu, nu)
+        quad = sum(nu[j] * c_nu[j] for j in range(kk))
+        X = self._X
+        for c in range(3):
+            X[c] += sum(hp[j][c] * c_nu[j] for j in range(kk))
         Hm = bearing_jacobian(mean_prior, lm)
         Sm = Hm @ P @ Hm.T + self.r_var * np.eye(kk)
         G = np.linalg.solve(Sm, Hm @ P).T
@@ -280,61 +307,61 @@ class BearingParticleFilter:
 
     def _resample(self) -> None:
         """Systematic resampling, then (optionally) moment restoration and kernel jitter."""
-        if self.preserve_moments or self.jitter_bandwidth > 0.0:
-            mean_pre, cov_pre = self._moments(self.particles, self.weights)
+        restore = self.preserve_moments or self.jitter_bandwidth > 0.0
+        if restore:
+            mean_pre, cov_pre = self._moments()
         idx = systematic_resample(self.weights, self.rng)
-        self.particles = self.particles[idx]
+        self._X = self._X[:, idx]
         self.weights = np.full(self.n, 1.0 / self.n)
         self._logw = np.zeros(self.n)
         self.resample_count += 1
-        if not (self.preserve_moments or self.jitter_bandwidth > 0.0):
-            self.particles[:, 2] = wrap(self.particles[:, 2])
+        self._mean_cache = None
+        X = self._X
+        X[2] = wrap(X[2])
+        if not restore:
             return
         try:
             L_pre = np.linalg.cholesky(cov_pre)
         except np.linalg.LinAlgError:
-            self.particles[:, 2] = wrap(self.particles[:, 2])
             return
         if self.preserve_moments:
             # Undo the resampling's loss of spread ("genetic drift"): map the resampled cloud's sample
-            # mean/cov onto the weighted mean/cov it was drawn from. x <- mu + (x - m) (L_pre L_post^-1)^T
-            mean_post, cov_post = self._moments(self.particles, self.weights)
+            # mean/cov onto the weighted mean/cov it was drawn from: x <- mu + L_pre L_post^-1 (x - m).
+            mean_post, cov_post = self._moments()
             try:
                 L_post = np.linalg.cholesky(cov_post)
             except np.linalg.LinAlgError:
                 L_post = None
             if L_post is not None:
-                A = L_pre @ np.linalg.inv(L_post)
-                d = self.particles - mean_post
-                d[:, 2] = wrap(d[:, 2])
-                self.particles = mean_pre + d @ A.T
+                d = X - mean_post[:, None]
+                d[2] = wrap(d[2])
+                X = mean_pre[:, None] + (L_pre @ np.linalg.inv(L_post)) @ d
         h = self.jitter_bandwidth
         if h > 0.0:
-            a = math.sqrt(1.0 - h * h)
-            d = self.particles - mean_pre
-            d[:, 2] = wrap(d[:, 2])
-            self.particles = mean_pre + a * d + h * (self.rng.standard_normal((self.n, 3)) @ L_pre.T)
-        self.particles[:, 2] = wrap(self.particles[:, 2])
+            d = X - mean_pre[:, None]
+            d[2] = wrap(d[2])
+            X = mean_pre[:, None] + math.sqrt(1.0 - h * h) * d + h * (L_pre @ self.rng.standard_normal((3, self.n)))
+        X[2] = wrap(X[2])
+        self._X = np.ascontiguousarray(X)
+        self._mean_cache = None
 
-    # ---- read-out -------------------------------------------------------------------------------
-    @staticmethod
-    def _mean(x: FloatArray, w: FloatArray) -> FloatArray:
-        s, c = w @ np.sin(x[:, 2]), w @ np.cos(x[:, 2])
-        xy = w @ x[:, :2]
-        return np.array([xy[0], xy[1], math.atan2(s, c)])
+    # ---- read-out ---------------------------------------------------------------------------------
+    def _mean(self) -> FloatArray:
+        if self._mean_cache is None:
+            w, X = self.weights, self._X
+            self._mean_cache = np.array([w @ X[0], w @ X[1], wrap(math.atan2(w @ np.sin(X[2]), w @ np.cos(X[2])))])
+        return self._mean_cache
 
-    @staticmethod
-    def _moments(x: FloatArray, w: FloatArray) -> tuple[FloatArray, FloatArray]:
-        mean = np.empty(3)
-        mean[:2] = w @ x[:, :2]
-        mean[2] = wrap(math.atan2(w @ np.sin(x[:, 2]), w @ np.cos(x[:, 2])))
-        d = x - mean
-        d[:, 2] = wrap(d[:, 2])
-        cov = (d * w[:, None]).T @ d
+    def _moments(self) -> tuple[FloatArray, FloatArray]:
+        mean = self._mean().copy()
+        d = self._X - mean[:, None]
+        d[2] = wrap(d[2])
+        cov = (d * self.weights) @ d.T
         return mean, cov
 
     def estimate(self) -> tuple[FloatArray, FloatArray]:
-        """(mean (3,), cov (3, 3)): weighted mean with circular mean of theta; wrapped residuals."""
+        """(mean (3,), cov (3, 3)): weighted mean with circular mean of theta; wrapped residuals;
+        for "gaussian_sum" the kernel covariance P is added to the spread of the kernel means."""
         self._apply_pending_noise()
-        mean, cov = self._moments(self.particles, self.weights)
+        mean, cov = self._moments()
         return mean, cov + self.P

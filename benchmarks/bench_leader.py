@@ -1,0 +1,170 @@
+"""Leader estimation benchmarks: PF step, resampling (numpy vs filterpy), EKF/EIF step, Table 1.
+
+    .venv/bin/python benchmarks/bench_leader.py              # timings (medians of --reps repetitions)
+    .venv/bin/python benchmarks/bench_leader.py --accuracy 150   # + PF/EKF vs the bound, 150 runs
+
+The machine is shared: every figure is the median over repetitions, and ratios are measured side by
+side in the same repetition loop.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import time
+
+import numpy as np
+from filterpy.monte_carlo import systematic_resample as fp_systematic
+
+from agents.estimation import leader_model as lmod
+from agents.estimation.ekf import BearingEIF, BearingEKF
+from agents.estimation.particle_filter import BearingParticleFilter
+from agents.estimation.resampling import systematic_indices
+from agents.leader.core import LeaderCore
+from deploy.experiments_leader import PAPER_TABLES, leader_accuracy_mc, table_runtime_and_errors
+from protocol.scenario import load
+
+LM2 = np.array([[5.0, 5.0], [10.0, -5.0]])
+VARIANTS = {
+    "bootstrap": {"proposal": "bootstrap", "preserve_moments": False},
+    "bootstrap+mm": {"proposal": "bootstrap"},
+    "linearized": {"proposal": "linearized"},
+    "gaussian_sum": {"proposal": "gaussian_sum"},
+}
+
+
+def _measurements(steps: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """A consistent truth (v = 0.4, w = 0.1, Tc = 0.01, q = 0.005) and its noisy bearings (steps, 2)."""
+    g = np.random.default_rng(seed)
+    x = np.zeros(3)
+    zs = np.empty((steps, 2))
+    for k in range(steps):
+        x = lmod.step(x, 0.4, 0.1, 0.01) + 0.005 * g.standard_normal(3)
+        zs[k] = lmod.wrap(lmod.bearings(x, LM2) + 0.05 * g.standard_normal(2))
+    return zs
+
+
+def _median_step_us(make, steps: int, reps: int, dt: float = 0.01) -> float:
+    """Median over reps of the mean time per predict+update step (consistent bearings), microseconds."""
+    out = []
+    zs = _measurements(steps + 1)
+    for r in range(reps):
+        f = make(r)
+        f.update(zs[0])
+        t0 = time.perf_counter()
+        for k in range(1, steps + 1):
+            f.predict(0.4, 0.1, dt)
+            f.update(zs[k])
+        out.append((time.perf_counter() - t0) / steps * 1e6)
+    return statistics.median(out)
+
+
+def bench_pf(reps: int) -> dict:
+    sc = load("accuracy_2lm")
+    res = {}
+    for n, steps in ((500, 400), (50_000, 40)):
+        for name, opts in VARIANTS.items():
+            res[(name, n)] = _median_step_us(
+                lambda r, o=opts, n=n: BearingParticleFilter(sc.pf, LM2, np.random.default_rng(r), n_particles=n,
+                                                             **o), steps, reps)
+    return res
+
+
+def bench_resampling(reps: int) -> dict:
+    res = {}
+    g = np.random.default_rng(0)
+    for n in (500, 5000, 50_000):
+        w = g.exponential(size=n)
+        w /= w.sum()
+        ours, theirs = [], []
+        loops = max(1, 20000 // n)
+        for _ in range(reps):
+            t0 = time.perf_counter()
+            for _ in range(loops):
+                systematic_indices(w, 0.5)
+            t1 = time.perf_counter()
+            for _ in range(loops):
+                fp_systematic(w)
+            t2 = time.perf_counter()
+            ours.append((t1 - t0) / loops * 1e6)
+            theirs.append((t2 - t1) / loops * 1e6)
+        res[n] = (statistics.median(ours), statistics.median(theirs))
+    return res
+
+
+def bench_kf(reps: int) -> dict:
+    sc = load("table_2lm")
+    return {
+        "ekf": _median_step_us(lambda r: BearingEKF.from_pf_params(sc.pf, LM2), 2000, reps),
+        "eif": _median_step_us(lambda r: BearingEIF.from_pf_params(sc.pf, LM2), 2000, reps),
+    }
+
+
+def bench_core(reps: int) -> float:
+    sc = load("accuracy_2lm")
+    out = []
+    b = [(1, 0.7, True), (2, -0.4, True)]
+    for r in range(reps):
+        core = LeaderCore(sc, 1, np.random.default_rng(r))
+        t0 = time.perf_counter()
+        for k in range(400):
+            core.step(k, b)
+        out.append((time.perf_counter() - t0) / 400 * 1e6)
+    return statistics.median(out)
+
+
+def bench_table(reps: int) -> dict:
+    tab = table_runtime_and_errors(load("table_2lm"), reps)
+    return {key: row["runtime_s"] for key, row in tab["results"].items()} | {
+        "_median": {key: float(np.median(row["runtime_s_runs"])) for key, row in tab["results"].items()}}
+
+
+def accuracy(n_runs: int) -> dict:
+    sc = load("accuracy_2lm")
+    out = {}
+    for name, kind, opts in (("PF gaussian_sum (default)", "pf", None), ("EKF", "ekf", None),
+                             ("PF bootstrap (plain)", "pf", {"proposal": "bootstrap", "preserve_moments": False}),
+                             ("PF linearized proposal", "pf", {"proposal": "linearized"})):
+        r = leader_accuracy_mc(sc, n_runs, 2, filter_kind=kind, pf_options=opts)
+        out[name] = {k: r[k] for k in ("rmse_xy_m", "bound_rmse_xy_m", "ratio_xy", "rmse_theta_rad",
+                                      "bound_rmse_theta_rad", "ratio_theta", "avg_bound_rmse_xy_m")}
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--reps", type=int, default=7)
+    ap.add_argument("--accuracy", type=int, default=0, help="Monte Carlo runs for the accuracy check (0 = skip)")
+    a = ap.parse_args()
+    pf = bench_pf(a.reps)
+    print("PF predict+update, median us/step over", a.reps, "reps (2 landmarks)")
+    print(f"  {'proposal':<14}{'N=500':>10}{'N=50000':>12}   goals: <=100 us, <=6000 us")
+    for prop in VARIANTS:
+        print(f"  {prop:<14}{pf[(prop, 500)]:>10.0f}{pf[(prop, 50_000)]:>12.0f}")
+    print("  (bootstrap+mm: with moment restoration after resampling; gaussian_sum is the default)")
+    rs = bench_resampling(a.reps)
+    print("Systematic resampling, median us: numpy searchsorted vs filterpy (Python loop)")
+    for n, (o, t) in rs.items():
+        print(f"  N={n:<6} numpy {o:9.1f}   filterpy {t:9.1f}   speed-up x{t / o:.1f}")
+    kf = bench_kf(a.reps)
+    print(f"EKF step {kf['ekf']:.0f} us, EIF step {kf['eif']:.0f} us (predict + update, 2 landmarks)")
+    print(f"LeaderCore.step (PF 500, update + estimate + command + observability index) {bench_core(a.reps):.0f} us")
+    tb = bench_table(a.reps)
+    print(f"Table 1 (Tc = 0.2 s, 14 s = 70 steps): total filter time per run, mean over {a.reps} runs")
+    for k in (1, 2):
+        pf_t, eif_t, ekf_t = tb[("pf", k)], tb[("eif", k)], tb[("ekf", k)]
+        pp, pe = PAPER_TABLES[("pf", k)]["runtime_s"], PAPER_TABLES[("eif", k)]["runtime_s"]
+        print(f"  {k} lm: PF {pf_t * 1e3:.1f} ms, EIF {eif_t * 1e3:.2f} ms, EKF {ekf_t * 1e3:.2f} ms;"
+              f" PF/EIF x{pf_t / eif_t:.1f}  (paper: PF {pp} s, EIF {pe} s, x{pp / pe:.1f})")
+    if a.accuracy:
+        acc = accuracy(a.accuracy)
+        print(f"Accuracy, accuracy_2lm, {a.accuracy} runs x 16 s, 2 landmarks, 500 particles")
+        for name, r in acc.items():
+            print(f"  {name:<28} RMSE xy {r['rmse_xy_m']:.4f} m  bound {r['bound_rmse_xy_m']:.4f}  "
+                  f"ratio {r['ratio_xy']:.3f} | theta ratio {r['ratio_theta']:.3f}")
+        print(json.dumps(acc))
+
+
+if __name__ == "__main__":
+    main()
