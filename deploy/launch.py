@@ -140,6 +140,7 @@ class Launcher:
         self.py = sys.executable
         self.endpoint = free_tcp_endpoint()
         self.key_path = out / "swarm.key"
+        self.max_rss: dict[str, int] = {}
 
     # ---- argv --------------------------------------------------------------------------------
     def _bus_args(self, mode: str) -> list[str]:
@@ -150,7 +151,8 @@ class Launcher:
         return a
 
     def _world_argv(self) -> list[str]:
-        a = [self.py, "-m", "world", "--scenario", str(self.args.scenario_path), "--wait-for", str(keys.RECORDER_ID)]
+        a = [self.py, "-m", "world", "--scenario", str(self.args.scenario_path), "--wait-for", str(keys.RECORDER_ID),
+             "--summary", str(self.out / "world_summary.json")]
         if self.args.duration is not None:
             a += ["--duration", repr(self.args.duration)]
         if self.args.seed is not None:
@@ -226,7 +228,11 @@ class Launcher:
                 bus.start_heartbeat(keys.heartbeat(sc.bus.swarm, keys.LAUNCHER_ID), lambda: Heartbeat.ground())
                 done_steps = 0
                 world = self.child("world")
+                last_rss = 0.0
                 while True:
+                    if time.monotonic() - last_rss > 1.0:
+                        self._sample_rss()
+                        last_rss = time.monotonic()
                     for rx in ticks.drain():
                         if bar is not None and rx.msg.step + 1 > done_steps:
                             bar.update(rx.msg.step + 1 - done_steps)
@@ -263,6 +269,18 @@ class Launcher:
             if bar is not None:
                 bar.close()
         return 0
+
+    def _sample_rss(self) -> None:
+        import psutil
+
+        for c in self.children:
+            if c.proc is None or c.proc.poll() is not None:
+                continue
+            try:
+                rss = psutil.Process(c.proc.pid).memory_info().rss
+            except psutil.Error:
+                continue
+            self.max_rss[c.name] = max(self.max_rss.get(c.name, 0), rss)
 
     def _report_death(self, c: Child, what: str) -> None:
         log.error("%s %s; last lines of %s:\n%s", c.name, what, c.log_path, c.tail())
@@ -302,8 +320,12 @@ class Launcher:
             "clock": self.sc.clock.mode,
             "zenoh_mode": self.args.zenoh_mode,
             "processes": {c.name: c.returncode for c in self.children},
-            "speed_x_realtime": self.sc.clock.duration_s / wall_s if wall_s > 0 else math.inf,
+            "speed_x_realtime_incl_startup": self.sc.clock.duration_s / wall_s if wall_s > 0 else math.inf,
+            "max_rss_mb": {k: round(v / 2**20, 1) for k, v in self.max_rss.items()},
         }
+        summary = self.out / "world_summary.json"
+        if summary.exists():
+            metrics["launch"]["world"] = json.loads(summary.read_text())
         (self.out / "metrics.json").write_text(json.dumps(metrics, indent=1, default=str))
         log.info("wrote %s", self.out / "metrics.json")
         return 0

@@ -18,10 +18,12 @@ world's failsafe for a dead controller.
 from __future__ import annotations
 
 import argparse
+import json
 import logging
 import math
 import time
 from dataclasses import replace
+from pathlib import Path
 
 from protocol import keys
 from protocol.cli import (
@@ -69,6 +71,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="how long to wait for every robot to come alive before failing (default 120 s)")
     p.add_argument("--wait-for", type=int, action="append", default=[], metavar="SYSID",
                    help="also wait for this process to be alive before starting (e.g. 251, the recorder)")
+    p.add_argument("--summary", metavar="FILE", help="write the run's clock and link figures to FILE as JSON")
     p.add_argument("--linger", type=float, default=0.5, metavar="S",
                    help="keep serving after the last step so everyone sees STOPPED (default 0.5 s)")
     add_common_args(p)
@@ -261,11 +264,19 @@ class WorldNode:
             time.sleep(0.05)
         lat = sorted(self.latency_ns)
         p = (lambda q: lat[min(len(lat) - 1, int(q * len(lat)))] / 1e3 if lat else float("nan"))
+        self.summary = {
+            "scenario": sc.name, "clock": sc.clock.mode, "steps": n, "dt_s": dt, "wall_s": wall,
+            "speed_x_realtime": n * dt / wall if wall > 0 else float("inf"),
+            "missed_deadlines": self.missed, "stale_commands": self.stale, "late_ticks": self.late_ticks,
+            "late_tick_fraction": self.late_ticks / n if n else 0.0,
+            "latency_tick_to_cmd_us": {"p50": p(0.5), "p99": p(0.99), "max": lat[-1] / 1e3 if lat else float("nan"),
+                                       "count": len(lat)},
+            "codec": self.bus.counters()["codec"],
+        }
         log.info(
             "done: %d steps in %.2f s wall (%.1fx real time); missed deadlines %d, stale %d, late ticks %d; "
             "tick->command latency p50 %.0f us p99 %.0f us",
-            n, wall, n * dt / wall if wall > 0 else float("inf"), self.missed, self.stale, self.late_ticks,
-            p(0.5), p(0.99),
+            n, wall, self.summary["speed_x_realtime"], self.missed, self.stale, self.late_ticks, p(0.5), p(0.99),
         )
         return 0
 
@@ -291,6 +302,8 @@ def main(argv: list[str] | None = None) -> int:
         with open_bus(args, keys.WORLD_ID, key) as bus:
             node = WorldNode(sc, bus, args.wait_for, args.start_timeout)
             rc = node.run()
+            if args.summary:
+                Path(args.summary).write_text(json.dumps(node.summary, indent=1, default=str))
             time.sleep(args.linger)
             return rc
     except StopRequested as e:
