@@ -188,7 +188,12 @@ def test_report_of_multi_process_run_equals_in_process(tmp_path: Path) -> None:
     bus = m["bus"]
     n = sc.n_steps
     assert bus["ticks"] == n and bus["missed_deadlines"] == 0
-    assert bus["lost"] == 0 and bus["rejected"] == 0 and bus["recorder_dropped"] == 0
+    print("lost/rejected:", {k: bus[k] for k in ("lost_by_key", "rejected_by_key")})
+    # lockstep data goes with congestion control BLOCK: nothing may be lost. (Heartbeats and the
+    # recorder's own status use DROP: a loaded machine may lose one.)
+    data_lost = {k: v for k, v in bus["lost_by_key"].items()
+                 if not k.endswith("/heartbeat") and k != keys.status("formation", keys.RECORDER_ID)}
+    assert not data_lost and bus["rejected"] == 0 and bus["recorder_dropped"] == 0, bus["lost_by_key"]
     assert bus["frames"][keys.truth("formation", 1)] == n + 1
     assert bus["frames"][keys.bearing("formation", 1)] == 2 * n
     assert bus["latency_tick_to_cmd_us"]["count"] == 4 * n
