@@ -26,8 +26,7 @@ import json
 import logging
 import threading
 import time
-from dataclasses import dataclass
-from typing import Any, Callable, Generic, Iterable, Sequence, TypeVar
+from typing import Any, Callable, Generic, NamedTuple, Sequence, TypeVar
 
 import zenoh
 
@@ -208,8 +207,7 @@ class Channel(Generic[T]):
 # --------------------------------------------------------------------------- items
 
 
-@dataclass(frozen=True, slots=True)
-class Received:
+class Received(NamedTuple):
     """A decoded sample: the concrete key it came on, the frame header, the message."""
 
     key: str
@@ -218,8 +216,7 @@ class Received:
     recv_ns: int
 
 
-@dataclass(frozen=True, slots=True)
-class RawSample:
+class RawSample(NamedTuple):
     """An undecoded sample (recorder / replay)."""
 
     key: str
@@ -227,8 +224,7 @@ class RawSample:
     recv_ns: int
 
 
-@dataclass(frozen=True, slots=True)
-class AliveEvent:
+class AliveEvent(NamedTuple):
     """A liveliness token appeared (``alive=True``, Zenoh PUT) or vanished (DELETE)."""
 
     key: str

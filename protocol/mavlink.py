@@ -66,9 +66,11 @@ REJECT_REASONS = (
 ) + SIGNING_REASONS
 
 
-@dataclass(frozen=True, slots=True)
-class FrameHeader:
-    """What the frame says about itself. ``timestamp_10us``/``link_id`` are None if unsigned."""
+class FrameHeader(NamedTuple):
+    """What the frame says about itself. ``timestamp_10us``/``link_id`` are None if unsigned.
+
+    (A NamedTuple rather than a dataclass: built once per received frame, 3x cheaper.)
+    """
 
     sysid: int
     compid: int
@@ -128,13 +130,14 @@ class _Field:
 class _Layout:
     """Wire layout of one message type, derived from the generated pymavlink class."""
 
-    __slots__ = ("cls", "msgid", "name", "crc_extra", "struct", "wire_len", "fields", "ctor_index", "nflat")
+    __slots__ = ("cls", "msgid", "name", "crc_extra", "crc_extra_b", "struct", "wire_len", "fields", "ctor_index", "nflat")
 
     def __init__(self, cls: type, gen: Any) -> None:
         self.cls = cls
         self.msgid = gen.id
         self.name = gen.msgname
         self.crc_extra = gen.crc_extra
+        self.crc_extra_b = bytes((gen.crc_extra,))
         self.struct = gen.unpacker
         self.wire_len = gen.unpacker.size
         names = [f.name for f in fields(cls)]
@@ -324,6 +327,7 @@ class Codec:
         self.link_id = link_id
         self.key = None if key is None else check_key(key)
         self.accept_unsigned = accept_unsigned or self.key is None
+        self._hbase = _sha256(self.key) if self.key is not None else None  # sha256 state after the key
         if self.key is None:
             log.warning(
                 "MAVLink signing is OFF for sysid %d: frames are sent unsigned and any frame is accepted. "
@@ -354,9 +358,9 @@ class Codec:
         if lay is None:
             raise EncodeError(f"not a protocol message: {type(msg).__name__}")
         payload = lay.struct.pack(*_flatten(lay, msg))
-        return self._frame(lay.msgid, lay.crc_extra, payload, channel)
+        return self._frame(lay.msgid, lay.crc_extra_b, payload, channel)
 
-    def _frame(self, msgid: int, crc_extra: int, payload: bytes, channel: str | None = None) -> bytes:
+    def _frame(self, msgid: int, crc_extra_b: bytes, payload: bytes, channel: str | None = None) -> bytes:
         seq = self._seqs.get(channel, 0)
         plen = len(payload)
         while plen > 1 and payload[plen - 1] == 0:  # MAVLink 2 trailing-zero truncation
@@ -367,11 +371,13 @@ class Codec:
             STX_V2, plen, IFLAG_SIGNED if signed else 0, 0, seq, self.sysid, self.compid, msgid & 0xFFFF, msgid >> 16
         )
         body = hdr + payload
-        crc = _mcrf4xx(bytes((crc_extra,)), _mcrf4xx(body[1:]))
+        crc = _mcrf4xx(crc_extra_b, _mcrf4xx(body[1:]))
         frame = body + crc.to_bytes(2, "little")
         if signed:
             frame += _SIGN_TAIL.pack(self.link_id, self._clock.next())[:7]
-            frame += _sha256(self.key + frame).digest()[:6]
+            h = self._hbase.copy()
+            h.update(frame)
+            frame += h.digest()[:6]
         self._seqs[channel] = (seq + 1) & 0xFF
         self.tx_frames += 1
         return frame
@@ -435,7 +441,7 @@ class Codec:
         if lay is None:
             raise DecodeError("unknown_id", f"message id {msgid} is not handled by this protocol")
         end = HEADER_LEN + mlen
-        crc = _mcrf4xx(bytes((lay.crc_extra,)), _mcrf4xx(data[1:end]))
+        crc = _mcrf4xx(lay.crc_extra_b, _mcrf4xx(data[1:end]))
         if crc != data[end] | (data[end + 1] << 8):
             raise DecodeError("bad_crc", f"CRC mismatch for {lay.name} (id {msgid})")
         sysid, compid, seq = data[5], data[6], data[4]
@@ -444,7 +450,9 @@ class Codec:
             link_id = data[end + 2]
             ts = int.from_bytes(data[end + 3 : end + 9], "little")
             if self.key is not None:
-                if not _compare(_sha256(self.key + data[:-6]).digest()[:6], data[-6:]):
+                h = self._hbase.copy()
+                h.update(data[:-6])
+                if not _compare(h.digest()[:6], data[-6:]):
                     raise SigningError("bad_signature", f"{lay.name} from {sysid}/{compid}: signature does not match the key")
                 # only an authenticated frame may touch the anti-replay state
                 why = self._guard.check((channel, link_id, sysid, compid), ts)  # type: ignore[arg-type]
