@@ -216,3 +216,44 @@ ALL_MESSAGES: tuple[type, ...] = (
     TruePose,
     Heartbeat,
 )
+
+
+def to_dict(msg: Message) -> dict:
+    """Plain-JSON view of a message (for the recorder's ``json`` channels): fields plus
+    ``"_type"`` (the dataclass name); enums become ints, tuples lists."""
+    out: dict = {"_type": type(msg).__name__}
+    for name in msg.__slots__:  # type: ignore[union-attr]
+        v = getattr(msg, name)
+        if isinstance(v, tuple):
+            v = list(v)
+        elif isinstance(v, IntEnum):
+            v = int(v)
+        out[name] = v
+    return out
+
+
+def json_schema(cls: type) -> dict:
+    """JSON Schema (draft 2020-12) of :func:`to_dict`'s output for one message class."""
+    import dataclasses
+    import typing
+
+    hints = typing.get_type_hints(cls)
+    props: dict = {"_type": {"const": cls.__name__}}
+    for f in dataclasses.fields(cls):
+        t = hints[f.name]
+        if t is bool:
+            props[f.name] = {"type": "boolean"}
+        elif t is int or (isinstance(t, type) and issubclass(t, IntEnum)):
+            props[f.name] = {"type": "integer"}
+        elif t is float:
+            props[f.name] = {"type": "number"}
+        else:  # Covariance6
+            props[f.name] = {"type": "array", "items": {"type": "number"}, "minItems": 6, "maxItems": 6}
+    return {
+        "$schema": "https://json-schema.org/draft/2020-12/schema",
+        "title": cls.__name__,
+        "description": (cls.__doc__ or "").strip().splitlines()[0],
+        "type": "object",
+        "properties": props,
+        "required": list(props),
+    }
