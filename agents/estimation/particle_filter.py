@@ -186,8 +186,10 @@ class BearingParticleFilter:
         if not mask.any():
             self._apply_pending_noise()
             return
-        lm = self.landmarks_xy[mask]
-        zv = z[mask]
+        if mask.all():
+            lm, zv = self.landmarks_xy, z
+        else:
+            lm, zv = self.landmarks_xy[mask], z[mask]
         if self.proposal == "gaussian_sum":
             loglik = self._kernel_update(zv, lm)
         elif self.proposal == "linearized" and self._noise_pending:
@@ -290,14 +292,19 @@ class BearingParticleFilter:
         a, b, ang = self._geometry(lm)
         nu = [_wrap_fast(z[j] - ang[j] + th) for j in range(kk)]
         P = self.P
-        hp = [[a[j] * P[0, c] + b[j] * P[1, c] - P[2, c] for c in range(3)] for j in range(kk)]
+        P2 = P[:2].T.copy()  # (3, 2): hp_j = P2 @ [a_j; b_j] - P[2]
+        p2 = P[2][:, None]
+        if self.n < 4096:  # one small matmul per landmark: fewer numpy calls
+            hp = [P2 @ np.vstack((a[j], b[j])) - p2 for j in range(kk)]  # each (3, N)
+        else:  # element-wise: no vstack copy, faster for large N
+            hp = [np.array([a[j] * P[0, c] + b[j] * P[1, c] - P[2, c] for c in range(3)]) for j in range(kk)]
         S = [[hp[j][0] * a[l] + hp[j][1] * b[l] - hp[j][2] + (self.r_var if j == l else 0.0) for l in range(kk)]
              for j in range(kk)]
         c_nu, _, logdet = self._solve_small(S, nu, nu)
         quad = sum(nu[j] * c_nu[j] for j in range(kk))
         X = self._X
-        for c in range(3):
-            X[c] += sum(hp[j][c] * c_nu[j] for j in range(kk))
+        for j in range(kk):
+            X += hp[j] * c_nu[j]
         Hm = bearing_jacobian(mean_prior, lm)
         Sm = Hm @ P @ Hm.T + self.r_var * np.eye(kk)
         G = np.linalg.solve(Sm, Hm @ P).T

@@ -107,6 +107,9 @@ def test_collinear_robot_and_landmarks_moving_along_the_line_loses_rank():
     off = pose + np.array([-d[1] * 0.5, d[0] * 0.5, 0.0])
     r, smin = observability_rank(lie_observability_matrix(off, LM2, v=0.4, w=0.0))
     assert r == 3 and smin > 1e-4
+    # On the line but driving across it (heading 1 rad off the line): rank 3 at that instant.
+    across = pose + np.array([0.0, 0.0, 1.0])
+    assert rank(across, LM2, v=0.4, w=0.0) == 3
     # Turning (w != 0) excites L_fw L_fv h, which restores rank even on the line.
     assert rank(pose, LM2, v=0.4, w=0.3) == 3
 
