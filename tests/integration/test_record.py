@@ -118,7 +118,9 @@ def test_sigkill_loses_at_most_one_flush_period_and_recover_fixes_the_file(procs
     deadline = time.monotonic() + 30
     while time.monotonic() < deadline and (not out.exists() or out.stat().st_size < 60_000):
         time.sleep(0.05)
-    time.sleep(1.0)
+    # the size grows at flushes, so this point is just after one: 1.2 s later is late in a flush
+    # period (about 0.2 s of unflushed traffic), near the worst case the bound allows
+    time.sleep(1.2)
     kill_ns = time.time_ns()
     os.kill(rec.pid, signal.SIGKILL)
     rec.wait(5)
