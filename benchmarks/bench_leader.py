@@ -45,51 +45,35 @@ def _measurements(steps: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
     return zs
 
 
+def _step_us(f, zs: np.ndarray, dt: float = 0.01) -> float:
+    """Mean time per predict+update step over the bearings zs (steps + 1, 2), microseconds."""
+    f.update(zs[0])
+    t0 = time.perf_counter()
+    for k in range(1, len(zs)):
+        f.predict(0.4, 0.1, dt)
+        f.update(zs[k])
+    return (time.perf_counter() - t0) / (len(zs) - 1) * 1e6
+
+
 def _median_step_us(make, steps: int, reps: int, dt: float = 0.01) -> float:
     """Median over reps of the mean time per predict+update step (consistent bearings), microseconds."""
-    out = []
     zs = _measurements(steps + 1)
-    for r in range(reps):
-        f = make(r)
-        f.update(zs[0])
-        t0 = time.perf_counter()
-        for k in range(1, steps + 1):
-            f.predict(0.4, 0.1, dt)
-            f.update(zs[k])
-        out.append((time.perf_counter() - t0) / steps * 1e6)
-    return statistics.median(out)
+    return statistics.median(_step_us(make(r), zs, dt) for r in range(reps))
 
 
 def bench_pf(reps: int) -> dict:
+    """Every variant is timed once per repetition, interleaved, so load from other work hits all alike."""
     sc = load("accuracy_2lm")
-    res = {}
+    res: dict = {}
     for n, steps in ((500, 400), (50_000, 40)):
-        for name, opts in VARIANTS.items():
-            res[(name, n)] = _median_step_us(
-                lambda r, o=opts, n=n: BearingParticleFilter(sc.pf, LM2, np.random.default_rng(r), n_particles=n,
-                                                             **o), steps, reps)
-    return res
-
-
-def bench_resampling(reps: int) -> dict:
-    res = {}
-    g = np.random.default_rng(0)
-    for n in (500, 5000, 50_000):
-        w = g.exponential(size=n)
-        w /= w.sum()
-        ours, theirs = [], []
-        loops = max(1, 20000 // n)
-        for _ in range(reps):
-            t0 = time.perf_counter()
-            for _ in range(loops):
-                systematic_indices(w, 0.5)
-            t1 = time.perf_counter()
-            for _ in range(loops):
-                fp_systematic(w)
-            t2 = time.perf_counter()
-            ours.append((t1 - t0) / loops * 1e6)
-            theirs.append((t2 - t1) / loops * 1e6)
-        res[n] = (statistics.median(ours), statistics.median(theirs))
+        zs = _measurements(steps + 1)
+        times: dict = {name: [] for name in VARIANTS}
+        for r in range(reps):
+            for name, opts in VARIANTS.items():
+                f = BearingParticleFilter(sc.pf, LM2, np.random.default_rng(r), n_particles=n, **opts)
+                times[name].append(_step_us(f, zs))
+        for name in VARIANTS:
+            res[(name, n)] = statistics.median(times[name])
     return res
 
 

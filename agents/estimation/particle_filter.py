@@ -23,7 +23,7 @@ every per-component operation runs on contiguous memory), normalised weights w (
      N(m0, P0) is split into particle spread s P0 and kernel (1 - s) P0 (s = ``prior_split``).
      predict: x_i <- f(x_i), P <- F P F^T + Q (F at the weighted mean);
      update: each kernel takes the EKF step with its own H_i, S_i = H_i P H_i^T + R,
-     x_i <- x_i + P H_i^T S_i^-1 nu_i, w_i *= N(nu_i; 0, S_i); P <- Joseph update at the mean.
+     x_i <- x_i + P H_i^T S_i^-1 nu_i, w_i *= N(nu_i; 0, S_i); P <- P - P H^T S^-1 H P at the weighted mean.
      Mean = sum w_i x_i (circular for theta); covariance = P + sum w_i (x_i - mean)(x_i - mean)^T.
      Why: with process noise this small (0.005 per step) against a posterior spread of ~0.15 m, a
      sampling PF needs ~(0.15 / 0.005)^2 = 900 steps to re-diversify, and its weighted cloud
@@ -51,7 +51,7 @@ from typing import Literal
 import numpy as np
 from numpy.typing import NDArray
 
-from agents.estimation.leader_model import bearing_jacobian, check_shape, motion_jacobian, wrap
+from agents.estimation.leader_model import bearing_jacobian, check_shape, wrap
 from agents.estimation.resampling import systematic_resample
 from protocol.scenario import PFParams
 
@@ -118,6 +118,7 @@ class BearingParticleFilter:
         self.preserve_moments = bool(preserve_moments)
         self.q_std = np.asarray(params.process_std, dtype=np.float64)
         self.q_var = self.q_std**2
+        self._Q = np.diag(self.q_var)
         self.r_std = float(params.bearing_std_rad)
         self.r_var = self.r_std**2
         self.ess_ratio = float(params.resample_ess_ratio)
@@ -154,12 +155,13 @@ class BearingParticleFilter:
         self._apply_pending_noise()
         dth = w * dt_s
         gs = self.proposal == "gaussian_sum"
+        chord = v * dt_s if abs(dth) < 1e-9 else 2.0 * v / w * math.sin(dth / 2.0)
         if gs:
             mean = self._mean()
-            F = motion_jacobian(mean, v, w, dt_s)
-            self.P = F @ self.P @ F.T + np.diag(self.q_var)
+            mid0 = mean[2] + dth / 2.0
+            F = np.array([[1.0, 0.0, -chord * math.sin(mid0)], [0.0, 1.0, chord * math.cos(mid0)], [0.0, 0.0, 1.0]])
+            self.P = F @ self.P @ F.T + self._Q
         x, y, th = self._X
-        chord = v * dt_s if abs(dth) < 1e-9 else 2.0 * v / w * math.sin(dth / 2.0)
         mid = th + dth / 2.0
         x += chord * np.cos(mid)
         y += chord * np.sin(mid)
@@ -288,28 +290,47 @@ class BearingParticleFilter:
         """
         kk = lm.shape[0]
         mean_prior = self._mean()
-        th = self._X[2]
-        a, b, ang = self._geometry(lm)
-        nu = [_wrap_fast(z[j] - ang[j] + th) for j in range(kk)]
-        P = self.P
-        P2 = P[:2].T.copy()  # (3, 2): hp_j = P2 @ [a_j; b_j] - P[2]
-        p2 = P[2][:, None]
-        if self.n < 4096:  # one small matmul per landmark: fewer numpy calls
-            hp = [P2 @ np.vstack((a[j], b[j])) - p2 for j in range(kk)]  # each (3, N)
-        else:  # element-wise: no vstack copy, faster for large N
-            hp = [np.array([a[j] * P[0, c] + b[j] * P[1, c] - P[2, c] for c in range(3)]) for j in range(kk)]
-        S = [[hp[j][0] * a[l] + hp[j][1] * b[l] - hp[j][2] + (self.r_var if j == l else 0.0) for l in range(kk)]
-             for j in range(kk)]
-        c_nu, _, logdet = self._solve_small(S, nu, nu)
-        quad = sum(nu[j] * c_nu[j] for j in range(kk))
         X = self._X
-        for j in range(kk):
-            X += hp[j] * c_nu[j]
+        P = self.P
+        # (K, N) geometry for all landmarks at once
+        dx = lm[:, 0:1] - X[0]
+        dy = lm[:, 1:2] - X[1]
+        r2 = dx * dx + dy * dy
+        nu = _wrap_fast(z[:, None] - np.arctan2(dy, dx) + X[2])
+        ab = np.stack((dy / r2, -dx / r2))  # (2, K, N): H_ij = [a, b, -1]
+        # hp[j, c, i] = (P H_ij^T)_c = P[c,0] a + P[c,1] b - P[c,2]      -> (K, 3, N)
+        hp = np.matmul(P[:, :2][None], ab.transpose(1, 0, 2)) - P[:, 2][None, :, None]
+        # S[j, l, i] = hp_j . h_l                                          -> (K, K, N)
+        S = hp[:, None, 0] * ab[0][None] + hp[:, None, 1] * ab[1][None] - hp[:, None, 2]
+        S[np.arange(kk), np.arange(kk)] += self.r_var
+        if kk == 1:
+            c_nu = nu / S[0]
+            logdet = np.log(S[0, 0])
+        elif kk == 2:
+            s00, s01, s11 = S[0, 0], S[0, 1], S[1, 1]
+            det = s00 * s11 - s01 * s01
+            c_nu = np.stack((s11 * nu[0] - s01 * nu[1], s00 * nu[1] - s01 * nu[0])) / det
+            logdet = np.log(det)
+        else:
+            Sm = np.moveaxis(S, 2, 0)
+            c_nu = np.linalg.solve(Sm, nu.T[:, :, None])[:, :, 0].T
+            logdet = np.linalg.slogdet(Sm)[1]
+        quad = np.einsum("kn,kn->n", nu, c_nu)
+        X += np.einsum("kcn,kn->cn", hp, c_nu)
+        # Shared kernel covariance: EKF update at the weighted mean, P <- P - P H^T S^-1 H P.
         Hm = bearing_jacobian(mean_prior, lm)
-        Sm = Hm @ P @ Hm.T + self.r_var * np.eye(kk)
-        G = np.linalg.solve(Sm, Hm @ P).T
-        IKH = np.eye(3) - G @ Hm
-        self.P = IKH @ P @ IKH.T + self.r_var * (G @ G.T)
+        PHt = P @ Hm.T
+        Sm = Hm @ PHt
+        Sm.flat[:: kk + 1] += self.r_var
+        if kk == 1:
+            Si = 1.0 / Sm
+        elif kk == 2:
+            d = Sm[0, 0] * Sm[1, 1] - Sm[0, 1] * Sm[1, 0]
+            Si = np.array([[Sm[1, 1], -Sm[0, 1]], [-Sm[1, 0], Sm[0, 0]]]) / d
+        else:
+            Si = np.linalg.inv(Sm)
+        Pn = P - PHt @ Si @ PHt.T
+        self.P = 0.5 * (Pn + Pn.T)
         return -0.5 * (quad + logdet)
 
     def _resample(self) -> None:
