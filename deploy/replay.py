@@ -19,11 +19,16 @@ replay to such a consumer:
 - run the consumer with ``--no-signing`` (structure only, no authentication; debugging only).
 
 Unsigned frames are always sent as recorded.
+
+Liveliness: the recorded token events (``swarm/<s>/alive/<id>`` channels) are re-enacted at their
+times — the replay declares each token when it appeared and withdraws it when it vanished — so a
+consumer waiting for the world's or a robot's token sees it (``--no-liveliness`` to skip).
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import hashlib
 import logging
 import sys
@@ -37,7 +42,7 @@ from protocol.signing import load_key, now_10us
 
 log = logging.getLogger("replay")
 
-__all__ = ["resign_frame", "Resigner", "load_frames", "replay", "main"]
+__all__ = ["resign_frame", "Resigner", "load_frames", "load_liveliness", "replay", "main"]
 
 REPLAY_SYSID = 253  # the replay process's own bus identity (it sends no frames of its own)
 
@@ -86,30 +91,71 @@ def load_frames(path: str | Path, topics: list[str] | None = None) -> list[tuple
     return out
 
 
+def load_liveliness(path: str | Path) -> list[tuple[int, str, bool]]:
+    """(log_time_ns, token key, alive) of every recorded liveliness event, in time order."""
+    c = mcap_io.read_log(path)
+    ids = {cid: ch.topic for cid, ch in c.channels.items() if ch.metadata.get("kind") == "liveliness"}
+    out = []
+    for m in c.messages:
+        if m.channel_id in ids:
+            e = json.loads(bytes(m.data))
+            out.append((m.log_time, ids[m.channel_id], bool(e.get("alive"))))
+    out.sort(key=lambda t: t[0])
+    return out
+
+
 def replay(bus, frames: list[tuple[int, str, bytes]], speed: float = 1.0, resign: bytes | None = None,
-           lead_s: float = 0.0) -> dict[str, int]:
-    """Publish ``frames`` on ``bus`` with their recorded spacing / ``speed``. Returns counts per key."""
+           lead_s: float = 0.0, liveliness: list[tuple[int, str, bool]] | None = None) -> dict[str, int]:
+    """Publish ``frames`` on ``bus`` with their recorded spacing / ``speed``. Returns counts per key.
+
+    ``liveliness``: recorded token events, re-enacted at their times (token declared at an
+    appearance, withdrawn at a disappearance; tokens still held at the end are withdrawn).
+    Time zero is the first frame; tokens alive by then are declared before it (during ``lead_s``).
+    """
     if not frames:
         return {}
     pubs = {}
     for _, key, _ in frames:
         if key not in pubs:
             pubs[key] = bus.raw_publisher(key)
-    if lead_s > 0:
-        time.sleep(lead_s)  # let the publishers' declarations reach the subscribers
-    rs = Resigner(resign) if resign is not None else None
     t0_log = frames[0][0]
+    tokens: dict[str, object] = {}
+    later: list[tuple[int, str, bool]] = []
+    for t, k, a in liveliness or []:  # tokens alive when the first frame was sent: declared now
+        if t > t0_log:
+            later.append((t, k, a))
+        elif a and k not in tokens:
+            tokens[k] = bus.alive(k)
+        elif not a and k in tokens:
+            tokens.pop(k).undeclare()  # type: ignore[attr-defined]
+    if lead_s > 0:
+        time.sleep(lead_s)  # let the publishers' and tokens' declarations reach the subscribers
+    rs = Resigner(resign) if resign is not None else None
+    # one timeline: (time, order, key, payload); liveliness first on ties
+    timeline: list[tuple[int, int, str, bytes | bool]] = [(t, 1, k, d) for t, k, d in frames]
+    timeline += [(t, 0, k, a) for t, k, a in later]
+    timeline.sort(key=lambda e: (e[0], e[1]))
     t0 = time.perf_counter()
     counts: dict[str, int] = {}
-    for t_log, key, data in frames:
-        target = t0 + (t_log - t0_log) / 1e9 / speed
-        delay = target - time.perf_counter()
-        if delay > 0.002:
-            time.sleep(delay - 0.001)
-        while time.perf_counter() < target:
-            pass
-        pubs[key].put(rs(data) if rs is not None else data)
-        counts[key] = counts.get(key, 0) + 1
+    try:
+        for t_log, order, key, data in timeline:
+            target = t0 + (t_log - t0_log) / 1e9 / speed
+            delay = target - time.perf_counter()
+            if delay > 0.002:
+                time.sleep(delay - 0.001)
+            while time.perf_counter() < target:
+                pass
+            if order == 0:
+                if data and key not in tokens:
+                    tokens[key] = bus.alive(key)
+                elif not data and key in tokens:
+                    tokens.pop(key).undeclare()  # type: ignore[attr-defined]
+                continue
+            pubs[key].put(rs(data) if rs is not None else data)  # type: ignore[arg-type]
+            counts[key] = counts.get(key, 0) + 1
+    finally:
+        for tok in tokens.values():
+            tok.undeclare()  # type: ignore[attr-defined]
     return counts
 
 
@@ -122,6 +168,8 @@ def main(argv: list[str] | None = None) -> int:
                    help="re-sign every signed frame with fresh timestamps and this key (see above)")
     p.add_argument("--topic", action="append", default=None, metavar="KEY",
                    help="replay only this key (repeatable; default: every raw channel)")
+    p.add_argument("--no-liveliness", action="store_true",
+                   help="do not re-enact the recorded liveliness tokens (default: declare/withdraw them as recorded)")
     p.add_argument("--start-delay", type=float, default=0.5, metavar="S",
                    help="wait after declaring the publishers before the first frame (default 0.5 s)")
     add_common_args(p)
@@ -156,7 +204,8 @@ def main(argv: list[str] | None = None) -> int:
             quiet.setLevel(level)
         with bus:
             t = time.perf_counter()
-            counts = replay(bus, frames, args.speed, key, args.start_delay)
+            alive = [] if args.no_liveliness or args.topic else load_liveliness(args.mcap)
+            counts = replay(bus, frames, args.speed, key, args.start_delay, alive)
             log.info("done: %d frames in %.2f s", sum(counts.values()), time.perf_counter() - t)
             time.sleep(0.2)  # let the last samples leave before the session closes
     except StopRequested as e:

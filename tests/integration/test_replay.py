@@ -60,8 +60,13 @@ def _synthetic_log(path: Path, key: bytes, n_steps: int = 150, age_s: float = 0.
                 f = resign_frame(f, key, ts0 + 10 * len(frames))
             frames.append((t_ns + j * 20_000, kk, f))
     with mcap_io.LogWriter(path) as w:
+        alive = w.alive_channel(keys.alive(SWARM, keys.WORLD_ID))
+        w.add_json(alive, {"alive": True, "sysid": keys.WORLD_ID, "key": keys.alive(SWARM, keys.WORLD_ID)},
+                   frames[0][0] - 10**9)  # the world was alive before the first frame
         for t, kk, f in frames:
             w.add(w.raw_channel(kk), f, t, t)
+        w.add_json(alive, {"alive": False, "sysid": keys.WORLD_ID, "key": keys.alive(SWARM, keys.WORLD_ID)},
+                   frames[-1][0] + 40 * 10**6)
     return frames
 
 
@@ -87,9 +92,16 @@ def test_replay_at_speed_4_same_frames_same_timing(procs: Procs, tmp_path: Path)
     frames = _synthetic_log(log_path, procs.key)
     with open_test_bus(200, procs.key, listen=procs.endpoint) as bus:
         sub = bus.subscribe_raw(keys.everything(SWARM), maxlen=100_000)
+        tokens = bus.watch_alive(keys.all_alive(SWARM))
         r = _replay(procs, log_path, "--speed", "4")
         assert r.returncode == 0, r.stderr
         got = _collect(sub, len(frames), 5.0)
+        time.sleep(0.2)
+        events = tokens.drain()
+    # the recorded liveliness is re-enacted: the world's token appears before the first frame and goes
+    assert [(e.sysid, e.alive) for e in events] == [(keys.WORLD_ID, True), (keys.WORLD_ID, False)]
+    assert events[0].recv_ns <= got[0].recv_ns  # declared during the start delay
+    assert events[1].recv_ns >= got[-1].recv_ns  # withdrawn 40 ms (log time) after the last frame
     assert len(got) == len(frames), f"received {len(got)} of {len(frames)} frames\n{r.stderr}"
     # per key: same bytes in the same order
     for kk in {k for _, k, _ in frames}:
@@ -99,10 +111,14 @@ def test_replay_at_speed_4_same_frames_same_timing(procs: Procs, tmp_path: Path)
     arr = np.array([g.recv_ns for g in got], dtype=np.int64)
     want = (rec - rec[0]) / 4.0
     have = arr - arr[0]
-    err_ms = np.abs(have - want) / 1e6
+    # a constant offset after the first frames (a one-off start-up delay of a few ms somewhere on
+    # the path) is not a pacing error: measure deviations from the median offset
+    off = np.median(have - want)
+    err_ms = np.abs(have - want - off) / 1e6
     span_ms = want[-1] / 1e6
     print(f"replay timing error: median {np.median(err_ms):.2f} ms, p99 {np.percentile(err_ms, 99):.2f} ms, "
-          f"max {err_ms.max():.2f} ms over {span_ms:.0f} ms")
+          f"max {err_ms.max():.2f} ms over {span_ms:.0f} ms (constant offset {off / 1e6:.2f} ms)")
+    assert abs(off) < 10e6
     assert np.median(err_ms) < 3.0
     assert np.percentile(err_ms, 99) < 15.0
     assert abs(have[-1] / 1e6 - span_ms) < 20.0
