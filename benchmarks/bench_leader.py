@@ -77,6 +77,29 @@ def bench_pf(reps: int) -> dict:
     return res
 
 
+def bench_resampling(reps: int) -> dict:
+    """numpy searchsorted vs filterpy's loop, same weights, interleaved; medians in microseconds."""
+    res = {}
+    g = np.random.default_rng(0)
+    for n in (500, 5000, 50_000):
+        w = g.exponential(size=n)
+        w /= w.sum()
+        ours, theirs = [], []
+        loops = max(1, 20000 // n)
+        for _ in range(reps):
+            t0 = time.perf_counter()
+            for _ in range(loops):
+                systematic_indices(w, 0.5)
+            t1 = time.perf_counter()
+            for _ in range(loops):
+                fp_systematic(w)
+            t2 = time.perf_counter()
+            ours.append((t1 - t0) / loops * 1e6)
+            theirs.append((t2 - t1) / loops * 1e6)
+        res[n] = (statistics.median(ours), statistics.median(theirs))
+    return res
+
+
 def bench_kf(reps: int) -> dict:
     sc = load("table_2lm")
     return {

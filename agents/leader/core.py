@@ -15,7 +15,6 @@ No I/O, no clock, no global RNG: the filter's generator is passed in (scenario.r
 from __future__ import annotations
 
 import math
-from collections import deque
 from dataclasses import dataclass
 from typing import Literal, Sequence
 
@@ -118,9 +117,12 @@ class LeaderCore:
         self._last_step: int | None = None
         self._wp_index = 0
         win = obs_window if obs_window is not None else max(3, int(round(0.5 / self.dt_s)))
-        self._hist_pose: deque[FloatArray] = deque(maxlen=win)
-        self._hist_u: deque[tuple[float, float]] = deque(maxlen=win)
-        self._hist_valid: deque[FloatArray] = deque(maxlen=win)
+        # Ring buffers of the last `win` estimates, commands and masks (oldest first when read).
+        self._win = win
+        self._hist_pose = np.zeros((win, 3))
+        self._hist_u = np.zeros((win, 2))
+        self._hist_valid = np.zeros((win, len(self.landmark_ids)), dtype=bool)
+        self._hist_n = 0
 
     @property
     def waypoint_index(self) -> int:
@@ -164,12 +166,13 @@ class LeaderCore:
                 mean, lead.waypoints, self._wp_index, lead.waypoint_speed_mps, lead.waypoint_radius_m,
                 lead.waypoint_gain, self.scenario.control.w_max_radps,
             )
-        self._hist_pose.append(mean)
-        self._hist_u.append(cmd)
-        self._hist_valid.append(valid)
+        slot = self._hist_n % self._win
+        self._hist_pose[slot], self._hist_u[slot], self._hist_valid[slot] = mean, cmd, valid
+        self._hist_n += 1
+        n = min(self._hist_n, self._win)
+        order = (np.arange(n) + (self._hist_n - n)) % self._win  # oldest first
         obs_sv = windowed_observability_sv(
-            np.array(self._hist_pose), np.array(self._hist_u), self.dt_s, self.landmarks_xy,
-            np.array(self._hist_valid).reshape(len(self._hist_valid), -1),
+            self._hist_pose[order], self._hist_u[order], self.dt_s, self.landmarks_xy, self._hist_valid[order]
         )
         self._last_command = (float(cmd[0]), float(cmd[1]))
         self._last_step = step
