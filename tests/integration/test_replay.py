@@ -169,10 +169,11 @@ def test_replayed_run_recorded_again_is_identical(procs: Procs, tmp_path: Path) 
     r = _replay(procs, first, "--speed", "4")
     assert r.returncode == 0, r.stderr
     time.sleep(0.5)
-    rec2.send_signal(signal.SIGINT)
+    rec2.send_signal(signal.SIGTERM)  # the launcher's --exit-with-parent sends SIGTERM: also a clean finish
     assert rec2.wait(20) == 0, procs.logs()
 
     a, b = mcap_io.read_log(first), mcap_io.read_log(second)
+    assert a.complete and b.complete
     ta, tb = a.by_topic(), b.by_topic()
     gen_keys = json.loads(sent.read_text())["counts"]
     for kk, n in gen_keys.items():

@@ -204,6 +204,14 @@ def test_report_of_multi_process_run_equals_in_process(tmp_path: Path) -> None:
     for name in ("paths.png", "leader_errors.png", "formation_errors.png", "estimation_errors.png",
                  "observability.png", "bus_health.png", "fig5_leader.png", "fig6_formation.png"):
         assert (tmp_path / "report" / name).stat().st_size > 10_000, name
+    # the paper figures from the log are the in-process run's, pixel for pixel (byte-identical PNGs)
+    from deploy import figures
+
+    title = f"{sc.name} (from the log)"
+    figures.plot_leader({"2": [ref]}, tmp_path / "ref5.png", title=title)
+    figures.plot_formation(ref, tmp_path / "ref6.png", title=title)
+    assert (tmp_path / "ref5.png").read_bytes() == (tmp_path / "report" / "fig5_leader.png").read_bytes()
+    assert (tmp_path / "ref6.png").read_bytes() == (tmp_path / "report" / "fig6_formation.png").read_bytes()
     # the CLI does the same
     r = subprocess.run([sys.executable, "-m", "deploy.report", str(out), "--out", str(tmp_path / "cli")],
                        capture_output=True, text=True, timeout=120)
