@@ -15,7 +15,7 @@ replay to such a consumer:
 
 - ``--resign KEY-FILE`` (recommended): rewrite each signed frame's timestamp to *now* (strictly
   increasing per stream) and recompute its HMAC with that key. Header, sequence number and payload
-  are unchanged; only the 13-byte signature block differs. The consumer keeps verifying signatures.
+  are unchanged; only the 6-byte timestamp and the 6-byte HMAC differ. Consumers keep verifying.
 - run the consumer with ``--no-signing`` (structure only, no authentication; debugging only).
 
 Unsigned frames are always sent as recorded.
