@@ -173,18 +173,19 @@ class BearingParticleFilter:
     def update(self, z_rad: FloatArray, valid: BoolArray | None = None) -> None:
         """Weight (and, for "linearized"/"gaussian_sum", move) particles with bearings z (K,) rad.
 
-        `valid` (K,) bool marks which bearings were seen; invalid entries are ignored (their z may be
-        anything, NaN included). No valid bearing: only the pending process noise is applied.
+        `valid` (K,) bool marks which bearings were seen; invalid or non-finite entries are ignored.
+        No usable bearing: only the pending process noise is applied.
         """
         z = np.asarray(z_rad, dtype=np.float64)
         if z.shape != (self.k,):
             raise ValueError(f"z_rad must have shape ({self.k},), got {z.shape}")
         if valid is None:
-            mask = np.ones(self.k, dtype=bool)
+            mask = np.isfinite(z)
         else:
             mask = np.asarray(valid, dtype=bool)
             if mask.shape != (self.k,):
                 raise ValueError(f"valid must have shape ({self.k},), got {mask.shape}")
+            mask = mask & np.isfinite(z)  # a non-finite bearing is never used
         if not mask.any():
             self._apply_pending_noise()
             return

@@ -112,10 +112,14 @@ def test_seeded_runs_are_bit_identical(proposal):
     assert not np.array_equal(ma, mc)
 
 
+LM3 = np.array([[5.0, 5.0], [10.0, -5.0], [-4.0, 7.0]])
+
+
+@pytest.mark.parametrize("lm", [LM2, LM3], ids=["2lm", "3lm"])  # K = 3 takes the batched-solve paths
 @pytest.mark.parametrize("proposal", ["bootstrap", "linearized", "gaussian_sum"])
-def test_filter_tracks_with_two_landmarks(proposal):
-    pf = BearingParticleFilter(PARAMS, LM2, np.random.default_rng(5), proposal=proposal)
-    xs, ms = _run(pf, 600, seed=2)
+def test_filter_tracks_with_two_or_three_landmarks(proposal, lm):
+    pf = BearingParticleFilter(PARAMS, lm, np.random.default_rng(5), proposal=proposal)
+    xs, ms = _run(pf, 600, seed=2, lm=lm)
     err = np.hypot(*(ms[:, :2] - xs[:, :2]).T)
     assert err[-100:].mean() < 0.3
     assert np.abs(lmod.wrap(ms[:, 2] - xs[:, 2]))[-100:].mean() < 0.06
@@ -147,6 +151,11 @@ def test_invalid_bearings_are_ignored():
         a.update(np.array([0.3, np.nan]), np.array([True, False]))
         b.update(np.array([0.3]))
     assert np.allclose(a.estimate()[0], b.estimate()[0], atol=0, rtol=0)
+    c = BearingParticleFilter(PARAMS, LM2, np.random.default_rng(1), proposal="bootstrap")
+    for _ in range(20):  # a NaN bearing without a mask is skipped, as if masked
+        c.predict(0.4, 0.1, 0.01)
+        c.update(np.array([0.3, np.nan]))
+    assert np.array_equal(c.estimate()[0], a.estimate()[0])
     before = a.particles.copy()
     a.update(np.array([np.nan, np.nan]), np.array([False, False]))  # none valid: no reweighting
     assert np.all(np.isfinite(a.particles)) and a.particles.shape == before.shape
