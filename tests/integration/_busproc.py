@@ -5,7 +5,7 @@ relobs, tick, cmd, estimate; each frame signed by the system that would send it)
 it sent to a JSON file:
 
     python tests/integration/_busproc.py --connect tcp/127.0.0.1:PORT --key-file K --out sent.json \
-        --robots 4 --landmarks 2 --rate 200 --steps 400 [--forged 10] [--garbled 5] [--wait-for 251]
+        --robots 4 --landmarks 2 --rate 200 --steps 400 [--forged 10] [--garbled 5] [--skip 3] [--wait-for 251]
 
 It waits for the liveliness token of each ``--wait-for`` sysid (the recorder's, 251) before the
 first frame, as the world does.
@@ -154,7 +154,8 @@ def _generate(args: argparse.Namespace) -> int:
         sent: dict[str, list[int]] = {}  # key -> send time (ns) of each frame, in order
         t0 = time.perf_counter()
         dt = 1.0 / args.rate
-        garbled_left, forged_left = args.garbled, args.forged
+        garbled_left, forged_left, skip_left = args.garbled, args.forged, args.skip
+        skip_key = keys.cmd(_SWARM, 2)
         for k in range(args.steps):
             target = t0 + k * dt
             while True:
@@ -168,6 +169,9 @@ def _generate(args: argparse.Namespace) -> int:
                 if c is None:
                     c = codecs[sysid] = Codec(sysid, 1, key)
                 frame = c.encode(msg, key_expr)
+                if skip_left and key_expr == skip_key and k % 20 == 7:
+                    skip_left -= 1  # encoded (the sequence number advances) but never sent: a loss
+                    continue
                 p = pubs.get(key_expr)
                 if p is None:
                     p = pubs[key_expr] = bus.raw_publisher(key_expr)
@@ -211,6 +215,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--steps", type=int, default=200)
     p.add_argument("--forged", type=int, default=0, help="frames signed with a wrong key (on robot 1's cmd)")
     p.add_argument("--garbled", type=int, default=0, help="frames with a flipped byte (on robot 1's cmd)")
+    p.add_argument("--skip", type=int, default=0, help="frames of robot 2's cmd encoded but not sent (losses)")
     p.add_argument("--wait-for", type=int, action="append", default=[])
     p.add_argument("--linger", type=float, default=0.3)
     args = p.parse_args(argv)

@@ -48,7 +48,8 @@ def test_log_holds_every_frame_the_bus_carried(procs: Procs, tmp_path: Path) -> 
     rec = _recorder(procs, out, "--meta", "launcher_run=test-1", "--meta", "note=a b=c")
     sent_file = tmp_path / "sent.json"
     gen = procs.generator("gen", sent_file, "--swarm", SWARM, "--robots", "4", "--landmarks", "2", "--rate", "200",
-                          "--steps", "300", "--forged", "7", "--garbled", "4", "--wait-for", str(keys.RECORDER_ID))
+                          "--steps", "300", "--forged", "7", "--garbled", "4", "--skip", "3",
+                          "--wait-for", str(keys.RECORDER_ID))
     assert _wait(gen, 60, procs) == 0, procs.logs()
     time.sleep(0.3)
     rec.send_signal(signal.SIGINT)
@@ -71,14 +72,17 @@ def test_log_holds_every_frame_the_bus_carried(procs: Procs, tmp_path: Path) -> 
     assert log.complete
     generated = {k: v for k, v in log.raw_counts.items() if not k.endswith(("/heartbeat", "/status"))}
     assert generated == sent["counts"], "per-key frame counts in the log differ from what was sent"
-    assert sum(sent["counts"].values()) == 300 * (4 + 2 + 3 + 1 + 4 + 4) + 7 + 4
+    assert sum(sent["counts"].values()) == 300 * (4 + 2 + 3 + 1 + 4 + 4) + 7 + 4 - 3
     # the recorder's own heartbeat/status are on the bus too, hence in the log
     assert log.raw_counts.get(keys.heartbeat(SWARM, keys.RECORDER_ID), 0) >= 1
 
     # rejects: recorded raw, counted, with the reason
     assert log.rejected == {keys.cmd(SWARM, 1): {"bad_signature": 7, "bad_crc": 4}}
     bus = bus_health(log)
-    assert bus["rejected"] == 11 and bus["lost"] == 0 and bus["recorder_dropped"] == 0
+    assert bus["rejected"] == 11 and bus["recorder_dropped"] == 0
+    # the 3 frames the generator encoded but never sent show as sequence gaps on that key only
+    assert bus["lost"] == 3
+    assert bus["lost_by_key"] == {keys.cmd(SWARM, 2): {"received": 297, "lost": 3, "duplicated": 0, "reordered": 0}}
     assert bus["ticks"] == 300
     assert len(log.frames[keys.cmd(SWARM, 1)]) == 300  # accepted ones only
 
