@@ -40,6 +40,7 @@ log = logging.getLogger(__name__)
 T = TypeVar("T")
 
 LOOPBACK_LISTEN = "tcp/127.0.0.1:0"
+_tnew = tuple.__new__  # builds NamedTuples without a Python-level __new__ frame
 
 
 # --------------------------------------------------------------------------- config
@@ -494,7 +495,7 @@ class Bus:
                 return
             with stats.lock:
                 stats.rx += 1
-            sub.push(Received(k, out.header, out.msg, time.time_ns()))
+            sub.push(_tnew(Received, (k, out[0], out[1], time.time_ns())))
 
         sub._zsub = self.session.declare_subscriber(key, on_sample)
         self._closeables.append(sub)

@@ -39,6 +39,7 @@ from protocol.signing import ReplayGuard, SenderClock, check_key, now_10us
 log = logging.getLogger(__name__)
 
 _mcrf4xx = _crc16.mcrf4xx
+_tnew = tuple.__new__
 _sha256 = hashlib.sha256
 _compare = hmac.compare_digest
 
@@ -130,7 +131,10 @@ class _Field:
 class _Layout:
     """Wire layout of one message type, derived from the generated pymavlink class."""
 
-    __slots__ = ("cls", "msgid", "name", "crc_extra", "crc_extra_b", "struct", "wire_len", "fields", "ctor_index", "nflat")
+    __slots__ = (
+        "cls", "msgid", "name", "crc_extra", "crc_extra_b", "struct", "wire_len", "fields", "ctor_index", "nflat",
+        "pack", "unpack",
+    )
 
     def __init__(self, cls: type, gen: Any) -> None:
         self.cls = cls
@@ -286,6 +290,92 @@ def _unflatten(lay: _Layout, flat: tuple) -> Any:
     return lay.cls(*[wire[k] for k in lay.ctor_index])
 
 
+# --------------------------------------------------------------------------- fast paths
+#
+# Per message type, a generated straight-line pack / unpack function: one condition that
+# accepts the common case (exact Python types, finite values, in range), else a fall back
+# to the generic _flatten/_unflatten above, which convert or raise the error naming the
+# field. In a ping-pong the codec runs with cold caches, where fewer bytecodes matter
+# 4x more than in a tight loop (see docs/protocol.md).
+
+_MODES = tuple(m.FormationMode)
+
+
+def _gen_fast(lay: _Layout) -> None:
+    wire_vars: list[str] = []  # names in wire order, arrays expanded
+    get_lines: list[str] = []
+    enc_conds: list[str] = []
+    dec_conds: list[str] = []
+    ctor_expr: dict[str, str] = {}
+    for f in lay.fields:
+        if f.count:
+            names = [f"f_{f.name}_{j}" for j in range(f.count)]
+            wire_vars += names
+            get_lines.append(f"    f_{f.name} = msg.{f.name}")
+            get_lines.append(f"    if _type(f_{f.name}) is not tuple or len(f_{f.name}) != {f.count}:")
+            get_lines.append("        return _pack(*_flatten(lay, msg))")
+            get_lines.append(f"    {', '.join(names)}, = f_{f.name}")
+            for j, n in enumerate(names):
+                enc_conds.append(f"_type({n}) is float and -_F32_MAX <= {n} <= _F32_MAX")
+                dec_conds.append(f"isfinite({n})")
+                if f.name == "covariance" and j in _COV_DIAG:
+                    enc_conds.append(f"{n} >= 0.0")
+                    dec_conds.append(f"{n} >= 0.0")
+            ctor_expr[f.name] = "(" + ", ".join(names) + ",)"
+            continue
+        n = f"f_{f.name}"
+        wire_vars.append(n)
+        get_lines.append(f"    {n} = msg.{f.name}")
+        if f.kind == "int":
+            if f.rule == _BOOL:
+                enc_conds.append(f"({n} is True or {n} is False)")
+                dec_conds.append(f"{n} <= 1")
+                ctor_expr[f.name] = f"{n} == 1"
+            elif f.rule == _ENUM:
+                enc_conds.append(f"_type({n}) is _FM and 0 <= {n} < {len(_MODES)}")
+                dec_conds.append(f"{n} < {len(_MODES)}")
+                ctor_expr[f.name] = f"_MODES[{n}]"
+            else:
+                enc_conds.append(f"_type({n}) is int and {f.lo} <= {n} <= {f.hi}")
+                ctor_expr[f.name] = n
+        else:
+            if f.kind == "f32":
+                enc_conds.append(f"_type({n}) is float and -_F32_MAX <= {n} <= _F32_MAX")
+            else:
+                enc_conds.append(f"_type({n}) is float and -_INF < {n} < _INF")
+            dec_conds.append(f"isfinite({n})")
+            if f.rule == _NONNEG:
+                enc_conds.append(f"{n} >= 0.0")
+                dec_conds.append(f"{n} >= 0.0")
+            elif f.rule == _POS:
+                enc_conds.append(f"{n} > 0.0")
+                dec_conds.append(f"{n} > 0.0")
+            ctor_expr[f.name] = n
+    ctor_args = ", ".join(ctor_expr[lay.fields[i].name] for i in lay.ctor_index)
+    wv = ", ".join(wire_vars)
+    src = ["def pack(msg):"] + get_lines
+    src.append(f"    if {' and '.join(enc_conds) or 'True'}:")
+    src.append(f"        return _pack({wv})")
+    src.append("    return _pack(*_flatten(lay, msg))")
+    src.append("def unpack(payload):")
+    src.append(f"    {wv}, = _unpack(payload)")
+    src.append(f"    if {' and '.join(dec_conds) or 'True'}:")
+    src.append(f"        return _cls({ctor_args})")
+    src.append(f"    return _unflatten(lay, ({wv},))")
+    ns: dict[str, Any] = {
+        "lay": lay, "_pack": lay.struct.pack, "_unpack": lay.struct.unpack, "_cls": lay.cls,
+        "_flatten": _flatten, "_unflatten": _unflatten, "isfinite": math.isfinite, "_F32_MAX": _F32_MAX,
+        "_INF": math.inf, "_type": type, "_FM": m.FormationMode, "_MODES": _MODES,
+    }
+    exec(compile("\n".join(src), f"<protocol.mavlink fast {lay.name}>", "exec"), ns)
+    lay.pack = ns["pack"]
+    lay.unpack = ns["unpack"]
+
+
+for _lay in LAYOUTS.values():
+    _gen_fast(_lay)
+
+
 # --------------------------------------------------------------------------- codec
 
 
@@ -357,7 +447,7 @@ class Codec:
         lay = LAYOUTS.get(type(msg))
         if lay is None:
             raise EncodeError(f"not a protocol message: {type(msg).__name__}")
-        payload = lay.struct.pack(*_flatten(lay, msg))
+        payload = lay.pack(msg)
         return self._frame(lay.msgid, lay.crc_extra_b, payload, channel)
 
     def _frame(self, msgid: int, crc_extra_b: bytes, payload: bytes, channel: str | None = None) -> bytes:
@@ -472,8 +562,9 @@ class Codec:
             payload = payload + bytes(lay.wire_len - mlen)
         elif mlen > lay.wire_len:
             payload = payload[: lay.wire_len]  # extension fields of a newer dialect: ignored
-        msg = _unflatten(lay, lay.struct.unpack(payload))
-        return Decoded(FrameHeader(sysid, compid, seq, msgid, signed, link_id, ts, n), msg)
+        msg = lay.unpack(payload)
+        # tuple.__new__ directly: NamedTuple's generated __new__ is a Python frame per call
+        return _tnew(Decoded, (_tnew(FrameHeader, (sysid, compid, seq, msgid, signed, link_id, ts, n)), msg))
 
     # ----------------------------------------------------------------- counters
     def counters(self) -> dict[str, Any]:

@@ -46,6 +46,7 @@ def pair():
 def _settle(pub_put: Callable[[], object], sub, timeout: float = 5.0) -> None:
     """Publish until the subscriber sees something (subscriptions propagate asynchronously)."""
     assert _until(lambda: (pub_put(), sub.wait(0.05))[1], timeout), "subscription never connected"
+    time.sleep(0.1)  # let settling samples still in flight arrive, then forget them
     sub.drain()
 
 
@@ -166,11 +167,19 @@ def test_overlapping_subscriptions_each_get_the_sample_once(pair) -> None:
     s2 = a.subscribe(keys.all_of_topic(S, "cmd"))
     pub = b.publisher(keys.cmd(S, 3))
     _settle(lambda: pub.put(m.UnicycleCommand(0, 3, 0.0, 0.0)), s1)
-    s2.drain()
+    _settle(lambda: pub.put(m.UnicycleCommand(0, 3, 0.0, 0.0)), s2)
+    time.sleep(0.1)
+    s1.drain(), s2.drain()
     pub.put(m.UnicycleCommand(7, 3, 1.0, 0.0))
-    assert _until(lambda: len(s1) == 1 and len(s2) == 1)
-    assert s1.get(0).msg == s2.get(0).msg
+    got1: list = []
+    got2: list = []
+    assert _until(lambda: (got1.extend(s1.drain()), got2.extend(s2.drain()), bool(got1) and bool(got2))[-1])
+    time.sleep(0.1)
+    got1 += s1.drain()
+    got2 += s2.drain()
+    assert [r.msg for r in got1] == [r.msg for r in got2] == [m.UnicycleCommand(7, 3, 1.0, 0.0)]
     assert a.counters()["links"][keys.all_of_topic(S, "cmd")]["rejected"] == 0
+    assert a.counters()["links"][keys.cmd(S, 3)]["rejected"] == 0
 
 
 def test_types_filter(pair) -> None:
