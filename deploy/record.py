@@ -37,7 +37,6 @@ from protocol.bus import Bus
 from protocol.cli import (
     StopRequested,
     add_common_args,
-    agent_status,
     die,
     install_stop_handlers,
     open_bus,
@@ -45,7 +44,7 @@ from protocol.cli import (
 )
 from protocol.errors import DecodeError
 from protocol.mavlink import Codec, peek_header
-from protocol.messages import FormationMode, Heartbeat
+from protocol.messages import AgentStatus, FormationMode, Heartbeat
 from protocol.scenario import ScenarioError, from_msgpack, load, to_dict
 
 log = logging.getLogger("recorder")
@@ -152,6 +151,13 @@ class Recorder:
             "mcap_messages": self.w.messages,
             "flushes": self.w.flushes,
         }
+
+    def agent_status(self) -> AgentStatus:
+        """AGENT_STATUS of the recorder: frames recorded, rejected, ring drops (as missed_deadlines)."""
+        clip = lambda v: int(min(max(v, 0), 0xFFFFFFFF))  # noqa: E731
+        st = self.stats()
+        return AgentStatus(FormationMode.OK, clip(st["frames"]), clip(st["rejected"]),
+                           clip(self.codec.counters()["lost"]), clip(self.bus.codec.tx_frames), clip(self.dropped), 0)
 
     def pump(self, timeout_s: float = 0.05) -> int:
         """Write what is queued (waiting up to ``timeout_s`` for the first sample); flush if due."""
@@ -306,7 +312,7 @@ def _run(args: argparse.Namespace) -> int:
                     if now - last_status >= 1.0:
                         last_status = now
                         try:
-                            pub_status.put(agent_status(bus, FormationMode.OK, rec.dropped, 0))
+                            pub_status.put(rec.agent_status())
                         except Exception as e:  # pragma: no cover
                             log.debug("status: %s", e)
                     if args.stop_when_world_stops and world_stopped_at is None:
