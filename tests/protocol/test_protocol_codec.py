@@ -284,3 +284,25 @@ def test_peek_header() -> None:
     h = peek_header(tx.encode(m.Tick(1, 0.0, 0.1)))
     assert h is not None and (h.sysid, h.compid, h.msgid, h.link_id, h.signed) == (3, 4, 59000, 9, True)
     assert peek_header(b"\x00") is None
+
+
+def test_fast_path_and_generic_path_agree() -> None:
+    """numpy scalars, ints for floats and plain ints for enums take the generic path;
+    the bytes must be the ones the fast path makes for the equivalent Python values."""
+    from protocol.mavlink import LAYOUTS, _flatten
+
+    rng = np.random.default_rng(11)
+    for _ in range(200):
+        msg = random_message(rng)
+        lay = LAYOUTS[type(msg)]
+        assert lay.pack(msg) == lay.struct.pack(*_flatten(lay, msg))
+    a = m.PoseEstimate(1, np.float64(1.5), 2, 3.0, (1, 0, 0, 1, 0, 1), np.float32(0.5), 1)
+    b = m.PoseEstimate(1, 1.5, 2.0, 3.0, (1.0, 0.0, 0.0, 1.0, 0.0, 1.0), 0.5, 1.0)
+    lay = LAYOUTS[m.PoseEstimate]
+    assert lay.pack(a) == lay.pack(b)
+    st = LAYOUTS[m.AgentStatus]
+    assert st.pack(m.AgentStatus(2, 1, 2, 3, 4, 5, 6)) == st.pack(m.AgentStatus(m.FormationMode.FAILSAFE, 1, 2, 3, 4, 5, 6))
+    lb = LAYOUTS[m.LandmarkBearing]
+    assert lb.pack(m.LandmarkBearing(1, 2, 3, 0.5, 0.1, 1)) == lb.pack(m.LandmarkBearing(1, 2, 3, 0.5, 0.1, True))
+    out = Codec(9, key=None).decode(Codec(8, key=None).encode(m.AgentStatus(2, 1, 2, 3, 4, 5, 6))).msg
+    assert out.mode is m.FormationMode.FAILSAFE
