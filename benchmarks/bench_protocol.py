@@ -10,11 +10,13 @@
 2. Ping-pong between two processes (this script re-runs itself as the echo process,
    peers on 127.0.0.1, multicast scouting off), 64-byte-class messages:
    * ``raw-cb``: raw Zenoh bytes, echo answers inside the Zenoh callback (the floor);
+   * ``framed-cb``: the same with a signed frame decoded/verified and a new one
+     encoded/signed inside the callbacks (framing cost without thread hand-offs);
    * ``raw-loop``: raw bytes, both ends hand samples to a loop thread through the Bus
      channel (the shape every agent uses);
    * ``framed-loop``: the same with signed MAVLink frames, encoded and decoded/verified
      at both ends (Bus.publisher / Bus.subscribe).
-   Goal: framing adds <= 50 % to the p50 (framed-loop vs raw-loop).
+   Goal: framing adds <= 50 % to the p50.
 """
 
 from __future__ import annotations
@@ -91,6 +93,14 @@ def echo(endpoint: str) -> int:
         s = bus.session
         pong_cb = s.declare_publisher(_k("raw-cb/pong"), express=True, congestion_control=zenoh.CongestionControl.BLOCK)
         s.declare_subscriber(_k("raw-cb/ping"), lambda sample: pong_cb.put(sample.payload))
+        cb_codec = Codec(4, 2, KEY)
+        pong_fcb = s.declare_publisher(_k("framed-cb/pong"), express=True, congestion_control=zenoh.CongestionControl.BLOCK)
+
+        def framed_cb(sample: zenoh.Sample) -> None:
+            c = cb_codec.decode(sample.payload.to_bytes(), 250).msg
+            pong_fcb.put(cb_codec.encode(m.UnicycleCommand(c.step, 4, c.v_mps, c.w_radps)))
+
+        s.declare_subscriber(_k("framed-cb/ping"), framed_cb)
         raw_in = bus.subscribe_raw(_k("raw-loop/ping"))
         raw_out = bus.raw_publisher(_k("raw-loop/pong"))
         fr_in = bus.subscribe(_k("framed-loop/ping"), expected_sender=250)
@@ -146,6 +156,26 @@ def bench_pingpong(rounds: int, warmup: int = 500) -> dict[str, dict[str, float]
                 ping.put(payload)
                 return got.wait(2.0)
 
+            # framed-cb: the same, with encode/sign and decode/verify inside the callbacks
+            fcb_codec = Codec(250, 2, KEY)
+            fgot = threading.Event()
+            fbox: list = []
+
+            def on_fpong(sample: zenoh.Sample) -> None:
+                fbox.append(fcb_codec.decode(sample.payload.to_bytes(), 4).msg)
+                fgot.set()
+
+            s.declare_subscriber(_k("framed-cb/pong"), on_fpong)
+            fping = s.declare_publisher(_k("framed-cb/ping"), express=True, congestion_control=zenoh.CongestionControl.BLOCK)
+            fstep = [0]
+
+            def framed_cb_round() -> bool:
+                fgot.clear()
+                fstep[0] += 1
+                fping.put(fcb_codec.encode(m.UnicycleCommand(fstep[0], 3, 0.1, 0.2)))
+                ok = fgot.wait(2.0)
+                return ok and fbox.pop().step == fstep[0]
+
             raw_in = bus.subscribe_raw(_k("raw-loop/pong"))
             raw_out = bus.raw_publisher(_k("raw-loop/ping"))
 
@@ -164,22 +194,25 @@ def bench_pingpong(rounds: int, warmup: int = 500) -> dict[str, dict[str, float]
                 return r is not None and r.msg.step == step[0]
 
             time.sleep(0.5)
-            modes = [("raw-cb", raw_cb_round), ("raw-loop", raw_loop_round), ("framed-loop", framed_round)]
-            if os.environ.get("BENCH_REVERSE"):
-                modes.reverse()
+            modes = [("raw-cb", raw_cb_round), ("framed-cb", framed_cb_round), ("raw-loop", raw_loop_round),
+                     ("framed-loop", framed_round)]
             for name, fn in modes:
                 for _ in range(warmup):
                     if not fn():
                         raise RuntimeError(f"{name}: no reply during warm-up")
-                lat = []
-                pc = time.perf_counter_ns
-                for _ in range(rounds):
+            # interleaved: one round of each mode in turn, so that the load of a shared
+            # machine changing during the run weighs on every mode alike
+            lat: dict[str, list[float]] = {name: [] for name, _ in modes}
+            pc = time.perf_counter_ns
+            for _ in range(rounds):
+                for name, fn in modes:
                     t0 = pc()
                     ok = fn()
-                    lat.append((pc() - t0) / 1000.0)
+                    lat[name].append((pc() - t0) / 1000.0)
                     if not ok:
                         raise RuntimeError(f"{name}: lost reply")
-                results[name] = {"p50_us": _pct(lat, 50), "p99_us": _pct(lat, 99), "mean_us": statistics.fmean(lat)}
+            for name, xs in lat.items():
+                results[name] = {"p50_us": _pct(xs, 50), "p99_us": _pct(xs, 99), "mean_us": statistics.fmean(xs)}
             bus.put_raw(_k("stop"), b"1")
             proc.wait(timeout=10)
         finally:
@@ -210,10 +243,11 @@ def main() -> int:
         for k, v in pp.items():
             print(f"  {k:12s} p50 {v['p50_us']:7.1f}  p99 {v['p99_us']:7.1f}  mean {v['mean_us']:7.1f}")
         r_loop = pp["framed-loop"]["p50_us"] / pp["raw-loop"]["p50_us"]
-        r_cb = pp["framed-loop"]["p50_us"] / pp["raw-cb"]["p50_us"]
+        r_cb = pp["framed-cb"]["p50_us"] / pp["raw-cb"]["p50_us"]
         out["ratio_p50_framed_vs_raw_loop"] = r_loop
         out["ratio_p50_framed_vs_raw_cb"] = r_cb
-        print(f"  framing adds {100 * (r_loop - 1):.0f} % to p50 vs raw-loop ({100 * (r_cb - 1):.0f} % vs raw-cb)")
+        print(f"  framing adds {100 * (r_cb - 1):.0f} % to p50 in callbacks (framed-cb vs raw-cb), "
+              f"{100 * (r_loop - 1):.0f} % with loop threads (framed-loop vs raw-loop)")
     if a.json:
         print(json.dumps(out))
     return 0
