@@ -94,3 +94,28 @@ def test_bad_arguments_give_one_line_errors(tmp_path):
     for mod in ("world", "agents.leader", "agents.follower", "deploy.launch", "deploy.router"):
         r = run(mod, "--help")
         assert r.returncode == 0 and "usage:" in r.stdout
+
+
+def _rho_errors(sc, truth, t_from_s: float):
+    """|rho - rho_des| per follower from the recorded true poses, for t >= t_from_s."""
+    ids = tuple(sorted(r.id for r in sc.robots))
+    k0 = int(round(t_from_s / sc.clock.dt_s))
+    out = {}
+    for f in sc.followers:
+        pf, pl = truth[k0:, ids.index(f.id), :2], truth[k0:, ids.index(f.leader_id), :2]
+        out[f.id] = np.abs(np.hypot(*(pl - pf).T) - f.rho_des_m)
+    return out
+
+
+@pytest.mark.parametrize("mode", ["lockstep", "realtime"])
+def test_paper_scenario_converges_as_processes(tmp_path, mode):
+    """rho within 5 cm of rho_des from t = 5 s on, for every follower, with v >= 0 throughout."""
+    sc, procs, codes, truth = _run_processes(tmp_path, True, mode=mode, duration_s=16.0)
+    assert all(c == 0 for c in codes.values()), f"exit codes {codes}\n{procs.logs()}"
+    assert not np.isnan(truth).any()
+    for fid, err in _rho_errors(sc, truth, 5.0).items():
+        assert err.max() <= 0.05, f"{mode}: follower {fid} |rho - rho_des| up to {err.max():.3f} m after 5 s"
+    # Forward only: true displacement per step never goes backwards along the heading.
+    d = np.diff(truth[:, :, :2], axis=0)
+    along = d[..., 0] * np.cos(truth[:-1, :, 2]) + d[..., 1] * np.sin(truth[:-1, :, 2])
+    assert along.min() > -5 * sc.world.process_std[0], f"{mode}: a robot moved backwards ({along.min():.4f} m)"
