@@ -51,7 +51,7 @@ from typing import Literal
 import numpy as np
 from numpy.typing import NDArray
 
-from agents.estimation.leader_model import bearing_jacobian, check_shape, wrap
+from agents.estimation.leader_model import check_shape, wrap
 from agents.estimation.resampling import systematic_resample
 from protocol.scenario import PFParams
 
@@ -301,25 +301,45 @@ class BearingParticleFilter:
         ab = np.stack((dy / r2, -dx / r2))  # (2, K, N): H_ij = [a, b, -1]
         # hp[j, c, i] = (P H_ij^T)_c = P[c,0] a + P[c,1] b - P[c,2]      -> (K, 3, N)
         hp = np.matmul(P[:, :2][None], ab.transpose(1, 0, 2)) - P[:, 2][None, :, None]
+        if kk == 2:  # the common case, on contiguous (N,) rows only
+            a0, a1, b0, b1 = ab[0, 0], ab[0, 1], ab[1, 0], ab[1, 1]
+            h0, h1 = hp[0], hp[1]
+            s00 = h0[0] * a0 + h0[1] * b0 - h0[2] + self.r_var
+            s11 = h1[0] * a1 + h1[1] * b1 - h1[2] + self.r_var
+            s01 = h0[0] * a1 + h0[1] * b1 - h0[2]
+            det = s00 * s11 - s01 * s01
+            inv = 1.0 / det
+            nu0, nu1 = nu[0], nu[1]
+            c0 = (s11 * nu0 - s01 * nu1) * inv
+            c1 = (s00 * nu1 - s01 * nu0) * inv
+            X += h0 * c0 + h1 * c1
+            self._shared_update(mean_prior, lm)
+            return -0.5 * (nu0 * c0 + nu1 * c1 + np.log(det))
         # S[j, l, i] = hp_j . h_l                                          -> (K, K, N)
         S = hp[:, None, 0] * ab[0][None] + hp[:, None, 1] * ab[1][None] - hp[:, None, 2]
         S[np.arange(kk), np.arange(kk)] += self.r_var
         if kk == 1:
             c_nu = nu / S[0]
             logdet = np.log(S[0, 0])
-        elif kk == 2:
-            s00, s01, s11 = S[0, 0], S[0, 1], S[1, 1]
-            det = s00 * s11 - s01 * s01
-            c_nu = np.stack((s11 * nu[0] - s01 * nu[1], s00 * nu[1] - s01 * nu[0])) / det
-            logdet = np.log(det)
         else:
             Sm = np.moveaxis(S, 2, 0)
             c_nu = np.linalg.solve(Sm, nu.T[:, :, None])[:, :, 0].T
             logdet = np.linalg.slogdet(Sm)[1]
         quad = np.einsum("kn,kn->n", nu, c_nu)
         X += np.einsum("kcn,kn->cn", hp, c_nu)
-        # Shared kernel covariance: EKF update at the weighted mean, P <- P - P H^T S^-1 H P.
-        Hm = bearing_jacobian(mean_prior, lm)
+        self._shared_update(mean_prior, lm)
+        return -0.5 * (quad + logdet)
+
+    def _shared_update(self, mean_prior: FloatArray, lm: FloatArray) -> None:
+        """Shared kernel covariance: EKF update at the weighted mean, P <- P - P H^T S^-1 H P."""
+        P = self.P
+        kk = lm.shape[0]
+        d = lm - mean_prior[:2]
+        r2 = d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1]
+        Hm = np.empty((kk, 3))
+        Hm[:, 0] = d[:, 1] / r2
+        Hm[:, 1] = -d[:, 0] / r2
+        Hm[:, 2] = -1.0
         PHt = P @ Hm.T
         Sm = Hm @ PHt
         Sm.flat[:: kk + 1] += self.r_var
@@ -332,7 +352,6 @@ class BearingParticleFilter:
             Si = np.linalg.inv(Sm)
         Pn = P - PHt @ Si @ PHt.T
         self.P = 0.5 * (Pn + Pn.T)
-        return -0.5 * (quad + logdet)
 
     def _resample(self) -> None:
         """Systematic resampling, then (optionally) moment restoration and kernel jitter."""
