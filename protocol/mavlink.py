@@ -11,7 +11,7 @@ Framing follows the MAVLink 2 spec exactly (so pymavlink, MAVProxy and QGroundCo
 parse our frames and we parse theirs); the per-message layout (field order, struct
 format, CRC_EXTRA) comes from the generated dialect ``protocol/dialect/formation.py``.
 The frame handling is written here rather than through ``pymavlink.MAVLink.parse_char``
-because it is 3-4x faster, has no parser state to poison, and verifies the signature
+because it is about 2x faster, has no parser state to poison, and verifies the signature
 before it touches the anti-replay state (see :mod:`protocol.signing`).
 
 :class:`FixedSigningMAVLink` is a pymavlink ``MAVLink`` subclass with the same HMAC-first
