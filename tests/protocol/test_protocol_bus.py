@@ -278,3 +278,23 @@ def test_short_lease_session_opens() -> None:
     with Bus.open(Codec(9, 1, KEY), lease_ms=500) as bus:
         assert not bus.session.is_closed()
     assert bus.session.is_closed()
+
+
+def test_waker_shared_by_two_subscriptions(pair) -> None:
+    from protocol.bus import Waker
+
+    a, b, _ = pair
+    w = Waker()
+    s1 = a.subscribe(keys.cmd(S, 3), waker=w)
+    s2 = a.subscribe(keys.status(S, 3), waker=w)
+    p1, p2 = b.publisher(keys.cmd(S, 3)), b.publisher(keys.status(S, 3))
+    _settle(lambda: p1.put(m.UnicycleCommand(0, 3, 0.0, 0.0)), s1)
+    _settle(lambda: p2.put(m.AgentStatus(m.FormationMode.OK, 0, 0, 0, 0, 0, 0)), s2)
+    w.wait(0)  # clear
+    assert not w.wait(0.05)
+    p2.put(m.AgentStatus(m.FormationMode.WAITING, 0, 0, 0, 0, 0, 1))
+    assert w.wait(2.0)
+    assert _until(lambda: len(s2) == 1) and len(s1) == 0
+    p1.put(m.UnicycleCommand(1, 3, 0.0, 0.0))
+    assert w.wait(2.0)
+    assert _until(lambda: len(s1) == 1)
