@@ -614,8 +614,9 @@ class Bus:
 
     # ----------------------------------------------------------------- counters
     def counters(self) -> dict[str, Any]:
-        """Per key: tx, rx, rejected (total, by reason, by sender), ring drops; plus codec totals
-        (tx, rx, rejected by reason, lost/duplicated/reordered per sender)."""
+        """Per key: tx, rx, rejected (total, by reason, by sender), dropped (ring overflow),
+        lost/duplicated/reordered (sequence numbers); plus the codec's totals and per-sender
+        sequence counters."""
         with self._stats_lock:
             links = {k: v.as_dict() for k, v in self._stats.items()}
         for c in self._closeables:
@@ -623,6 +624,20 @@ class Bus:
                 links[c.key]["dropped"] = links[c.key].get("dropped", 0) + c.dropped
         with self._rx_lock, self._tx_lock:
             codec = self.codec.counters()
+            seq = self.codec.seq.counters()
+        for link in links.values():
+            link.setdefault("lost", 0)
+            link.setdefault("duplicated", 0)
+            link.setdefault("reordered", 0)
+        # sequence counters are kept per (subscription key | concrete key, sysid, compid)
+        for stream, c in seq.items():
+            ch = stream[0] if len(stream) == 3 else None
+            if not isinstance(ch, str):
+                continue
+            sub_key = ch.split("|", 1)[0]
+            if sub_key in links:
+                for k in ("lost", "duplicated", "reordered"):
+                    links[sub_key][k] += c[k]
         return {"links": links, "codec": codec}
 
     # ----------------------------------------------------------------- lifecycle

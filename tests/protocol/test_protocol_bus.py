@@ -65,6 +65,7 @@ def test_typed_pubsub_round_trip_and_counters(pair) -> None:
     c = a.counters()
     link = c["links"][keys.cmd(S, 3)]
     assert link["rejected"] == 0 and link["dropped"] == 0 and link["rx"] >= 200
+    assert (link["lost"], link["duplicated"], link["reordered"]) == (0, 0, 0)
     assert c["codec"]["lost"] == 0 and c["codec"]["reordered"] == 0
     assert b.counters()["links"][keys.cmd(S, 3)]["tx"] >= 201
 
