@@ -35,7 +35,7 @@ __all__ = ["LeaderOutput", "LeaderCore", "waypoint_command"]
 @dataclass(frozen=True, slots=True)
 class LeaderOutput:
     """One step's result. command (v m/s, w rad/s); mean (3,) [m, m, rad]; cov (3, 3);
-    n_eff: effective sample size (the filter's N for EKF/EIF); obs_sv: online observability index."""
+    n_eff: effective sample size of the PF (1.0 for EKF/EIF); obs_sv: online observability index."""
 
     command: tuple[float, float]
     mean: FloatArray
