@@ -81,7 +81,8 @@ class LeaderCore:
         rng: the filter's generator, normally scenario.rng('agent', robot_id).
         filter_kind: "pf" (default, the paper's choice), "ekf" or "eif".
         n_particles: overrides scenario.pf.n_particles.
-        obs_window: steps in the online observability window (default 0.5 s worth).
+        obs_window: steps in the online observability window (default 0.5 s worth); the index is
+            re-evaluated every 0.1 s of steps and held in between.
         pf_options: keyword options for BearingParticleFilter (proposal, jitter_bandwidth).
     """
 
@@ -123,6 +124,8 @@ class LeaderCore:
         self._hist_u = np.zeros((win, 2))
         self._hist_valid = np.zeros((win, len(self.landmark_ids)), dtype=bool)
         self._hist_n = 0
+        self._obs_every = max(1, int(round(0.1 / self.dt_s)))
+        self._obs_sv: float | None = None
 
     @property
     def waypoint_index(self) -> int:
@@ -169,11 +172,15 @@ class LeaderCore:
         slot = self._hist_n % self._win
         self._hist_pose[slot], self._hist_u[slot], self._hist_valid[slot] = mean, cmd, valid
         self._hist_n += 1
-        n = min(self._hist_n, self._win)
-        order = (np.arange(n) + (self._hist_n - n)) % self._win  # oldest first
-        obs_sv = windowed_observability_sv(
-            self._hist_pose[order], self._hist_u[order], self.dt_s, self.landmarks_xy, self._hist_valid[order]
-        )
+        # The index is a 0.5 s window; re-evaluating it every 0.1 s (not every step) keeps the
+        # leader's step cheap at 100 Hz. Between evaluations the last value is held.
+        if self._obs_sv is None or step % self._obs_every == 0:
+            n = min(self._hist_n, self._win)
+            order = (np.arange(n) + (self._hist_n - n)) % self._win  # oldest first
+            self._obs_sv = windowed_observability_sv(
+                self._hist_pose[order], self._hist_u[order], self.dt_s, self.landmarks_xy, self._hist_valid[order]
+            )
+        obs_sv = self._obs_sv
         self._last_command = (float(cmd[0]), float(cmd[1]))
         self._last_step = step
         n_eff = float(getattr(self.filter, "n_eff", 1.0))
