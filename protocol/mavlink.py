@@ -31,7 +31,7 @@ from typing import Any, Callable, NamedTuple
 from fastcrc import crc16 as _crc16
 
 from protocol import messages as m
-from protocol.dialect import formation as _dialect
+from protocol.dialect.layouts import LAYOUTS as _GEN_LAYOUTS
 from protocol.errors import DecodeError, EncodeError, SigningError
 from protocol.seq import SeqTracker
 from protocol.signing import ReplayGuard, SenderClock, check_key, now_10us
@@ -129,7 +129,7 @@ class _Field:
 
 
 class _Layout:
-    """Wire layout of one message type, derived from the generated pymavlink class."""
+    """Wire layout of one message type, from the generated layout table (protocol/dialect/layouts.py)."""
 
     __slots__ = (
         "cls", "msgid", "name", "crc_extra", "crc_extra_b", "struct", "wire_len", "fields", "ctor_index", "nflat",
@@ -162,16 +162,30 @@ class _Layout:
         self.ctor_index = tuple(wire_names.index(n) for n in names)
 
 
+class _Gen:
+    """One entry of the generated layout table, shaped like pymavlink's message class attributes."""
+
+    def __init__(self, entry: dict) -> None:
+        self.id = entry["id"]
+        self.msgname = entry["msgname"]
+        self.crc_extra = entry["crc_extra"]
+        self.unpacker = struct.Struct(entry["format"])
+        self.fieldnames = entry["fieldnames"]
+        self.fieldtypes = entry["fieldtypes"]
+        self.ordered_fieldnames = entry["ordered_fieldnames"]
+        self.array_lengths = entry["array_lengths"]
+
+
 _GEN_CLASSES = {
-    m.Tick: _dialect.MAVLink_formation_tick_message,
-    m.LandmarkBearing: _dialect.MAVLink_landmark_bearing_message,
-    m.RelativeObservation: _dialect.MAVLink_relative_observation_message,
-    m.UnicycleCommand: _dialect.MAVLink_unicycle_command_message,
-    m.PoseEstimate: _dialect.MAVLink_pose_estimate_message,
-    m.RelativeStateEstimate: _dialect.MAVLink_relative_state_estimate_message,
-    m.AgentStatus: _dialect.MAVLink_agent_status_message,
-    m.TruePose: _dialect.MAVLink_true_pose_message,
-    m.Heartbeat: _dialect.MAVLink_heartbeat_message,
+    m.Tick: _Gen(_GEN_LAYOUTS["FORMATION_TICK"]),
+    m.LandmarkBearing: _Gen(_GEN_LAYOUTS["LANDMARK_BEARING"]),
+    m.RelativeObservation: _Gen(_GEN_LAYOUTS["RELATIVE_OBSERVATION"]),
+    m.UnicycleCommand: _Gen(_GEN_LAYOUTS["UNICYCLE_COMMAND"]),
+    m.PoseEstimate: _Gen(_GEN_LAYOUTS["POSE_ESTIMATE"]),
+    m.RelativeStateEstimate: _Gen(_GEN_LAYOUTS["RELATIVE_STATE_ESTIMATE"]),
+    m.AgentStatus: _Gen(_GEN_LAYOUTS["AGENT_STATUS"]),
+    m.TruePose: _Gen(_GEN_LAYOUTS["TRUE_POSE"]),
+    m.Heartbeat: _Gen(_GEN_LAYOUTS["HEARTBEAT"]),
 }
 LAYOUTS: dict[type, _Layout] = {cls: _Layout(cls, gen) for cls, gen in _GEN_CLASSES.items()}
 LAYOUTS_BY_ID: dict[int, _Layout] = {lay.msgid: lay for lay in LAYOUTS.values()}
@@ -595,39 +609,18 @@ def peek_header(data: bytes) -> FrameHeader | None:
     return FrameHeader(data[5], data[6], data[4], data[7] | (data[8] << 8) | (data[9] << 16), signed, link_id, ts, len(data))
 
 
-# --------------------------------------------------------------------------- pymavlink fix
+# --------------------------------------------------------------------------- pymavlink interop
+#
+# The full generated pymavlink module (common.xml and all) costs ~75 MB and 0.25 s to import, so
+# the codec runs on the compact layout table instead, and pymavlink interop (FixedSigningMAVLink,
+# make_pymavlink, dialect) lives in protocol/pymavlink_compat.py, loaded on first use.
+
+_LAZY = {"FixedSigningMAVLink", "make_pymavlink", "dialect"}
 
 
-class FixedSigningMAVLink(_dialect.MAVLink):
-    """pymavlink ``MAVLink`` (project dialect) that verifies the HMAC before the timestamp.
+def __getattr__(name: str) -> Any:
+    if name in _LAZY:
+        from protocol import pymavlink_compat
 
-    Stock ``MAVLink.check_signature`` stores the stream timestamp first, so a forged frame
-    with a timestamp in the future blocks every later genuine frame of that stream. Here
-    a frame whose HMAC fails is rejected without touching ``signing.stream_timestamps``.
-    """
-
-    def check_signature(self, msgbuf: bytearray, srcSystem: int, srcComponent: int) -> bool:
-        key = self.signing.secret_key
-        if key is None or not _compare(_sha256(bytes(key) + bytes(msgbuf[:-6])).digest()[:6], bytes(msgbuf[-6:])):
-            return False
-        return super().check_signature(msgbuf, srcSystem, srcComponent)
-
-
-def make_pymavlink(
-    sysid: int, compid: int = 1, key: bytes | None = None, link_id: int = 0, *, fixed: bool = True
-) -> _dialect.MAVLink:
-    """A pymavlink MAVLink object of the project dialect with signing set up as the spec asks
-    (own timestamp = now, outgoing frames signed, unsigned frames refused)."""
-    cls = FixedSigningMAVLink if fixed else _dialect.MAVLink
-    mav = cls(None, srcSystem=sysid, srcComponent=compid)
-    mav.robust_parsing = True
-    if key is not None:
-        mav.signing.secret_key = check_key(key)
-        mav.signing.link_id = link_id
-        mav.signing.timestamp = now_10us()
-        mav.signing.sign_outgoing = True
-    return mav
-
-
-dialect = _dialect
-"""The generated pymavlink module, for interop code (field enums, MAVLink_message classes)."""
+        return getattr(pymavlink_compat, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -52,3 +52,30 @@ def test_messages_constants_match_dialect() -> None:
     assert m.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED == d.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
     for mode in m.FormationMode:
         assert getattr(d, f"FORMATION_MODE_{mode.name}") == mode.value
+
+
+def test_regenerated_layout_table_equals_committed(tmp_path: Path) -> None:
+    from protocol.dialect.generate import LAYOUTS, generate_layouts
+
+    out = generate_layouts(OUTPUT, tmp_path / "layouts.py")
+    assert out.read_bytes() == LAYOUTS.read_bytes(), "run: python -m protocol.dialect.generate"
+
+
+def test_codec_does_not_load_the_full_generated_module() -> None:
+    """Robots import the codec; the 1.8 MB generated module (~75 MB resident) must stay out."""
+    import subprocess
+    import sys
+
+    code = ("import sys, protocol.mavlink, protocol.bus; "
+            "print('protocol.dialect.formation' in sys.modules, 'pymavlink' in sys.modules)")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert r.stdout.split() == ["False", "False"], r.stdout
+
+
+def test_layout_table_matches_the_generated_classes() -> None:
+    from protocol.dialect.layouts import LAYOUTS
+
+    for name, e in LAYOUTS.items():
+        cls = getattr(d, f"MAVLink_{name.lower()}_message")
+        assert (e["id"], e["crc_extra"], e["format"]) == (cls.id, cls.crc_extra, cls.unpacker.format)
+        assert e["ordered_fieldnames"] == list(cls.ordered_fieldnames)
