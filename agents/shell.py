@@ -78,7 +78,7 @@ class AgentShell:
         self.world_status = bus.subscribe(keys.status(s, keys.WORLD_ID), maxlen=16, types=(AgentStatus,))
         self.alive_sub = bus.watch_alive(keys.all_alive(s))
         self.pub_cmd = bus.publisher(keys.cmd(s, robot_id))
-        self.pub_est = bus.publisher(keys.estimate(s, robot_id))
+        self.pub_est = bus.publisher(keys.estimate(s, robot_id), express=False)
         self.pub_status = bus.publisher(keys.status(s, robot_id))
         self.mode = FormationMode.WAITING
         self.missed = 0

@@ -67,8 +67,8 @@ def run_direct(tmp: Path, duration: float, clock: str) -> dict:
     return out
 
 
-def run_launcher(tmp: Path, duration: float, mode: str) -> dict:
-    out = tmp / f"launch-{mode}"
+def run_launcher(tmp: Path, duration: float, mode: str, rep: int) -> dict:
+    out = tmp / f"launch-{mode}-{rep}"
     subprocess.run([PY, "-m", "deploy.launch", "--duration", str(duration), "--out", str(out), "--quiet",
                     "--no-report", "--zenoh-mode", mode, "--log-level", "WARNING"], cwd=ROOT, check=True)
     return json.loads((out / "world_summary.json").read_text())
@@ -84,8 +84,8 @@ def main() -> int:
         tmp = Path(d)
         for rep in range(args.reps):
             res["direct_peers"].append(run_direct(tmp, args.duration, "lockstep"))
-            res["launch_client"].append(run_launcher(tmp, args.duration, "client"))
-            res["launch_peer"].append(run_launcher(tmp, args.duration, "peer"))
+            res["launch_client"].append(run_launcher(tmp, args.duration, "client", rep))
+            res["launch_peer"].append(run_launcher(tmp, args.duration, "peer", rep))
             res["realtime"].append(run_direct(tmp, args.duration, "realtime"))
             print(f"rep {rep + 1}/{args.reps} done", file=sys.stderr)
     med = statistics.median

@@ -183,6 +183,7 @@ class Launcher:
     # ---- run ---------------------------------------------------------------------------------
     def run(self) -> int:
         if not self.args.no_signing:
+            self.key_path.unlink(missing_ok=True)  # a new run into the same --out gets a new key
             save_key(self.key_path, generate_key())
         self.plan()
         (self.out / "scenario.json").write_text(json.dumps(to_dict(self.sc), indent=1))

@@ -113,9 +113,9 @@ class WorldNode:
         self.cmd_sub = bus.subscribe(keys.all_of_topic(s, keys.TOPIC_CMD), maxlen=4096, types=(UnicycleCommand,))
         self.alive_sub = bus.watch_alive(keys.all_alive(s))
         self.pub_tick = bus.publisher(keys.tick(s))
-        self.pub_truth = {r: bus.publisher(keys.truth(s, r)) for r in self.robot_ids}
-        self.pub_bearing = {r.id: bus.publisher(keys.bearing(s, r.id)) for r in sc.robots if r.role == "leader"}
-        self.pub_relobs = {r.id: bus.publisher(keys.relobs(s, r.id)) for r in sc.followers}
+        self.pub_truth = {r: bus.publisher(keys.truth(s, r), express=False) for r in self.robot_ids}
+        self.pub_bearing = {r.id: bus.publisher(keys.bearing(s, r.id), express=False) for r in sc.robots if r.role == "leader"}
+        self.pub_relobs = {r.id: bus.publisher(keys.relobs(s, r.id), express=False) for r in sc.followers}
         self.pub_status = bus.publisher(keys.status(s, keys.WORLD_ID))
         self.alive: set[int] = set()
         self.mode = FormationMode.WAITING
