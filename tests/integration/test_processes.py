@@ -119,3 +119,40 @@ def test_paper_scenario_converges_as_processes(tmp_path, mode):
     d = np.diff(truth[:, :, :2], axis=0)
     along = d[..., 0] * np.cos(truth[:-1, :, 2]) + d[..., 1] * np.sin(truth[:-1, :, 2])
     assert along.min() > -5 * sc.world.process_std[0], f"{mode}: a robot moved backwards ({along.min():.4f} m)"
+
+
+def test_processes_join_through_a_router_from_zenoh_config_files(tmp_path):
+    """As on several hosts: a router, then the world and the robot as its clients, every process
+    configured from a Zenoh JSON5 file rather than flags."""
+    import json
+
+    from protocol.bus import free_tcp_endpoint
+    from protocol.signing import generate_key, save_key
+
+    ep = free_tcp_endpoint()
+    (tmp_path / "router.json5").write_text(json.dumps({"mode": "router", "listen": {"endpoints": [ep]},
+                                                       "scouting": {"multicast": {"enabled": False}}}))
+    (tmp_path / "client.json5").write_text(json.dumps({"mode": "client", "connect": {"endpoints": [ep]},
+                                                       "scouting": {"multicast": {"enabled": False}}}))
+    key = tmp_path / "swarm.key"
+    save_key(key, generate_key())
+    py = [sys.executable, "-m"]
+    common = ["--zenoh-config", str(tmp_path / "client.json5"), "--key-file", str(key), "--exit-with-parent"]
+    logs = {n: open(tmp_path / f"{n}.log", "wb") for n in ("router", "leader", "world")}
+    procs = {"router": subprocess.Popen(py + ["deploy.router", "--zenoh-config", str(tmp_path / "router.json5"),
+                                              "--exit-with-parent"], cwd=ROOT, stdout=logs["router"], stderr=subprocess.STDOUT)}
+    try:
+        time.sleep(1.0)
+        procs["leader"] = subprocess.Popen(py + ["agents.leader", *common], cwd=ROOT, stdout=logs["leader"],
+                                           stderr=subprocess.STDOUT)
+        procs["world"] = subprocess.Popen(py + ["world", "--scenario", "accuracy_2lm", "--duration", "1", *common],
+                                          cwd=ROOT, stdout=logs["world"], stderr=subprocess.STDOUT)
+        assert procs["world"].wait(90) == 0, (tmp_path / "world.log").read_text()
+        assert procs["leader"].wait(30) == 0, (tmp_path / "leader.log").read_text()
+        assert "done: 100 steps" in (tmp_path / "world.log").read_text()
+        assert "sees world" in (tmp_path / "leader.log").read_text()
+    finally:
+        for p in procs.values():
+            if p.poll() is None:
+                p.terminate()
+                p.wait(10)
