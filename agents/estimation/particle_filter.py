@@ -119,6 +119,7 @@ class BearingParticleFilter:
         self.q_std = np.asarray(params.process_std, dtype=np.float64)
         self.q_var = self.q_std**2
         self._Q = np.diag(self.q_var)
+        self._q_list = self.q_var.tolist()
         self.r_std = float(params.bearing_std_rad)
         self.r_var = self.r_std**2
         self.ess_ratio = float(params.resample_ess_ratio)
@@ -135,6 +136,8 @@ class BearingParticleFilter:
         self._mean_cache: FloatArray | None = None
         self.n_eff: float = float(self.n)
         self.resample_count = 0
+        self._pred_buf: FloatArray | None = None  # work arrays, allocated once (see _work)
+        self._bufs: dict = {}
 
     # ---- particles as (N, 3) ----------------------------------------------------------------------
     @property
@@ -154,21 +157,52 @@ class BearingParticleFilter:
             raise ValueError(f"predict needs finite v, w and dt_s > 0, got v={v}, w={w}, dt_s={dt_s}")
         self._apply_pending_noise()
         dth = w * dt_s
-        gs = self.proposal == "gaussian_sum"
         chord = v * dt_s if abs(dth) < 1e-9 else 2.0 * v / w * math.sin(dth / 2.0)
-        if gs:
-            mean = self._mean()
-            mid0 = mean[2] + dth / 2.0
-            F = np.array([[1.0, 0.0, -chord * math.sin(mid0)], [0.0, 1.0, chord * math.cos(mid0)], [0.0, 0.0, 1.0]])
-            self.P = F @ self.P @ F.T + self._Q
-        x, y, th = self._X
-        mid = th + dth / 2.0
-        x += chord * np.cos(mid)
-        y += chord * np.sin(mid)
-        th += dth
-        # Every heading turns by the same dth, so the circular mean does too (no sin/cos pass).
-        self._mean_cache = (np.array([self.weights @ x, self.weights @ y, wrap(mean[2] + dth)]) if gs else None)
-        self._noise_pending = not gs
+        X = self._X
+        if self.proposal != "gaussian_sum":
+            x, y, th = X
+            mid = th + dth / 2.0
+            x += chord * np.cos(mid)
+            y += chord * np.sin(mid)
+            th += dth
+            self._mean_cache = None
+            self._noise_pending = True
+            return
+        n = self.n
+        buf = self._pred_buf
+        if buf is None or buf.shape[1] != n:
+            buf = self._pred_buf = np.empty((3, n))
+        mid, cs = buf[0], buf[1:]
+        np.add(X[2], 0.5 * dth, out=mid)
+        np.cos(mid, out=cs[0])
+        np.sin(mid, out=cs[1])
+        # sum w cos(mid), sum w sin(mid): the circular mean of the headings turned by dth/2, i.e. the
+        # arc's mid-heading at the weighted mean (F's linearisation point), without a sin/cos pass.
+        cm, sm = (cs @ self.weights).tolist()
+        nrm = math.hypot(cm, sm)
+        if nrm > 0.0:
+            cmid, smid = cm / nrm, sm / nrm
+        else:
+            cmid, smid = 1.0, 0.0
+        cs *= chord
+        X[:2] += cs
+        X[2] += dth
+        # P <- F P F^T + Q, F = I + f e_2^T with f = (-chord sin mid0, chord cos mid0, 0): closed form.
+        f0, f1 = -chord * smid, chord * cmid
+        (p00, p01, p02), (_, p11, p12), (_, _, p22) = self.P.tolist()
+        q0, q1, q2 = self._q_list
+        a0, a1 = p02 + f0 * p22, p12 + f1 * p22  # (F P)[0:2, 2]
+        b00 = p00 + f0 * p02
+        b01 = p01 + f0 * p12
+        b11 = p11 + f1 * p12
+        n00 = b00 + f0 * a0 + q0
+        n01 = b01 + f1 * (p02 + f0 * p22)
+        n11 = b11 + f1 * a1 + q1
+        n22 = p22 + q2
+        self.P = np.array([[n00, n01, a0], [n01, n11, a1], [a0, a1, n22]])
+        mx, my = (X[:2] @ self.weights).tolist()
+        self._mean_cache = np.array([mx, my, wrap(math.atan2(sm, cm) + 0.5 * dth)])
+        self._noise_pending = False
 
     def update(self, z_rad: FloatArray, valid: BoolArray | None = None) -> None:
         """Weight (and, for "linearized"/"gaussian_sum", move) particles with bearings z (K,) rad.
@@ -186,10 +220,11 @@ class BearingParticleFilter:
             if mask.shape != (self.k,):
                 raise ValueError(f"valid must have shape ({self.k},), got {mask.shape}")
             mask = mask & np.isfinite(z)  # a non-finite bearing is never used
-        if not mask.any():
+        used = mask.tolist()  # K is small: Python any/all beat ndarray.any/all
+        if not any(used):
             self._apply_pending_noise()
             return
-        if mask.all():
+        if all(used):
             lm, zv = self.landmarks_xy, z
         else:
             lm, zv = self.landmarks_xy[mask], z[mask]
@@ -209,11 +244,9 @@ class BearingParticleFilter:
         self._mean_cache = None
         logw = self._logw
         logw += loglik
-        logw -= logw.max()
+        logw -= np.maximum.reduce(logw)
         w = np.exp(logw)
-        total = w.sum()
-        w /= total
-        logw -= math.log(total)
+        w *= 1.0 / np.add.reduce(w)
         self.weights = w
         self.n_eff = float(1.0 / np.dot(w, w))
         if self.n_eff < self.ess_ratio * self.n:
@@ -283,57 +316,123 @@ class BearingParticleFilter:
         sol = np.linalg.solve(Sm, rhs)
         return list(sol[:, :, 0].T), list(sol[:, :, 1].T), np.linalg.slogdet(Sm)[1]
 
+    def _work(self, kk: int) -> dict:
+        """Work arrays for a Gaussian-sum update with kk bearings (allocated once per kk)."""
+        b = self._bufs.get(kk)
+        if b is None:
+            n = self.n
+            H = np.empty((3, kk, n))
+            H[2] = -1.0  # the heading column of every H_ij, never overwritten
+            b = self._bufs[kk] = {
+                "D": np.empty((2, kk, n)), "DD": np.empty((2, kk, n)), "r2": np.empty((kk, n)), "H": H,
+                "nu": np.empty((kk, n)), "t": np.empty((kk, n)), "G": np.empty((3, kk, n)),
+                "HG": np.empty((3, kk, n)), "Sd": np.empty((kk, n)), "c": np.empty((kk, n)),
+                "s01": np.empty(n), "det": np.empty(n), "q": np.empty(n), "dX": np.empty((3, n)),
+            }
+        return b
+
     def _kernel_update(self, z: FloatArray, lm: FloatArray) -> FloatArray:
         """Gaussian-sum update: EKF step of every kernel mean with the shared P.
 
-        Per particle i and landmark j: h_ij = [a, b, -1], (P h^T)_ij = hp_ij (3 components),
-        S_i = [hp_ij . h_il] + R, x_i += sum_j hp_ij (S_i^-1 nu_i)_j. Returns log N(nu_i; 0, S_i).
+        Per particle i and landmark j: H_ij = [a, b, -1], G_ij = P H_ij^T (3 components, one matmul
+        for all i, j), S_i = [H_ij . G_il] + R, x_i += sum_j G_ij (S_i^-1 nu_i)_j. Returns
+        log N(nu_i; 0, S_i) (up to the constant). All work arrays are preallocated.
         """
         kk = lm.shape[0]
         mean_prior = self._mean()
         X = self._X
-        P = self.P
-        # (K, N) geometry for all landmarks at once
-        dx = lm[:, 0:1] - X[0]
-        dy = lm[:, 1:2] - X[1]
-        r2 = dx * dx + dy * dy
-        nu = _wrap_fast(z[:, None] - np.arctan2(dy, dx) + X[2])
-        ab = np.stack((dy / r2, -dx / r2))  # (2, K, N): H_ij = [a, b, -1]
-        # hp[j, c, i] = (P H_ij^T)_c = P[c,0] a + P[c,1] b - P[c,2]      -> (K, 3, N)
-        hp = np.matmul(P[:, :2][None], ab.transpose(1, 0, 2)) - P[:, 2][None, :, None]
-        if kk == 2:  # the common case, on contiguous (N,) rows only
-            a0, a1, b0, b1 = ab[0, 0], ab[0, 1], ab[1, 0], ab[1, 1]
-            h0, h1 = hp[0], hp[1]
-            s00 = h0[0] * a0 + h0[1] * b0 - h0[2] + self.r_var
-            s11 = h1[0] * a1 + h1[1] * b1 - h1[2] + self.r_var
-            s01 = h0[0] * a1 + h0[1] * b1 - h0[2]
-            det = s00 * s11 - s01 * s01
-            inv = 1.0 / det
-            nu0, nu1 = nu[0], nu[1]
-            c0 = (s11 * nu0 - s01 * nu1) * inv
-            c1 = (s00 * nu1 - s01 * nu0) * inv
-            X += h0 * c0 + h1 * c1
-            self._shared_update(mean_prior, lm)
-            return -0.5 * (nu0 * c0 + nu1 * c1 + np.log(det))
-        # S[j, l, i] = hp_j . h_l                                          -> (K, K, N)
-        S = hp[:, None, 0] * ab[0][None] + hp[:, None, 1] * ab[1][None] - hp[:, None, 2]
-        S[np.arange(kk), np.arange(kk)] += self.r_var
-        if kk == 1:
-            c_nu = nu / S[0]
-            logdet = np.log(S[0, 0])
+        n = self.n
+        b = self._work(kk)
+        D, DD, r2, H, nu, t, G, HG = b["D"], b["DD"], b["r2"], b["H"], b["nu"], b["t"], b["G"], b["HG"]
+        # (2, K, N) geometry for all landmarks at once: D = (dx, dy) = landmark - particle
+        np.subtract(lm.T[:, :, None], X[:2, None, :], out=D)
+        np.multiply(D, D, out=DD)
+        np.add(DD[0], DD[1], out=r2)
+        np.divide(D[::-1], r2, out=H[:2])  # (dy, dx) / r^2
+        np.negative(H[1], out=H[1])  # H_ij = [dy / r^2, -dx / r^2, -1]
+        np.arctan2(D[1], D[0], out=nu)
+        np.subtract(z[:, None], nu, out=nu)
+        nu += X[2]
+        np.multiply(nu, 1.0 / _TWO_PI, out=t)  # wrap with one rint
+        np.rint(t, out=t)
+        t *= _TWO_PI
+        nu -= t
+        np.matmul(self.P, H.reshape(3, kk * n), out=G.reshape(3, kk * n))  # G = P H^T
+        np.multiply(H, G, out=HG)
+        Sd = np.add(HG[0], HG[1], out=b["Sd"])  # (plain adds: np.sum(axis=) costs ~5 us a call)
+        Sd += HG[2]
+        Sd += self.r_var  # S_jj
+        c, dX, q = b["c"], b["dX"], b["q"]
+        if kk == 2:  # the common case: closed-form 2 x 2 inverse, both rows at once
+            s01, det = b["s01"], b["det"]
+            hg = HG[:, 0]
+            np.multiply(H[:, 0], G[:, 1], out=hg)  # HG[:, 0] is free again
+            np.add(hg[0], hg[1], out=s01)
+            s01 += hg[2]
+            np.multiply(Sd[0], Sd[1], out=det)
+            np.multiply(s01, s01, out=q)
+            det -= q
+            np.multiply(Sd[::-1], nu, out=c)  # (s11 nu0, s00 nu1)
+            np.multiply(nu[::-1], s01, out=t)  # (s01 nu1, s01 nu0)
+            c -= t
+            c /= det  # c = S^-1 nu
+            logdet = np.log(det, out=det)
+        elif kk == 1:
+            np.divide(nu, Sd, out=c)
+            logdet = np.log(Sd[0], out=b["det"])
         else:
-            Sm = np.moveaxis(S, 2, 0)
-            c_nu = np.linalg.solve(Sm, nu.T[:, :, None])[:, :, 0].T
-            logdet = np.linalg.slogdet(Sm)[1]
-        quad = np.einsum("kn,kn->n", nu, c_nu)
-        X += np.einsum("kcn,kn->cn", hp, c_nu)
+            S = np.einsum("ckn,cln->nkl", H, G)
+            S[:, np.arange(kk), np.arange(kk)] += self.r_var
+            c[:] = np.linalg.solve(S, nu.T[:, :, None])[:, :, 0].T
+            logdet = np.linalg.slogdet(S)[1]
+        np.multiply(G, c, out=HG)
+        if kk == 2:
+            np.add(HG[:, 0], HG[:, 1], out=dX)
+            X += dX
+            np.multiply(nu, c, out=t)
+            np.add(t[0], t[1], out=q)
+        else:
+            X += HG.sum(axis=1)
+            np.multiply(nu, c, out=t)
+            np.sum(t, axis=0, out=q)
+        q += logdet
+        q *= -0.5
         self._shared_update(mean_prior, lm)
-        return -0.5 * (quad + logdet)
+        return q
 
     def _shared_update(self, mean_prior: FloatArray, lm: FloatArray) -> None:
         """Shared kernel covariance: EKF update at the weighted mean, P <- P - P H^T S^-1 H P."""
         P = self.P
         kk = lm.shape[0]
+        mx, my = mean_prior[0], mean_prior[1]
+        if kk == 2:  # closed form in scalars: g_j = P h_j, S = [h_j . g_l] + R, P -= g S^-1 g^T
+            (p00, p01, p02), (_, p11, p12), (_, _, p22) = P.tolist()
+            (l0x, l0y), (l1x, l1y) = lm.tolist()
+            dx, dy = l0x - mx, l0y - my
+            r2 = dx * dx + dy * dy
+            a0, b0 = dy / r2, -dx / r2
+            dx, dy = l1x - mx, l1y - my
+            r2 = dx * dx + dy * dy
+            a1, b1 = dy / r2, -dx / r2
+            g00, g01, g02 = p00 * a0 + p01 * b0 - p02, p01 * a0 + p11 * b0 - p12, p02 * a0 + p12 * b0 - p22
+            g10, g11, g12 = p00 * a1 + p01 * b1 - p02, p01 * a1 + p11 * b1 - p12, p02 * a1 + p12 * b1 - p22
+            r = self.r_var
+            s00 = a0 * g00 + b0 * g01 - g02 + r
+            s11 = a1 * g10 + b1 * g11 - g12 + r
+            s01 = a0 * g10 + b0 * g11 - g12
+            idet = 1.0 / (s00 * s11 - s01 * s01)
+            i00, i11, i01 = s11 * idet, s00 * idet, -s01 * idet
+            # K^T rows: k_c = S^-1 [g0c, g1c];  P -= sum_jl g_j S^-1_jl g_l^T
+            u0, u1, u2 = i00 * g00 + i01 * g10, i00 * g01 + i01 * g11, i00 * g02 + i01 * g12
+            v0, v1, v2 = i01 * g00 + i11 * g10, i01 * g01 + i11 * g11, i01 * g02 + i11 * g12
+            n00 = p00 - (g00 * u0 + g10 * v0)
+            n01 = p01 - (g00 * u1 + g10 * v1)
+            n02 = p02 - (g00 * u2 + g10 * v2)
+            n11 = p11 - (g01 * u1 + g11 * v1)
+            n12 = p12 - (g01 * u2 + g11 * v2)
+            n22 = p22 - (g02 * u2 + g12 * v2)
+            self.P = np.array([[n00, n01, n02], [n01, n11, n12], [n02, n12, n22]])
+            return
         d = lm - mean_prior[:2]
         r2 = d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1]
         Hm = np.empty((kk, 3))
@@ -343,13 +442,7 @@ class BearingParticleFilter:
         PHt = P @ Hm.T
         Sm = Hm @ PHt
         Sm.flat[:: kk + 1] += self.r_var
-        if kk == 1:
-            Si = 1.0 / Sm
-        elif kk == 2:
-            d = Sm[0, 0] * Sm[1, 1] - Sm[0, 1] * Sm[1, 0]
-            Si = np.array([[Sm[1, 1], -Sm[0, 1]], [-Sm[1, 0], Sm[0, 0]]]) / d
-        else:
-            Si = np.linalg.inv(Sm)
+        Si = 1.0 / Sm if kk == 1 else np.linalg.inv(Sm)
         Pn = P - PHt @ Si @ PHt.T
         self.P = 0.5 * (Pn + Pn.T)
 
