@@ -2,6 +2,8 @@
 
     .venv/bin/python benchmarks/bench_leader.py              # timings (medians of --reps repetitions)
     .venv/bin/python benchmarks/bench_leader.py --accuracy 150   # + PF/EKF vs the bound, 150 runs
+    .venv/bin/python benchmarks/bench_leader.py --baseline REV   # + the default PF as of git REV,
+                                                                 #   timed interleaved with today's
 
 The machine is shared: every figure is the median over repetitions, and ratios are measured side by
 side in the same repetition loop.
@@ -10,8 +12,12 @@ side in the same repetition loop.
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import json
+import pathlib
 import statistics
+import subprocess
+import sys
 import time
 
 import numpy as np
@@ -32,6 +38,19 @@ VARIANTS = {
     "linearized": {"proposal": "linearized"},
     "gaussian_sum": {"proposal": "gaussian_sum"},
 }
+
+
+def load_baseline(rev: str):
+    """BearingParticleFilter from agents/estimation/particle_filter.py as of git `rev` (git show into a
+    temporary module; it imports today's leader_model/resampling), for side-by-side timing."""
+    root = pathlib.Path(__file__).resolve().parents[1]
+    src = subprocess.run(["git", "show", f"{rev}:agents/estimation/particle_filter.py"], cwd=root, check=True,
+                         capture_output=True, text=True).stdout
+    spec = importlib.util.spec_from_loader(f"_pf_baseline_{rev}", loader=None)
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = mod
+    exec(compile(src, f"{rev}:particle_filter.py", "exec"), mod.__dict__)
+    return mod.BearingParticleFilter
 
 
 def _measurements(steps: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
@@ -61,19 +80,24 @@ def _median_step_us(make, steps: int, reps: int, dt: float = 0.01) -> float:
     return statistics.median(_step_us(make(r), zs, dt) for r in range(reps))
 
 
-def bench_pf(reps: int) -> dict:
-    """Every variant is timed once per repetition, interleaved, so load from other work hits all alike."""
+def bench_pf(reps: int, baseline: str | None = None) -> dict:
+    """Every variant is timed once per repetition, interleaved, so load from other work hits all alike.
+    With `baseline`, the default (gaussian_sum) PF as of that git revision is timed in the same loop."""
     sc = load("accuracy_2lm")
-    res: dict = {}
+    variants = {name: (BearingParticleFilter, opts) for name, opts in VARIANTS.items()}
+    if baseline:
+        variants[f"gs@{baseline}"[:14]] = (load_baseline(baseline), VARIANTS["gaussian_sum"])
+    res: dict = {"_names": list(variants)}
     for n, steps in ((500, 400), (50_000, 40)):
         zs = _measurements(steps + 1)
-        times: dict = {name: [] for name in VARIANTS}
+        times: dict = {name: [] for name in variants}
         for r in range(reps):
-            for name, opts in VARIANTS.items():
-                f = BearingParticleFilter(sc.pf, LM2, np.random.default_rng(r), n_particles=n, **opts)
+            for name, (cls, opts) in variants.items():
+                f = cls(sc.pf, LM2, np.random.default_rng(r), n_particles=n, **opts)
                 times[name].append(_step_us(f, zs))
-        for name in VARIANTS:
+        for name in variants:
             res[(name, n)] = statistics.median(times[name])
+            res[(name, n, "all")] = times[name]
     return res
 
 
@@ -143,13 +167,25 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--reps", type=int, default=7)
     ap.add_argument("--accuracy", type=int, default=0, help="Monte Carlo runs for the accuracy check (0 = skip)")
+    ap.add_argument("--baseline", default=None, help="git revision whose default PF is timed alongside")
+    ap.add_argument("--pf-only", action="store_true", help="only the PF step timings (and --accuracy)")
     a = ap.parse_args()
-    pf = bench_pf(a.reps)
+    pf = bench_pf(a.reps, a.baseline)
     print("PF predict+update, median us/step over", a.reps, "reps (2 landmarks)")
     print(f"  {'proposal':<14}{'N=500':>10}{'N=50000':>12}   goals: <=100 us, <=6000 us")
-    for prop in VARIANTS:
+    for prop in pf["_names"]:
         print(f"  {prop:<14}{pf[(prop, 500)]:>10.0f}{pf[(prop, 50_000)]:>12.0f}")
     print("  (bootstrap+mm: with moment restoration after resampling; gaussian_sum is the default)")
+    if a.baseline:
+        base = pf["_names"][-1]
+        for n in (500, 50_000):
+            ratios = [x / y for x, y in zip(pf[("gaussian_sum", n, "all")], pf[(base, n, "all")])]
+            print(f"  N={n}: gaussian_sum / {base}: median of per-rep ratios {statistics.median(ratios):.3f}"
+                  f" (range {min(ratios):.3f}-{max(ratios):.3f})")
+    if a.pf_only:
+        if a.accuracy:
+            _print_accuracy(a.accuracy)
+        return
     rs = bench_resampling(a.reps)
     print("Systematic resampling, median us: numpy searchsorted vs filterpy (Python loop)")
     for n, (o, t) in rs.items():
@@ -165,12 +201,16 @@ def main() -> None:
         print(f"  {k} lm: PF {pf_t * 1e3:.1f} ms, EIF {eif_t * 1e3:.2f} ms, EKF {ekf_t * 1e3:.2f} ms;"
               f" PF/EIF x{pf_t / eif_t:.1f}  (paper: PF {pp} s, EIF {pe} s, x{pp / pe:.1f})")
     if a.accuracy:
-        acc = accuracy(a.accuracy)
-        print(f"Accuracy, accuracy_2lm, {a.accuracy} runs x 16 s, 2 landmarks, 500 particles")
-        for name, r in acc.items():
-            print(f"  {name:<28} RMSE xy {r['rmse_xy_m']:.4f} m  bound {r['bound_rmse_xy_m']:.4f}  "
-                  f"ratio {r['ratio_xy']:.3f} | theta ratio {r['ratio_theta']:.3f}")
-        print(json.dumps(acc))
+        _print_accuracy(a.accuracy)
+
+
+def _print_accuracy(n_runs: int) -> None:
+    acc = accuracy(n_runs)
+    print(f"Accuracy, accuracy_2lm, {n_runs} runs x 16 s, 2 landmarks, 500 particles")
+    for name, r in acc.items():
+        print(f"  {name:<28} RMSE xy {r['rmse_xy_m']:.4f} m  bound {r['bound_rmse_xy_m']:.4f}  "
+              f"ratio {r['ratio_xy']:.3f} | theta ratio {r['ratio_theta']:.3f}")
+    print(json.dumps(acc))
 
 
 if __name__ == "__main__":
