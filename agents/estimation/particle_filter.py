@@ -126,7 +126,8 @@ class BearingParticleFilter:
         mean0 = np.asarray(params.init_mean, dtype=np.float64)
         std0 = np.asarray(params.init_std, dtype=np.float64)
         split = prior_split if proposal == "gaussian_sum" else 1.0
-        self.P: FloatArray = np.diag((1.0 - split) * std0**2)  # shared kernel covariance (0 unless GS)
+        self._P_arr: FloatArray | None = None
+        self.P = np.diag((1.0 - split) * std0**2)  # shared kernel covariance (0 unless GS)
         x0 = mean0 + math.sqrt(split) * std0 * rng.standard_normal((self.n, 3))
         x0[:, 2] = wrap(x0[:, 2])
         self._X: FloatArray = np.ascontiguousarray(x0.T)  # (3, N)
@@ -138,6 +139,22 @@ class BearingParticleFilter:
         self.resample_count = 0
         self._pred_buf: FloatArray | None = None  # work arrays, allocated once (see _work)
         self._bufs: dict = {}
+        self._lmT = np.ascontiguousarray(self.landmarks_xy.T)[:, :, None]  # (2, K, 1)
+
+    # ---- shared kernel covariance: six floats, a (3, 3) array on demand ----------------------------
+    @property
+    def P(self) -> FloatArray:
+        """(3, 3) shared kernel covariance ("gaussian_sum"; zeros otherwise)."""
+        if self._P_arr is None:
+            p00, p01, p02, p11, p12, p22 = self._p6
+            self._P_arr = np.array([[p00, p01, p02], [p01, p11, p12], [p02, p12, p22]])
+        return self._P_arr
+
+    @P.setter
+    def P(self, value: FloatArray) -> None:
+        a = np.array(value, dtype=np.float64).reshape(3, 3)
+        self._p6 = (float(a[0, 0]), float(a[0, 1]), float(a[0, 2]), float(a[1, 1]), float(a[1, 2]), float(a[2, 2]))
+        self._P_arr = a
 
     # ---- particles as (N, 3) ----------------------------------------------------------------------
     @property
@@ -189,7 +206,7 @@ class BearingParticleFilter:
         X[2] += dth
         # P <- F P F^T + Q, F = I + f e_2^T with f = (-chord sin mid0, chord cos mid0, 0): closed form.
         f0, f1 = -chord * smid, chord * cmid
-        (p00, p01, p02), (_, p11, p12), (_, _, p22) = self.P.tolist()
+        p00, p01, p02, p11, p12, p22 = self._p6
         q0, q1, q2 = self._q_list
         a0, a1 = p02 + f0 * p22, p12 + f1 * p22  # (F P)[0:2, 2]
         b00 = p00 + f0 * p02
@@ -199,9 +216,10 @@ class BearingParticleFilter:
         n01 = b01 + f1 * (p02 + f0 * p22)
         n11 = b11 + f1 * a1 + q1
         n22 = p22 + q2
-        self.P = np.array([[n00, n01, a0], [n01, n11, a1], [a0, a1, n22]])
+        self._p6 = (n00, n01, a0, n11, a1, n22)
+        self._P_arr = None
         mx, my = (X[:2] @ self.weights).tolist()
-        self._mean_cache = np.array([mx, my, wrap(math.atan2(sm, cm) + 0.5 * dth)])
+        self._mean_cache = np.array([mx, my, (math.atan2(sm, cm) + 0.5 * dth + math.pi) % _TWO_PI - math.pi])
         self._noise_pending = False
 
     def update(self, z_rad: FloatArray, valid: BoolArray | None = None) -> None:
@@ -316,62 +334,88 @@ class BearingParticleFilter:
         sol = np.linalg.solve(Sm, rhs)
         return list(sol[:, :, 0].T), list(sol[:, :, 1].T), np.linalg.slogdet(Sm)[1]
 
-    def _work(self, kk: int) -> dict:
-        """Work arrays for a Gaussian-sum update with kk bearings (allocated once per kk)."""
-        b = self._bufs.get(kk)
+    # Above this many particles the Gaussian-sum update runs over blocks of particles, so that its
+    # ~25 elementwise passes stay in cache (at N = 50,000 the full-width work arrays are ~15 MB).
+    _BLOCK = 8192
+
+    def _work(self, kk: int, m: int) -> dict:
+        """Work arrays for a Gaussian-sum update with kk bearings over blocks of m particles."""
+        b = self._bufs.get((kk, m))
         if b is None:
-            n = self.n
-            H = np.empty((3, kk, n))
+            H = np.empty((3, kk, m))
             H[2] = -1.0  # the heading column of every H_ij, never overwritten
-            b = self._bufs[kk] = {
-                "D": np.empty((2, kk, n)), "DD": np.empty((2, kk, n)), "r2": np.empty((kk, n)), "H": H,
-                "nu": np.empty((kk, n)), "t": np.empty((kk, n)), "G": np.empty((3, kk, n)),
-                "HG": np.empty((3, kk, n)), "Sd": np.empty((kk, n)), "c": np.empty((kk, n)),
-                "s01": np.empty(n), "det": np.empty(n), "q": np.empty(n), "dX": np.empty((3, n)),
+            b = self._bufs[(kk, m)] = {
+                "D": np.empty((2, kk, m)), "T2": np.empty((2, kk, m)), "r2": np.empty((kk, m)), "H": H,
+                "nu": np.empty((kk, m)), "t": np.empty((kk, m)), "G": np.empty((3, kk, m)),
+                "Sd": np.empty((kk, m)), "c": np.empty((kk, m)), "s01": np.empty(m), "det": np.empty(m),
+                "ll": np.empty(self.n),
             }
         return b
 
     def _kernel_update(self, z: FloatArray, lm: FloatArray) -> FloatArray:
         """Gaussian-sum update: EKF step of every kernel mean with the shared P.
 
-        Per particle i and landmark j: H_ij = [a, b, -1], G_ij = P H_ij^T (3 components, one matmul
-        for all i, j), S_i = [H_ij . G_il] + R, x_i += sum_j G_ij (S_i^-1 nu_i)_j. Returns
-        log N(nu_i; 0, S_i) (up to the constant). All work arrays are preallocated.
+        Per particle i and landmark j: H_ij = [a, b, -1] = [dy / r^2, -dx / r^2, -1], G_ij = P H_ij^T
+        (one matmul for all i, j), S_i = [H_ij . G_il] + R, x_i += sum_j G_ij (S_i^-1 nu_i)_j.
+        Returns log N(nu_i; 0, S_i) (N,) up to a constant. Work arrays are preallocated; large N
+        runs in blocks of _BLOCK particles (every step is elementwise in i).
         """
         kk = lm.shape[0]
         mean_prior = self._mean()
-        X = self._X
         n = self.n
-        b = self._work(kk)
-        D, DD, r2, H, nu, t, G, HG = b["D"], b["DD"], b["r2"], b["H"], b["nu"], b["t"], b["G"], b["HG"]
-        # (2, K, N) geometry for all landmarks at once: D = (dx, dy) = landmark - particle
-        np.subtract(lm.T[:, :, None], X[:2, None, :], out=D)
-        np.multiply(D, D, out=DD)
-        np.add(DD[0], DD[1], out=r2)
+        m = n if n <= self._BLOCK else self._BLOCK
+        b = self._work(kk, m)
+        p00, p01, p02, p11, p12, p22 = self._p6
+        # H is stored as [dy, dx] / r^2 (one divide, no negation); PD = P diag(1, -1, 1) maps it to P H^T.
+        PD = np.array([[p00, -p01, p02], [p01, -p11, p12], [p02, -p12, p22]])
+        lmT = self._lmT if lm is self.landmarks_xy else lm.T[:, :, None]
+        zc = z[:, None]
+        if m == n:
+            ll = self._kernel_block(self._X, zc, lmT, PD, b, b["ll"])
+            self._shared_update(mean_prior, lm)
+            return ll
+        ll = b["ll"]
+        for i0 in range(0, n, m):
+            i1 = min(n, i0 + m)
+            if i1 - i0 == m:
+                self._kernel_block(self._X[:, i0:i1], zc, lmT, PD, b, ll[i0:i1])
+            else:  # the last, shorter block
+                bl = self._work(kk, i1 - i0)
+                self._kernel_block(self._X[:, i0:i1], zc, lmT, PD, bl, ll[i0:i1])
+        self._shared_update(mean_prior, lm)
+        return ll
+
+    def _kernel_block(self, X: FloatArray, zc: FloatArray, lmT: FloatArray, PD: FloatArray, b: dict,
+                      ll: FloatArray) -> FloatArray:
+        """_kernel_update on one block of particles X (3, m) (a view, moved in place); writes ll (m,)."""
+        kk, m = zc.shape[0], X.shape[1]
+        D, T2, r2, H, nu, t, G = b["D"], b["T2"], b["r2"], b["H"], b["nu"], b["t"], b["G"]
+        Sd, c, det = b["Sd"], b["c"], b["det"]
+        np.subtract(lmT, X[:2, None, :], out=D)  # (dx, dy) = landmark - particle, (2, K, m)
+        np.multiply(D, D, out=T2)
+        np.add(T2[0], T2[1], out=r2)
         np.divide(D[::-1], r2, out=H[:2])  # (dy, dx) / r^2
-        np.negative(H[1], out=H[1])  # H_ij = [dy / r^2, -dx / r^2, -1]
         np.arctan2(D[1], D[0], out=nu)
-        np.subtract(z[:, None], nu, out=nu)
+        np.subtract(zc, nu, out=nu)
         nu += X[2]
         np.multiply(nu, 1.0 / _TWO_PI, out=t)  # wrap with one rint
         np.rint(t, out=t)
         t *= _TWO_PI
         nu -= t
-        np.matmul(self.P, H.reshape(3, kk * n), out=G.reshape(3, kk * n))  # G = P H^T
-        np.multiply(H, G, out=HG)
-        Sd = np.add(HG[0], HG[1], out=b["Sd"])  # (plain adds: np.sum(axis=) costs ~5 us a call)
-        Sd += HG[2]
-        Sd += self.r_var  # S_jj
-        c, dX, q = b["c"], b["dX"], b["q"]
+        np.matmul(PD, H.reshape(3, kk * m), out=G.reshape(3, kk * m))  # G = P H^T
+        np.multiply(H[0], G[0], out=Sd)  # S_jj = a G_0 + b G_1 - G_2 + R  (H[1] holds -b)
+        np.multiply(H[1], G[1], out=t)
+        Sd -= t
+        Sd -= G[2]
+        Sd += self.r_var
         if kk == 2:  # the common case: closed-form 2 x 2 inverse, both rows at once
-            s01, det = b["s01"], b["det"]
-            hg = HG[:, 0]
-            np.multiply(H[:, 0], G[:, 1], out=hg)  # HG[:, 0] is free again
-            np.add(hg[0], hg[1], out=s01)
-            s01 += hg[2]
+            s01 = b["s01"]
+            np.multiply(H[:2, 0], G[:2, 1], out=T2[:, 0])
+            np.subtract(T2[0, 0], T2[1, 0], out=s01)
+            s01 -= G[2, 1]
             np.multiply(Sd[0], Sd[1], out=det)
-            np.multiply(s01, s01, out=q)
-            det -= q
+            np.multiply(s01, s01, out=ll)
+            det -= ll
             np.multiply(Sd[::-1], nu, out=c)  # (s11 nu0, s00 nu1)
             np.multiply(nu[::-1], s01, out=t)  # (s01 nu1, s01 nu0)
             c -= t
@@ -379,34 +423,30 @@ class BearingParticleFilter:
             logdet = np.log(det, out=det)
         elif kk == 1:
             np.divide(nu, Sd, out=c)
-            logdet = np.log(Sd[0], out=b["det"])
+            logdet = np.log(Sd[0], out=det)
         else:
-            S = np.einsum("ckn,cln->nkl", H, G)
+            S = np.einsum("ckn,cln->nkl", H * np.array([1.0, -1.0, 1.0])[:, None, None], G)
             S[:, np.arange(kk), np.arange(kk)] += self.r_var
             c[:] = np.linalg.solve(S, nu.T[:, :, None])[:, :, 0].T
             logdet = np.linalg.slogdet(S)[1]
-        np.multiply(G, c, out=HG)
+        G *= c  # x_i += sum_j G_ij c_ij
+        for j in range(kk):
+            X += G[:, j]
+        np.multiply(nu, c, out=t)  # log-likelihood -0.5 (nu^T S^-1 nu + log det S)
         if kk == 2:
-            np.add(HG[:, 0], HG[:, 1], out=dX)
-            X += dX
-            np.multiply(nu, c, out=t)
-            np.add(t[0], t[1], out=q)
+            np.add(t[0], t[1], out=ll)
         else:
-            X += HG.sum(axis=1)
-            np.multiply(nu, c, out=t)
-            np.sum(t, axis=0, out=q)
-        q += logdet
-        q *= -0.5
-        self._shared_update(mean_prior, lm)
-        return q
+            np.sum(t, axis=0, out=ll)
+        ll += logdet
+        ll *= -0.5
+        return ll
 
     def _shared_update(self, mean_prior: FloatArray, lm: FloatArray) -> None:
         """Shared kernel covariance: EKF update at the weighted mean, P <- P - P H^T S^-1 H P."""
-        P = self.P
         kk = lm.shape[0]
         mx, my = mean_prior[0], mean_prior[1]
         if kk == 2:  # closed form in scalars: g_j = P h_j, S = [h_j . g_l] + R, P -= g S^-1 g^T
-            (p00, p01, p02), (_, p11, p12), (_, _, p22) = P.tolist()
+            p00, p01, p02, p11, p12, p22 = self._p6
             (l0x, l0y), (l1x, l1y) = lm.tolist()
             dx, dy = l0x - mx, l0y - my
             r2 = dx * dx + dy * dy
@@ -431,7 +471,8 @@ class BearingParticleFilter:
             n11 = p11 - (g01 * u1 + g11 * v1)
             n12 = p12 - (g01 * u2 + g11 * v2)
             n22 = p22 - (g02 * u2 + g12 * v2)
-            self.P = np.array([[n00, n01, n02], [n01, n11, n12], [n02, n12, n22]])
+            self._p6 = (n00, n01, n02, n11, n12, n22)
+            self._P_arr = None
             return
         d = lm - mean_prior[:2]
         r2 = d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1]
@@ -439,6 +480,7 @@ class BearingParticleFilter:
         Hm[:, 0] = d[:, 1] / r2
         Hm[:, 1] = -d[:, 0] / r2
         Hm[:, 2] = -1.0
+        P = self.P
         PHt = P @ Hm.T
         Sm = Hm @ PHt
         Sm.flat[:: kk + 1] += self.r_var
