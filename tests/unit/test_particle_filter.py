@@ -193,3 +193,26 @@ def test_initial_particles_follow_the_prior():
     mean, cov = pf.estimate()
     assert np.allclose(mean, sc.pf.init_mean, atol=0.005)
     assert np.allclose(np.sqrt(np.diag(cov)), sc.pf.init_std, rtol=0.03)
+
+
+@pytest.mark.parametrize("lm", [LM2[:1], LM2, LM3], ids=["1lm", "2lm", "3lm"])
+def test_gaussian_sum_blocked_update_equals_one_block(lm):
+    """Large N runs the Gaussian-sum update over blocks of particles (with a shorter last block):
+    the same numbers as one block, with masked bearings too."""
+    a = BearingParticleFilter(PARAMS, lm, np.random.default_rng(7))
+    b = BearingParticleFilter(PARAMS, lm, np.random.default_rng(7))
+    b._BLOCK = 64  # 300 particles = 4 blocks of 64 + 44
+    g = np.random.default_rng(8)
+    for k in range(200):
+        if k:
+            a.predict(0.4, 0.2, 0.01)
+            b.predict(0.4, 0.2, 0.01)
+        z = 0.5 + 0.05 * g.standard_normal(lm.shape[0])
+        valid = g.random(lm.shape[0]) > 0.2
+        a.update(z, valid)
+        b.update(z, valid)
+    ma, ca = a.estimate()
+    mb, cb = b.estimate()
+    assert np.allclose(ma, mb, rtol=0, atol=1e-12) and np.allclose(ca, cb, rtol=0, atol=1e-12)
+    assert np.allclose(a.particles, b.particles, rtol=0, atol=1e-12) and np.allclose(a.weights, b.weights)
+    assert np.allclose(a.P, a.P.T) and np.all(np.linalg.eigvalsh(a.P) > 0)
