@@ -264,7 +264,9 @@ class BearingParticleFilter:
         logw += loglik
         logw -= np.maximum.reduce(logw)
         w = np.exp(logw)
-        w *= 1.0 / np.add.reduce(w)
+        total = float(np.add.reduce(w))
+        w /= total
+        logw -= math.log(total)
         self.weights = w
         self.n_eff = float(1.0 / np.dot(w, w))
         if self.n_eff < self.ess_ratio * self.n:
