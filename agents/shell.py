@@ -95,6 +95,8 @@ class AgentShell:
         return agent_status(self.bus, self.mode, self.missed, max(self.last_step, 0))
 
     def _poll_alive(self) -> None:
+        if not self.alive_sub.ready():  # every step: skip the lock when nothing happened
+            return
         for ev in self.alive_sub.drain():
             if ev.sysid is None or ev.sysid == self.id:
                 continue
@@ -113,6 +115,8 @@ class AgentShell:
                     self.mode = FormationMode.FAILSAFE
 
     def _world_stopped(self) -> bool:
+        if not self.world_status.ready():  # once a second
+            return False
         return any(rx.msg.mode == FormationMode.STOPPED for rx in self.world_status.drain())
 
     def run(self, step: Callable[[int, bool], None]) -> int:

@@ -24,6 +24,7 @@ from __future__ import annotations
 import collections
 import json
 import logging
+import queue
 import threading
 import time
 from typing import Any, Callable, Generic, NamedTuple, Sequence, TypeVar
@@ -40,6 +41,7 @@ log = logging.getLogger(__name__)
 T = TypeVar("T")
 
 LOOPBACK_LISTEN = "tcp/127.0.0.1:0"
+_monotonic = time.monotonic
 _tnew = tuple.__new__  # builds NamedTuples without a Python-level __new__ frame
 
 
@@ -117,21 +119,66 @@ def free_tcp_endpoint(host: str = "127.0.0.1") -> str:
 # --------------------------------------------------------------------------- channel
 
 
+class _Sleep:
+    """Where a consumer thread sleeps until a producer wakes it: C-level primitives only.
+
+    ``threading.Condition``/``Event`` are written in Python (a lock allocated per wait, a waiter
+    list); a wake-up per received sample made them a visible part of a robot's step. Here a
+    producer (holding the owner's lock) reads :attr:`sleepers` and puts one token per sleeper in a
+    ``queue.SimpleQueue`` (C); a sleeper registers under the same lock before it blocks in
+    ``SimpleQueue.get``, so no wake-up is lost. A token left over from an earlier wake-up can only
+    cause an early return, which every caller loops over.
+    """
+
+    __slots__ = ("sleepers", "_tokens")
+
+    def __init__(self) -> None:
+        self.sleepers = 0
+        self._tokens: queue.SimpleQueue[None] = queue.SimpleQueue()
+
+    def wake(self, n: int) -> None:
+        for _ in range(n):
+            self._tokens.put(None)
+
+    def sleep(self, timeout: float | None) -> None:
+        try:
+            self._tokens.get(True, timeout)
+        except queue.Empty:
+            pass
+
+
 class Waker:
     """One wake-up shared by several channels: a loop that needs inputs from several keys sleeps
     until any of them receives something (``wait``), then drains them all."""
 
     def __init__(self) -> None:
-        self._ev = threading.Event()
+        self._lock = threading.Lock()
+        self._flag = False
+        self._sleep = _Sleep()
 
     def set(self) -> None:
-        self._ev.set()
+        with self._lock:
+            self._flag = True
+            n = self._sleep.sleepers
+        if n:
+            self._sleep.wake(n)
 
     def wait(self, timeout: float | None = None) -> bool:
         """True if something arrived since the last wait (or within ``timeout``)."""
-        got = self._ev.wait(timeout)
-        self._ev.clear()
-        return got
+        deadline = None if timeout is None else _monotonic() + timeout
+        sl = self._sleep
+        while True:
+            with self._lock:
+                if self._flag:
+                    self._flag = False
+                    return True
+                remaining = None if deadline is None else deadline - _monotonic()
+                if remaining is not None and remaining <= 0:
+                    return False
+                sl.sleepers += 1
+            sl.sleep(remaining)
+            with self._lock:
+                sl.sleepers -= 1
 
 
 class Channel(Generic[T]):
@@ -147,48 +194,79 @@ class Channel(Generic[T]):
         self.maxlen = maxlen
         self.waker = waker
         self._q: collections.deque[T] = collections.deque()
-        self._cv = threading.Condition(threading.Lock())
+        self._lock = threading.Lock()
+        self._sleep = _Sleep()
         self.dropped = 0
         self.pushed = 0
         self._closed = False
 
     def push(self, item: T) -> None:
-        with self._cv:
-            if len(self._q) >= self.maxlen:
-                self._q.popleft()
+        q = self._q
+        with self._lock:
+            if len(q) >= self.maxlen:
+                q.popleft()
                 self.dropped += 1
-            self._q.append(item)
+            q.append(item)
             self.pushed += 1
-            self._cv.notify()
+            n = self._sleep.sleepers
+        if n:
+            self._sleep.wake(n)
         if self.waker is not None:
             self.waker.set()
 
+    def _await(self, timeout: float | None) -> bool:
+        """Sleep until an item is queued (True) or timeout / closed (False). Caller holds no lock."""
+        deadline = None if timeout is None else _monotonic() + timeout
+        sl = self._sleep
+        q = self._q
+        while True:
+            with self._lock:
+                if q:
+                    return True
+                if self._closed:
+                    return False
+                remaining = None if deadline is None else deadline - _monotonic()
+                if remaining is not None and remaining <= 0:
+                    return False
+                sl.sleepers += 1
+            sl.sleep(remaining)
+            with self._lock:
+                sl.sleepers -= 1
+
     def get(self, timeout: float | None = None) -> T | None:
         """Oldest item; wait up to ``timeout`` s (None: forever, 0: don't wait). None on timeout."""
-        with self._cv:
-            if not self._q:
+        q = self._q
+        while True:
+            with self._lock:
+                if q:
+                    return q.popleft()
                 if timeout == 0 or self._closed:
                     return None
-                self._cv.wait_for(lambda: self._q or self._closed, timeout)
-                if not self._q:
-                    return None
-            return self._q.popleft()
+            if not self._await(timeout):
+                with self._lock:
+                    return q.popleft() if q else None
 
     def wait(self, timeout: float | None = None) -> bool:
         """True as soon as an item is available, False on timeout (or when closed)."""
-        with self._cv:
-            return bool(self._cv.wait_for(lambda: self._q or self._closed, timeout)) and bool(self._q)
+        if self._q:
+            return True
+        return self._await(timeout)
+
+    def ready(self) -> bool:
+        """True if an item is queued. No lock (a deque's truth value is atomic under the GIL):
+        a loop that checks a rarely used channel every step calls this before ``drain()``."""
+        return bool(self._q)
 
     def drain(self) -> list[T]:
         """Every queued item, oldest first, without waiting."""
-        with self._cv:
+        with self._lock:
             out = list(self._q)
             self._q.clear()
             return out
 
     def latest(self) -> T | None:
         """Newest item, discarding older ones (zero-order hold)."""
-        with self._cv:
+        with self._lock:
             if not self._q:
                 return None
             item = self._q[-1]
@@ -196,12 +274,13 @@ class Channel(Generic[T]):
             return item
 
     def close(self) -> None:
-        with self._cv:
+        with self._lock:
             self._closed = True
-            self._cv.notify_all()
+            n = self._sleep.sleepers
+        self._sleep.wake(n)
 
     def __len__(self) -> int:
-        with self._cv:
+        with self._lock:
             return len(self._q)
 
 

@@ -134,6 +134,8 @@ class WorldNode:
 
     # ---- liveliness ----------------------------------------------------------------------------
     def _poll_alive(self) -> None:
+        if not self.alive_sub.ready():  # polled on every wake-up of the step loop
+            return
         for ev in self.alive_sub.drain():
             if ev.sysid is None:
                 continue
