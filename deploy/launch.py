@@ -35,7 +35,7 @@ from pathlib import Path
 from protocol import keys
 from protocol.bus import Bus, free_tcp_endpoint, make_config
 from protocol.mavlink import Codec
-from protocol.messages import Heartbeat, Tick
+from protocol.messages import AgentStatus, Heartbeat
 from protocol.scenario import Scenario, ScenarioError, load, to_dict
 from protocol.signing import generate_key, load_key, save_key
 
@@ -225,7 +225,10 @@ class Launcher:
         cfg = make_config(mode="client", connect=[self.endpoint])
         try:
             with Bus.open(codec, cfg) as bus:
-                ticks = bus.subscribe(keys.tick(sc.bus.swarm), maxlen=4096, types=(Tick,))
+                # Progress from the world's AGENT_STATUS (1 Hz, last_step), not from its ticks: a
+                # subscriber of every tick is one more sample per step through the router, decoded
+                # and verified here, on a machine whose cores the run itself needs.
+                status = bus.subscribe(keys.status(sc.bus.swarm, keys.WORLD_ID), maxlen=64, types=(AgentStatus,))
                 bus.start_heartbeat(keys.heartbeat(sc.bus.swarm, keys.LAUNCHER_ID), lambda: Heartbeat.ground())
                 done_steps = 0
                 world = self.child("world")
@@ -234,10 +237,11 @@ class Launcher:
                     if time.monotonic() - last_rss > 1.0:
                         self._sample_rss()
                         last_rss = time.monotonic()
-                    for rx in ticks.drain():
-                        if bar is not None and rx.msg.step + 1 > done_steps:
-                            bar.update(rx.msg.step + 1 - done_steps)
-                            done_steps = rx.msg.step + 1
+                    for rx in status.drain():
+                        done = min(n, rx.msg.last_step + 1)
+                        if bar is not None and done > done_steps:
+                            bar.update(done - done_steps)
+                            done_steps = done
                     for c in self.children:
                         if c is world or c.poll() is None:
                             continue
