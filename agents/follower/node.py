@@ -27,7 +27,8 @@ __all__ = ["main", "make_node"]
 
 
 def _upper6(cov: np.ndarray) -> tuple[float, ...]:
-    return tuple(float(cov[i, j]) for i, j in ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2)))
+    c = cov.tolist()  # one conversion instead of six numpy scalar lookups; the same float64 values
+    return (c[0][0], c[0][1], c[0][2], c[1][1], c[1][2], c[2][2])
 
 
 def check_role(sc: Scenario, robot_id: int) -> str | None:
@@ -92,8 +93,8 @@ def make_node(sc: Scenario, bus: Bus, shell: AgentShell):
             del lead[old]
         v, w = out.command
         shell.pub_cmd.put(UnicycleCommand(k, rid, float(v), float(w)))
-        x = out.s
-        shell.pub_est.put(RelativeStateEstimate(k, lid, float(x[0]), float(x[1]), float(x[2]), _upper6(out.P)))
+        x = out.s.tolist()
+        shell.pub_est.put(RelativeStateEstimate(k, lid, x[0], x[1], x[2], _upper6(out.P)))
 
     return step
 

@@ -25,7 +25,8 @@ __all__ = ["main", "make_node"]
 
 
 def _upper6(cov: np.ndarray) -> tuple[float, ...]:
-    return tuple(float(cov[i, j]) for i, j in ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2)))
+    c = cov.tolist()  # one conversion instead of six numpy scalar lookups; the same float64 values
+    return (c[0][0], c[0][1], c[0][2], c[1][1], c[1][2], c[2][2])
 
 
 def check_role(sc: Scenario, robot_id: int) -> str | None:
@@ -72,8 +73,8 @@ def make_node(sc: Scenario, bus: Bus, shell: AgentShell):
         out = core.step(k, readings)
         v, w = out.command
         shell.pub_cmd.put(UnicycleCommand(k, rid, float(v), float(w)))
-        m, c = out.mean, out.cov
-        shell.pub_est.put(PoseEstimate(k, float(m[0]), float(m[1]), float(m[2]), _upper6(c),
+        m = out.mean.tolist()
+        shell.pub_est.put(PoseEstimate(k, m[0], m[1], m[2], _upper6(out.cov),
                                        float(out.n_eff), float(max(out.obs_sv, 0.0))))
 
     return step
