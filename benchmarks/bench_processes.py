@@ -8,6 +8,8 @@ Prints, as medians over --reps runs (each configuration run in turn, interleaved
     b) the full launcher: router, recorder, world, 4 robots as clients of the router (a star);
     c) the full launcher with peers;
 - realtime (Tc = 10 ms, 4 robots): tick-to-command latency p50/p99 and the fraction of late ticks;
+- CPU per simulation step of every process, split by thread (main thread, other Python threads,
+  Zenoh's runtime threads), for the direct-peer and realtime runs;
 - resident memory per process (max RSS sampled every 0.5 s).
 Figures come from the world's own --summary JSON; the launcher's wall time includes start-up.
 """
@@ -16,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import statistics
 import subprocess
 import sys
@@ -38,6 +41,40 @@ def _sample_rss(procs: dict[str, subprocess.Popen], rss: dict[str, int]) -> None
                 pass
 
 
+def _thread_cpu(procs: dict[str, subprocess.Popen]) -> dict[str, dict[str, int]]:
+    """CPU time (ns, /proc/PID/task/TID/schedstat) per process and thread. Zenoh's threads are named
+    by runtime (rx-0, tx-0, net-0, acc-0, app-0); the main thread is "main"; every other Python
+    thread (zenoh-python's callback threads, the heartbeat) is "python"."""
+    out: dict[str, dict[str, int]] = {}
+    for name, p in procs.items():
+        if p.poll() is not None:
+            continue
+        per: dict[str, int] = {}
+        try:
+            for tid in os.listdir(f"/proc/{p.pid}/task"):
+                base = f"/proc/{p.pid}/task/{tid}"
+                with open(f"{base}/comm") as f:
+                    comm = "main" if int(tid) == p.pid else f.read().strip()
+                with open(f"{base}/schedstat") as f:
+                    per[comm] = per.get(comm, 0) + int(f.read().split()[0])
+        except (OSError, ValueError, IndexError):
+            continue
+        out[name] = per
+    return out
+
+
+def _cpu_per_step(samples: list[tuple[float, dict]], t_start: float, t_end: float, steps_per_s: float) -> dict:
+    """us of CPU per simulation step, per process and thread, between the first and the last sample
+    taken inside [t_start, t_end] (the world's stepping, start-up and shutdown excluded)."""
+    inside = [(t, s) for t, s in samples if t_start <= t <= t_end and len(s) == len(samples[0][1])]
+    if len(inside) < 2:
+        return {}
+    (t0, a), (t1, b) = inside[0], inside[-1]
+    steps = (t1 - t0) * steps_per_s
+    return {proc: {th: (ns - a.get(proc, {}).get(th, 0)) / 1e3 / steps for th, ns in per.items()}
+            for proc, per in b.items()}
+
+
 def run_direct(tmp: Path, duration: float, clock: str) -> dict:
     """World listening, robots connecting to it as peers; no router, no recorder."""
     from protocol.bus import free_tcp_endpoint
@@ -57,13 +94,26 @@ def run_direct(tmp: Path, duration: float, clock: str) -> dict:
         procs[f"follower{i}"] = subprocess.Popen([PY, "-m", "agents.follower", "--id", str(i), "--connect", ep,
                                                   *common], cwd=ROOT)
     rss: dict[str, int] = {}
+    samples: list[tuple[float, dict]] = []
+    last_rss = 0.0
     while procs["world"].poll() is None:
-        _sample_rss(procs, rss)
-        time.sleep(0.5)
+        now = time.monotonic()
+        if now - last_rss >= 0.5:
+            _sample_rss(procs, rss)
+            last_rss = now
+        samples.append((time.monotonic(), _thread_cpu(procs)))
+        time.sleep(0.1)
+    t_exit = time.monotonic()
     for p in procs.values():
         p.wait(30)
     out = json.loads(summary.read_text())
     out["max_rss_mb"] = {k: v / 2**20 for k, v in rss.items()}
+    # the world steps for wall_s, then sends STOPPED (3 x 50 ms) and lingers 0.5 s before exiting
+    t_end = t_exit - 0.5 - 0.15
+    samples = [x for x in samples if len(x[1]) == len(procs)]
+    if samples:
+        out["cpu_us_per_step"] = _cpu_per_step(samples, t_end - out["wall_s"] + 0.3, t_end - 0.1,
+                                               out["steps"] / out["wall_s"])
     return out
 
 
@@ -102,6 +152,28 @@ def main() -> int:
           f"p99 {med(r['latency_tick_to_cmd_us']['p99'] for r in rt):.0f} us; late ticks "
           f"{100 * med(r['late_tick_fraction'] for r in rt):.2f} %; stale commands "
           f"{med(r['stale_commands'] for r in rt):.0f} of {rt[0]['steps'] * 4}")
+    print("CPU per simulation step (us, median of the runs; main = Python main thread, python = other Python"
+          " threads incl. zenoh-python's callback threads, rx/tx/net/acc = Zenoh's runtime threads):")
+    for k in ("direct_peers", "realtime"):
+        runs = [r["cpu_us_per_step"] for r in res[k] if r.get("cpu_us_per_step")]
+        if not runs:
+            continue
+        print(f"  {k}:")
+        total = []
+        for proc in runs[0]:
+            threads: dict[str, list[float]] = {}
+            for r in runs:
+                for th, us in r.get(proc, {}).items():
+                    threads.setdefault(th, []).append(us)
+            groups = {"main": 0.0, "python": 0.0, "zenoh": 0.0}
+            for th, v in threads.items():
+                groups["main" if th == "main" else "python" if th == "python" else "zenoh"] += med(v)
+            total.append(sum(groups.values()))
+            detail = ", ".join(f"{th} {med(v):.0f}" for th, v in sorted(threads.items(), key=lambda x: -med(x[1]))
+                               if med(v) >= 1)
+            print(f"    {proc:10s} {sum(groups.values()):5.0f}  (main {groups['main']:.0f}, python {groups['python']:.0f},"
+                  f" zenoh {groups['zenoh']:.0f}: {detail})")
+        print(f"    {'all':10s} {sum(total):5.0f} us of CPU per step")
     rss = {}
     for r in res["direct_peers"] + rt:
         for k, v in r["max_rss_mb"].items():
