@@ -540,8 +540,10 @@ class Bus:
         auto = expected_sender == "auto"
         sender_cache: dict[str, int | None] = {}
 
+        concrete = not any(c in key for c in "*$")  # then every sample's key is `key` itself
+
         def on_sample(sample: zenoh.Sample) -> None:
-            k = str(sample.key_expr)
+            k = key if concrete else str(sample.key_expr)
             data = sample.payload.to_bytes()
             if auto:
                 exp = sender_cache.get(k, -1)
