@@ -51,13 +51,15 @@ class Child:
     log_path: Path
     proc: subprocess.Popen | None = None
     essential: bool = True
+    nice: int = 0
     returncode: int | None = None
     _fh: object = field(default=None, repr=False)
 
     def start(self, cwd: Path) -> None:
         self._fh = open(self.log_path, "wb")
+        incr = self.nice
         self.proc = subprocess.Popen(self.argv, stdout=self._fh, stderr=subprocess.STDOUT, cwd=cwd,
-                                     stdin=subprocess.DEVNULL)
+                                     stdin=subprocess.DEVNULL, preexec_fn=(lambda: os.nice(incr)) if incr else None)
 
     def poll(self) -> int | None:
         if self.proc is None:
@@ -103,6 +105,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--clock", choices=("lockstep", "realtime"), help="override the scenario's clock mode")
     p.add_argument("--zenoh-mode", choices=("client", "peer"), default="client",
                    help="robots as clients of the router (star, default) or peers (direct links)")
+    p.add_argument("--recorder-nice", type=int, default=10, metavar="N",
+                   help="run the recorder N nice levels lower (default 10; 0: same priority). It takes about a "
+                        "quarter of a 2-core machine; lower, it leaves the cores to the world and the robots and "
+                        "catches up from its queue when they wait: the file is the same, but a recorder killed mid-run "
+                        "loses its backlog as well)")
     p.add_argument("--no-signing", action="store_true", help="unsigned frames (debugging only)")
     p.add_argument("--no-report", action="store_true", help="skip the report at the end")
     p.add_argument("--timeout", type=float, metavar="S", help="wall-clock limit for the run (default: generous)")
@@ -169,7 +176,7 @@ class Launcher:
                                    L / "router.log"))
         self.children.append(Child("recorder", [self.py, "-m", "deploy.record", "--out", str(self.out / "bus.mcap"),
                                                 "--swarm", self.sc.bus.swarm] + self._bus_args("client"),
-                                   L / "recorder.log"))
+                                   L / "recorder.log", nice=max(0, self.args.recorder_nice)))
         self.children.append(Child("world", self._world_argv(), L / "world.log"))
         for r in self.sc.robots:
             mod = "agents.leader" if r.role == "leader" else "agents.follower"
