@@ -196,6 +196,7 @@ class Channel(Generic[T]):
         self._q: collections.deque[T] = collections.deque()
         self._lock = threading.Lock()
         self._sleep = _Sleep()
+        self._want = 1  # how many queued items wake the sleeping consumer (see wait(min_items=))
         self.dropped = 0
         self.pushed = 0
         self._closed = False
@@ -208,20 +209,20 @@ class Channel(Generic[T]):
                 self.dropped += 1
             q.append(item)
             self.pushed += 1
-            n = self._sleep.sleepers
+            n = self._sleep.sleepers if len(q) >= self._want else 0
         if n:
             self._sleep.wake(n)
         if self.waker is not None:
             self.waker.set()
 
-    def _await(self, timeout: float | None) -> bool:
-        """Sleep until an item is queued (True) or timeout / closed (False). Caller holds no lock."""
+    def _await(self, timeout: float | None, want: int = 1) -> bool:
+        """Sleep until ``want`` items are queued (True) or timeout / closed (False). Caller holds no lock."""
         deadline = None if timeout is None else _monotonic() + timeout
         sl = self._sleep
         q = self._q
         while True:
             with self._lock:
-                if q:
+                if len(q) >= want:
                     return True
                 if self._closed:
                     return False
@@ -229,9 +230,11 @@ class Channel(Generic[T]):
                 if remaining is not None and remaining <= 0:
                     return False
                 sl.sleepers += 1
+                self._want = want
             sl.sleep(remaining)
             with self._lock:
                 sl.sleepers -= 1
+                self._want = 1
 
     def get(self, timeout: float | None = None) -> T | None:
         """Oldest item; wait up to ``timeout`` s (None: forever, 0: don't wait). None on timeout."""
@@ -246,11 +249,13 @@ class Channel(Generic[T]):
                 with self._lock:
                     return q.popleft() if q else None
 
-    def wait(self, timeout: float | None = None) -> bool:
-        """True as soon as an item is available, False on timeout (or when closed)."""
-        if self._q:
+    def wait(self, timeout: float | None = None, min_items: int = 1) -> bool:
+        """True as soon as ``min_items`` items (default 1) are queued, False on timeout (or when
+        closed). A loop that needs n more items (the world: the commands still missing for this
+        step) sleeps through the first n - 1 arrivals instead of waking for each."""
+        if len(self._q) >= min_items:
             return True
-        return self._await(timeout)
+        return self._await(timeout, max(1, min_items))
 
     def ready(self) -> bool:
         """True if an item is queued. No lock (a deque's truth value is atomic under the GIL):

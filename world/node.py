@@ -195,14 +195,21 @@ class WorldNode:
                 log.warning("step %d: no command from %s within %.3f s (holding last)", k, _names(waiting),
                             self.sc.clock.deadline_s)
                 return
-            self.cmd_sub.wait(min(remaining, 0.05))
+            # drained above, so each missing command adds one item: sleep until that many arrived
+            self.cmd_sub.wait(min(remaining, 0.05), min_items=len(waiting))
 
     def _collect_realtime(self, k: int, t_next: float) -> None:
         while True:
             remaining = t_next - time.monotonic()
             if remaining <= 0:
                 break
-            self.cmd_sub.wait(remaining)
+            # wake once the commands still missing for step k are queued, not for each one; with
+            # none missing, sleep to the tick (the same commands are taken, in the same order)
+            missing = sum(1 for r in self.robot_ids if r in self.alive and self.cmd_step[r] < k)
+            if missing:
+                self.cmd_sub.wait(remaining, min_items=missing)
+            else:
+                time.sleep(remaining)
             self._take_commands(k)
         self._take_commands(k)
         self._poll_alive()
