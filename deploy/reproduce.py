@@ -9,9 +9,11 @@ Writes to DIR:
   accuracy.png  PF RMSE over time against the trajectory-conditional and averaged bounds
                 (accuracy_2lm: true process noise equal to what the PF assumes)
   tables.md     Table 1 (runtime PF vs EIF vs EKF) and Table 2 (max/min errors), Tc = 0.2 s, 14 s
-  metrics.json  leader[K], bound[K], pf_over_bound_xy, formation, tables, scenario parameters
+  metrics.json  leader[K], bound[K], pf_over_bound_xy (+ 95 % bootstrap interval, and the EKF's on the
+                same runs), formation, tables, scenario parameters
 
-Run i of every Monte Carlo uses seed = scenario seed + i, so the whole output is reproducible.
+Run i of every Monte Carlo uses seed = scenario seed + i, so the whole output is reproducible. The
+accuracy runs (--accuracy-runs, default 150) are separate from --runs (paper figures and tables).
 """
 
 from __future__ import annotations
@@ -112,9 +114,21 @@ def _table_md(tab: dict) -> str:
     return "\n".join(lines)
 
 
+def _ratio_ci(r: dict, n_boot: int = 2000, seed: int = 0) -> tuple[float, float]:
+    """95 % bootstrap interval (over runs) of RMSE_xy / bound_xy: the per-run ratios are heavy-tailed,
+    so a ratio from a few runs says little; this says how little."""
+    err2 = np.mean(r["err_xy"] ** 2, axis=1)
+    b2 = np.mean(r["bound_cov"][..., 0, 0] + r["bound_cov"][..., 1, 1], axis=1)
+    rng = np.random.default_rng(seed)
+    idx = rng.integers(0, len(err2), size=(n_boot, len(err2)))
+    ratios = np.sqrt(err2[idx].mean(axis=1) / b2[idx].mean(axis=1))
+    lo, hi = np.quantile(ratios, [0.025, 0.975])
+    return float(lo), float(hi)
+
+
 def reproduce(n_runs: int, out: Path, n_particles: int = 500, progress=None,
               accuracy: Scenario | None = None, paper: dict[int, Scenario] | None = None,
-              table: Scenario | None = None) -> dict:
+              table: Scenario | None = None, accuracy_runs: int | None = None) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     accuracy = accuracy or load("accuracy_2lm")
     paper = paper or {k: load(f"paper_{k}lm") for k in (0, 1, 2)}
@@ -123,17 +137,19 @@ def reproduce(n_runs: int, out: Path, n_particles: int = 500, progress=None,
     t0 = time.perf_counter()
 
     # 1. Leader accuracy against the bound (matched process noise).
+    n_acc = accuracy_runs or n_runs
     leader: dict = {}
     bound: dict = {}
     acc = {}
     for k in (0, 1, 2):
-        r = leader_accuracy_mc(accuracy, n_runs, k, n_particles=n_particles, progress=tick)
+        r = leader_accuracy_mc(accuracy, n_acc, k, n_particles=n_particles, progress=tick)
         acc[str(k)] = r
         leader[str(k)] = {"rmse_xy_m": r["rmse_xy_m"], "rmse_theta_rad": r["rmse_theta_rad"],
                           "filter_time_s_per_run": float(np.mean(r["filter_time_s"]))}
         bound[str(k)] = {"rmse_xy_m": r["bound_rmse_xy_m"], "rmse_theta_rad": r["bound_rmse_theta_rad"],
                          "averaged_rmse_xy_m": r["avg_bound_rmse_xy_m"]}
     _plot_accuracy(acc, out / "accuracy.png")
+    ekf = leader_accuracy_mc(accuracy, n_acc, 2, filter_kind="ekf", progress=tick)
 
     # 2. Paper scenarios: Fig. 5 (0/1/2 landmarks) and Fig. 6 (formation, 2 landmarks).
     runs_by_k: dict[str, list] = {}
@@ -154,11 +170,15 @@ def reproduce(n_runs: int, out: Path, n_particles: int = 500, progress=None,
 
     metrics = {
         "runs": n_runs,
+        "accuracy_runs": n_acc,
         "n_particles": n_particles,
         "leader": leader,
         "bound": bound,
         "pf_over_bound_xy": leader["2"]["rmse_xy_m"] / bound["2"]["rmse_xy_m"],
         "pf_over_bound_theta": leader["2"]["rmse_theta_rad"] / bound["2"]["rmse_theta_rad"],
+        "pf_over_bound_xy_ci95": _ratio_ci(acc["2"]),
+        "ekf_over_bound_xy": ekf["ratio_xy"],
+        "ekf_over_bound_xy_ci95": _ratio_ci(ekf),
         "formation": mean["formation"],
         "estimation": mean["estimation"],
         "paper_leader": paper_leader,
@@ -203,10 +223,16 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--runs", type=int, default=20, help="Monte Carlo runs per case (default 20)")
     p.add_argument("--out", default="out/reproduce", metavar="DIR", help="output directory (default out/reproduce)")
     p.add_argument("--particles", type=int, default=500, help="PF particles in the accuracy runs (default 500)")
+    p.add_argument("--accuracy-runs", type=int, default=150, metavar="N",
+                   help="Monte Carlo runs for the accuracy-vs-bound figures (default 150: per-run ratios are "
+                        "heavy-tailed, 20 runs put the ratio anywhere in 0.9-1.3)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     args = p.parse_args(argv)
     if args.runs < 1:
         print(f"error: --runs must be >= 1, got {args.runs}", file=sys.stderr)
+        return 2
+    if args.accuracy_runs < 1:
+        print(f"error: --accuracy-runs must be >= 1, got {args.accuracy_runs}", file=sys.stderr)
         return 2
     if args.particles < 1:
         print(f"error: --particles must be >= 1, got {args.particles}", file=sys.stderr)
@@ -218,15 +244,17 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {e}", file=sys.stderr)
         return 2
     out = Path(args.out)
-    total = args.runs * (3 + 3 + 2)
+    total = args.accuracy_runs * 4 + args.runs * (3 + 2)
     from tqdm import tqdm
 
     with tqdm(total=total, unit="run", desc="reproduce", disable=args.quiet, file=sys.stderr) as bar:
         m = reproduce(args.runs, out, args.particles, progress=bar.update, accuracy=scenarios["accuracy"],
-                      paper=scenarios["paper"], table=scenarios["table"])
+                      paper=scenarios["paper"], table=scenarios["table"], accuracy_runs=args.accuracy_runs)
     print(f"leader RMSE xy (m), accuracy scenario: 0 lm {m['leader']['0']['rmse_xy_m']:.3f}, "
           f"1 lm {m['leader']['1']['rmse_xy_m']:.3f}, 2 lm {m['leader']['2']['rmse_xy_m']:.4f}; "
-          f"bound (2 lm) {m['bound']['2']['rmse_xy_m']:.4f}; PF/bound {m['pf_over_bound_xy']:.3f}")
+          f"bound (2 lm) {m['bound']['2']['rmse_xy_m']:.4f}; PF/bound {m['pf_over_bound_xy']:.3f} "
+          f"(95% CI {m['pf_over_bound_xy_ci95'][0]:.3f}-{m['pf_over_bound_xy_ci95'][1]:.3f}, "
+          f"{m['accuracy_runs']} runs; EKF {m['ekf_over_bound_xy']:.3f})")
     f = m["formation"]
     print(f"formation after 5 s: rho RMSE {f['rmse_rho_m']:.3f} m, phi RMSE {f['rmse_phi_rad']:.3f} rad, "
           f"min v {f['min_v_mps']:.3f} m/s, worst settle {f['settle_s_max']} s")

@@ -1,0 +1,45 @@
+"""The in-process reproduction writes every artefact and metric the issue names (short runs)."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+from deploy.reproduce import reproduce
+from protocol.scenario import load
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def _short(name: str, duration_s: float):
+    sc = load(name)
+    return sc.replace(clock=dataclasses.replace(sc.clock, duration_s=duration_s))
+
+
+def test_reproduce_writes_figures_tables_and_metrics(tmp_path):
+    m = reproduce(2, tmp_path, accuracy=_short("accuracy_2lm", 1.0),
+                  paper={k: _short(f"paper_{k}lm", 6.0) for k in (0, 1, 2)}, table=_short("table_2lm", 4.0),
+                  accuracy_runs=3)
+    for f in ("fig5.png", "fig6.png", "accuracy.png", "tables.md", "metrics.json"):
+        assert (tmp_path / f).stat().st_size > 1000, f
+    on_disk = json.loads((tmp_path / "metrics.json").read_text())
+    for k in ("0", "1", "2"):
+        assert on_disk["leader"][k]["rmse_xy_m"] > 0 and on_disk["leader"][k]["rmse_theta_rad"] > 0
+    assert on_disk["bound"]["2"]["rmse_xy_m"] > 0
+    assert abs(on_disk["pf_over_bound_xy"] - m["leader"]["2"]["rmse_xy_m"] / m["bound"]["2"]["rmse_xy_m"]) < 1e-12
+    lo, hi = on_disk["pf_over_bound_xy_ci95"]
+    assert lo <= on_disk["pf_over_bound_xy"] <= hi
+    f = on_disk["formation"]
+    assert f["rmse_rho_m"] < 0.05 and f["min_v_mps"] >= 0.0 and f["rmse_phi_rad"] > 0
+    assert on_disk["scenarios"]["accuracy"]["world"]["process_std"] == [0.005, 0.005, 0.005]
+    tables = (tmp_path / "tables.md").read_text()
+    assert "Table 1" in tables and "Table 2" in tables and "PF 2 lm" in tables
+
+
+def test_reproduce_cli_rejects_bad_runs():
+    r = subprocess.run([sys.executable, "-m", "deploy.reproduce", "--runs", "0"], capture_output=True, text=True,
+                       cwd=ROOT, timeout=60)
+    assert r.returncode == 2 and "--runs must be >= 1" in r.stderr
