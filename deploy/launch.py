@@ -105,11 +105,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--clock", choices=("lockstep", "realtime"), help="override the scenario's clock mode")
     p.add_argument("--zenoh-mode", choices=("client", "peer"), default="client",
                    help="robots as clients of the router (star, default) or peers (direct links)")
-    p.add_argument("--recorder-nice", type=int, default=10, metavar="N",
-                   help="run the recorder N nice levels lower (default 10; 0: same priority). It takes about a "
-                        "quarter of a 2-core machine; lower, it leaves the cores to the world and the robots and "
-                        "catches up from its queue when they wait: the file is the same, but a recorder killed mid-run "
-                        "loses its backlog as well)")
+    p.add_argument("--recorder-nice", type=int, default=0, metavar="N",
+                   help="run the recorder N nice levels lower (default 0: same priority). At 10 it leaves the cores "
+                        "to the world and the robots (lockstep ~8%% faster on 2 cores) and catches up from its queue "
+                        "when they wait; but a recorder killed mid-run then loses its backlog, not only the last "
+                        "flush period, and a backlog past its 131,072-frame ring is dropped (counted)")
     p.add_argument("--no-signing", action="store_true", help="unsigned frames (debugging only)")
     p.add_argument("--no-report", action="store_true", help="skip the report at the end")
     p.add_argument("--timeout", type=float, metavar="S", help="wall-clock limit for the run (default: generous)")
