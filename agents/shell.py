@@ -38,7 +38,25 @@ from protocol.cli import (
 from protocol.messages import AgentStatus, FormationMode, Heartbeat, Tick
 from protocol.scenario import Scenario
 
-__all__ = ["AgentShell", "agent_parser", "run_agent"]
+__all__ = ["AgentShell", "agent_parser", "run_agent", "upper6", "role_problem"]
+
+
+def upper6(cov) -> tuple[float, ...]:
+    """Upper triangle of a 3x3 covariance, row-major (the wire layout of the estimate messages)."""
+    c = cov.tolist()  # one conversion instead of six numpy scalar lookups; the same float64 values
+    return (c[0][0], c[0][1], c[0][2], c[1][1], c[1][2], c[2][2])
+
+
+def role_problem(sc: Scenario, robot_id: int, role: str) -> str | None:
+    """None if `robot_id` is a `role` in the scenario, else a one-line reason naming the right command."""
+    r = next((r for r in sc.robots if r.id == robot_id), None)
+    if r is None:
+        return f"robot id {robot_id} is not in scenario {sc.name!r} (ids: {[x.id for x in sc.robots]})"
+    if r.role != role:
+        other = "agents.follower" if r.role == "follower" else "agents.leader"
+        article = "the" if r.role == "leader" else "a"
+        return f"robot {robot_id} is {article} {r.role} in scenario {sc.name!r}: start it with python -m {other} --id {robot_id}"
+    return None
 
 _ROLE_NAMES = {keys.WORLD_ID: "world", keys.RECORDER_ID: "recorder", keys.LAUNCHER_ID: "launcher"}
 

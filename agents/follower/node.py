@@ -14,10 +14,9 @@ from __future__ import annotations
 import math
 import time
 
-import numpy as np
 
 from agents.follower.core import FollowerCore
-from agents.shell import AgentShell, agent_parser, run_agent
+from agents.shell import AgentShell, agent_parser, role_problem, run_agent, upper6
 from protocol import keys
 from protocol.bus import Bus, Waker
 from protocol.messages import RelativeObservation, RelativeStateEstimate, UnicycleCommand
@@ -26,18 +25,8 @@ from protocol.scenario import Scenario
 __all__ = ["main", "make_node"]
 
 
-def _upper6(cov: np.ndarray) -> tuple[float, ...]:
-    c = cov.tolist()  # one conversion instead of six numpy scalar lookups; the same float64 values
-    return (c[0][0], c[0][1], c[0][2], c[1][1], c[1][2], c[2][2])
-
-
 def check_role(sc: Scenario, robot_id: int) -> str | None:
-    r = next((r for r in sc.robots if r.id == robot_id), None)
-    if r is None:
-        return f"robot id {robot_id} is not in scenario {sc.name!r} (ids: {[x.id for x in sc.robots]})"
-    if r.role != "follower":
-        return f"robot {robot_id} is the {r.role} in scenario {sc.name!r}: start it with python -m agents.leader --id {robot_id}"
-    return None
+    return role_problem(sc, robot_id, "follower")
 
 
 def make_node(sc: Scenario, bus: Bus, shell: AgentShell):
@@ -94,7 +83,7 @@ def make_node(sc: Scenario, bus: Bus, shell: AgentShell):
         v, w = out.command
         shell.pub_cmd.put(UnicycleCommand(k, rid, float(v), float(w)))
         x = out.s.tolist()
-        shell.pub_est.put(RelativeStateEstimate(k, lid, x[0], x[1], x[2], _upper6(out.P)))
+        shell.pub_est.put(RelativeStateEstimate(k, lid, x[0], x[1], x[2], upper6(out.P)))
 
     return step
 

@@ -12,10 +12,9 @@ from __future__ import annotations
 
 import time
 
-import numpy as np
 
 from agents.leader.core import LeaderCore
-from agents.shell import AgentShell, agent_parser, run_agent
+from agents.shell import AgentShell, agent_parser, role_problem, run_agent, upper6
 from protocol import keys
 from protocol.bus import Bus
 from protocol.messages import LandmarkBearing, PoseEstimate, UnicycleCommand
@@ -24,18 +23,8 @@ from protocol.scenario import Scenario
 __all__ = ["main", "make_node"]
 
 
-def _upper6(cov: np.ndarray) -> tuple[float, ...]:
-    c = cov.tolist()  # one conversion instead of six numpy scalar lookups; the same float64 values
-    return (c[0][0], c[0][1], c[0][2], c[1][1], c[1][2], c[2][2])
-
-
 def check_role(sc: Scenario, robot_id: int) -> str | None:
-    r = next((r for r in sc.robots if r.id == robot_id), None)
-    if r is None:
-        return f"robot id {robot_id} is not in scenario {sc.name!r} (ids: {[x.id for x in sc.robots]})"
-    if r.role != "leader":
-        return f"robot {robot_id} is a {r.role} in scenario {sc.name!r}: start it with python -m agents.follower --id {robot_id}"
-    return None
+    return role_problem(sc, robot_id, "leader")
 
 
 def make_node(sc: Scenario, bus: Bus, shell: AgentShell):
@@ -74,7 +63,7 @@ def make_node(sc: Scenario, bus: Bus, shell: AgentShell):
         v, w = out.command
         shell.pub_cmd.put(UnicycleCommand(k, rid, float(v), float(w)))
         m = out.mean.tolist()
-        shell.pub_est.put(PoseEstimate(k, m[0], m[1], m[2], _upper6(out.cov),
+        shell.pub_est.put(PoseEstimate(k, m[0], m[1], m[2], upper6(out.cov),
                                        float(out.n_eff), float(max(out.obs_sv, 0.0))))
 
     return step
