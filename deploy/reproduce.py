@@ -4,7 +4,8 @@
 
 Writes to DIR:
   fig5.png      leader: true vs estimated path for 0/1/2 landmarks, RMSE over time, theta error,
-                bearing error (paper scenarios paper_0lm/1lm/2lm, the paper's PF settings)
+                bearing error (accuracy scenario: true process noise = what the PF assumes)
+  fig5_paper_tuning.png  the same from paper_0lm/1lm/2lm with the paper's PF settings
   fig6.png      formation paths; phi and alpha estimation errors (paper_2lm, first run)
   accuracy.png  PF RMSE over time against the trajectory-conditional and averaged bounds
                 (accuracy_2lm: true process noise equal to what the PF assumes)
@@ -28,7 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
-from deploy.experiments_leader import leader_accuracy_mc, table_runtime_and_errors
+from deploy.experiments_leader import leader_accuracy_mc, table_runtime_and_errors, with_landmarks
 from deploy.figures import plot_formation, plot_leader
 from deploy.metrics import run_metrics
 from deploy.sim import run_in_process
@@ -158,7 +159,19 @@ def reproduce(n_runs: int, out: Path, n_particles: int = 500, progress=None,
         for i in range(n_runs):
             runs_by_k[str(k)].append(run_in_process(sc.replace(seed=sc.seed + i)))
             tick(1)
-    plot_leader(runs_by_k, out / "fig5.png", title=f"Fig. 5: leader, paper scenario ({n_runs} runs)")
+    # Fig. 5 proper comes from the accuracy scenario (true process noise = what the PF assumes): the
+    # paper's PF tuning (0.05 per step, 250x the paper scenario's true 0.0002) makes landmark
+    # bearings pull a nearly perfect dead-reckoning estimate away, so there 0 landmarks "wins";
+    # that figure is kept as fig5_paper_tuning.png (docs/results.md).
+    acc_runs: dict[str, list] = {}
+    for k in (0, 1, 2):
+        sc = with_landmarks(accuracy, k)
+        acc_runs[str(k)] = [run_in_process(sc.replace(seed=sc.seed + i)) for i in range(n_runs)]
+        tick(n_runs)
+    plot_leader(acc_runs, out / "fig5.png",
+                title=f"Fig. 5: leader, matched noise (accuracy scenario), {n_runs} runs per landmark count")
+    plot_leader(runs_by_k, out / "fig5_paper_tuning.png",
+                title=f"Leader with the paper's PF tuning (0.05 per step) in the paper scenario ({n_runs} runs)")
     plot_formation(runs_by_k["2"][0], out / "fig6.png", title="Fig. 6: formation, paper scenario, 2 landmarks")
     per_run = [run_metrics(r) for r in runs_by_k["2"]]
     mean = _mean_metrics(per_run)
@@ -244,7 +257,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {e}", file=sys.stderr)
         return 2
     out = Path(args.out)
-    total = args.accuracy_runs * 4 + args.runs * (3 + 2)
+    total = args.accuracy_runs * 4 + args.runs * (3 + 3 + 2)
     from tqdm import tqdm
 
     with tqdm(total=total, unit="run", desc="reproduce", disable=args.quiet, file=sys.stderr) as bar:

@@ -23,7 +23,7 @@ def test_reproduce_writes_figures_tables_and_metrics(tmp_path):
     m = reproduce(2, tmp_path, accuracy=_short("accuracy_2lm", 1.0),
                   paper={k: _short(f"paper_{k}lm", 6.0) for k in (0, 1, 2)}, table=_short("table_2lm", 4.0),
                   accuracy_runs=3)
-    for f in ("fig5.png", "fig6.png", "accuracy.png", "tables.md", "metrics.json"):
+    for f in ("fig5.png", "fig5_paper_tuning.png", "fig6.png", "accuracy.png", "tables.md", "metrics.json"):
         assert (tmp_path / f).stat().st_size > 1000, f
     on_disk = json.loads((tmp_path / "metrics.json").read_text())
     for k in ("0", "1", "2"):
