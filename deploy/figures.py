@@ -29,6 +29,19 @@ def _label(k: str) -> str:
     return f"{k} landmark" + ("" if k == "1" else "s")
 
 
+def _finish(fig, ax, title: str, path: str | Path) -> Path:
+    for a in ax.flat:
+        a.grid(alpha=0.3)
+        a.legend(fontsize=8)
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
 def plot_leader(runs_by_k: Mapping[str, Sequence[RunResult]], path: str | Path, title: str = "") -> Path:
     """Fig. 5 from runs grouped by landmark count ("0", "1", "2"). Returns the written path."""
     fig, ax = plt.subplots(2, 2, figsize=(12, 9))
@@ -48,8 +61,8 @@ def plot_leader(runs_by_k: Mapping[str, Sequence[RunResult]], path: str | Path, 
         ax[1, 0].plot(t, errs[0]["theta"], color=c, lw=0.8, label=_label(k))
         if errs[0]["bearing"].size:
             ax[1, 1].plot(t, errs[0]["bearing"][:, 0], color=c, lw=0.8, label=f"{_label(k)}, landmark 1")
-    lms = next(iter(runs_by_k.values()))[0].scenario.landmarks if runs_by_k else ()
-    all_lms = max((rs[0].scenario.landmarks for rs in runs_by_k.values() if rs), key=len, default=lms)
+    # Landmarks of the case with the most (the others use a subset of them).
+    all_lms = max((rs[0].scenario.landmarks for rs in runs_by_k.values() if rs), key=len, default=())
     for lm in all_lms:
         ax[0, 0].plot(lm.x_m, lm.y_m, "k^", ms=10)
         ax[0, 0].annotate(f"L{lm.id}", (lm.x_m, lm.y_m), textcoords="offset points", xytext=(5, 5))
@@ -58,16 +71,7 @@ def plot_leader(runs_by_k: Mapping[str, Sequence[RunResult]], path: str | Path, 
     ax[0, 1].set(title="B  position RMSE over time", xlabel="t (s)", ylabel="RMSE (m)")
     ax[1, 0].set(title="C  heading error (first run)", xlabel="t (s)", ylabel="theta error (rad)")
     ax[1, 1].set(title="D  bearing error from the estimate (first run)", xlabel="t (s)", ylabel="gamma error (rad)")
-    for a in ax.flat:
-        a.grid(alpha=0.3)
-        a.legend(fontsize=8)
-    if title:
-        fig.suptitle(title)
-    fig.tight_layout()
-    path = Path(path)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _finish(fig, ax, title, path)
 
 
 def plot_formation(run: RunResult, path: str | Path, title: str = "") -> Path:
@@ -99,13 +103,4 @@ def plot_formation(run: RunResult, path: str | Path, title: str = "") -> Path:
     ax[1, 0].set(title="rho - rho_des (true)", xlabel="t (s)", ylabel="m")
     ax[1, 1].set(title="rho estimation error", xlabel="t (s)", ylabel="m")
     ax[1, 2].set(title="commanded v (forward only)", xlabel="t (s)", ylabel="m/s")
-    for a in ax.flat:
-        a.grid(alpha=0.3)
-        a.legend(fontsize=8)
-    if title:
-        fig.suptitle(title)
-    fig.tight_layout()
-    path = Path(path)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _finish(fig, ax, title, path)
