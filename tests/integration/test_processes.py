@@ -156,3 +156,63 @@ def test_processes_join_through_a_router_from_zenoh_config_files(tmp_path):
             if p.poll() is None:
                 p.terminate()
                 p.wait(10)
+
+
+INTRUDER = r'''
+import sys, time
+import numpy as np
+from protocol import keys
+from protocol.bus import Bus, make_config
+from protocol.mavlink import Codec
+from protocol.messages import RelativeObservation, UnicycleCommand
+from protocol.signing import generate_key, load_key
+ep, key_file, seconds = sys.argv[1], sys.argv[2], float(sys.argv[3])
+rng = np.random.default_rng(7)
+wrong = Codec(250, 1, generate_key())           # forges the world with a wrong key
+genuine = Codec(2, 1, load_key(key_file))       # a real key, but robot 2 speaking on robot 3's key
+with Bus.open(Codec(99, 1, None), make_config(connect=[ep])) as bus:
+    time.sleep(1.0)
+    sent, t_end = 0, time.monotonic() + seconds
+    while time.monotonic() < t_end:
+        bus.put_raw(keys.relobs("formation", 2), rng.bytes(int(rng.integers(1, 80))))       # garbage
+        bus.put_raw(keys.relobs("formation", 3), wrong.encode(RelativeObservation(1, 3, 2, 0.5, 0.0, 1e-4, 1e-4, True)))
+        bus.put_raw(keys.cmd("formation", 3), genuine.encode(UnicycleCommand(1, 3, 2.0, 3.0)))  # wrong sender
+        sent += 3
+        time.sleep(0.002)
+    print("sent", sent)
+'''
+
+
+def test_forged_and_garbled_frames_change_nothing(tmp_path):
+    """An intruder floods robot keys with garbage, wrongly signed frames and a robot speaking for
+    another: every process rejects them, keeps running, and the truth is still bit-identical."""
+    sc = _scenario(4.0)
+    procs = Procs(tmp_path)
+    tap = TruthTap(procs, listen=True)
+    try:
+        # The intruder floods from before the first step until after the last.
+        intruder = subprocess.Popen([sys.executable, "-c", INTRUDER, procs.endpoint, str(procs.key_file), "12"],
+                                    cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        procs.start_all_robots([(r.id, r.role) for r in sc.robots])
+        time.sleep(2.0)
+        procs.start("world", "world", "--scenario", "paper_2lm", "--duration", "4.0")
+        deadline = time.monotonic() + 90
+        while time.monotonic() < deadline and procs.procs["world"].poll() is None:
+            tap.collect()
+            time.sleep(0.05)
+        codes = procs.wait(30)
+        truth = tap.array(tuple(sorted(r.id for r in sc.robots)), sc.n_steps)
+        out = intruder.communicate(timeout=60)[0]
+    finally:
+        tap.close()
+        procs.kill_all()
+    assert all(c == 0 for c in codes.values()), f"exit codes {codes}\n{procs.logs()}"
+    assert int(out.split()[-1]) > 300, out
+    assert np.array_equal(truth, run_in_process(sc).poses), "forged frames changed the run"
+    # The rejections were counted where they landed (summary line of each robot).
+    import re
+
+    rejected = {n: int(re.search(r"rejected (\d+)", procs.log(n)).group(1)) for n in ("follower2", "follower3", "follower4")}
+    # follower2 gets the garbage on its relobs, follower3 the wrongly signed relobs, follower4 the
+    # wrong-sender command on its leader's (robot 3's) cmd key.
+    assert all(v > 50 for v in rejected.values()), rejected
