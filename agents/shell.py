@@ -105,6 +105,7 @@ class AgentShell:
         self.world_gone_since: float | None = None
         self.hb = bus.start_heartbeat(keys.heartbeat(s, robot_id), lambda: Heartbeat.robot(self.mode))
         self._last_status = 0.0
+        self._restart_warned = False
 
     def declare_alive(self) -> None:
         self.token = self.bus.alive(keys.alive(self.swarm, self.id))
@@ -157,8 +158,10 @@ class AgentShell:
                 continue
             k = tick.msg.step
             if k <= self.last_step:
-                if k == 0 and self.last_step > 0:
-                    self.log.warning("world restarted from step 0: ignoring (restart support is future work)")
+                if k == 0 and self.last_step > 0 and not self._restart_warned:
+                    # Once, not at every tick of the new run: resuming a restarted world is future work.
+                    self.log.warning("world restarted from step 0: ignoring its ticks (restart support is future work)")
+                    self._restart_warned = True
                 continue
             self.mode = FormationMode.OK
             for j in range(self.last_step + 1, k):  # skipped ticks: predict through them
