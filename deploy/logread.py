@@ -242,6 +242,14 @@ def load_run(path: str | Path) -> RunResult:
     return run_from_log(load_log(path))
 
 
+def sent_ns(f: Frame) -> int:
+    """When the frame was sent: its MAVLink 2 signing timestamp (the sender's clock, 10 us units)
+    if signed, else the recorder's receive time. Latencies from send times do not depend on how far
+    behind a loaded recorder runs (receive times of a tick and a command queued together differ by
+    microseconds); across hosts they need synchronised clocks."""
+    return f.publish_ns if f.header.signed else f.log_ns
+
+
 def _pct(vals: list[float], q: float) -> float:
     return float(np.percentile(vals, q)) if vals else float("nan")
 
@@ -253,8 +261,8 @@ def bus_health(log: LogData, scenario: Scenario | None = None) -> dict[str, Any]
     - ``lost``: missing MAVLink sequence numbers per key (per sender stream, 8-bit, as
       :class:`protocol.seq.SeqTracker` counts them), plus duplicated / reordered
     - ``rejected``: per key and reason, as the recorder's decoder judged them
-    - ``latency_tick_to_cmd_us``: recorder receive time of robot r's command k minus that of tick k
-      (p50, p99, max, count; per robot too)
+    - ``latency_tick_to_cmd_us``: send time (:func:`sent_ns`) of robot r's command k minus that of
+      tick k (p50, p99, max, count; per robot too)
     - ``ticks``: FORMATION_TICKs recorded; ``missed_deadlines``: from the world's last AGENT_STATUS
     - ``liveliness``: token events (appear/vanish per sysid)
     """
@@ -274,7 +282,7 @@ def bus_health(log: LogData, scenario: Scenario | None = None) -> dict[str, Any]
     tick_ns: dict[int, int] = {}
     for f in log.frames.get(tick_key, ()):
         if isinstance(f.msg, m.Tick):
-            tick_ns.setdefault(f.msg.step, f.log_ns)
+            tick_ns.setdefault(f.msg.step, sent_ns(f))
     lat_all: list[float] = []
     per_robot: dict[str, dict[str, float]] = {}
     for key, frames in log.of_kind(keys.TOPIC_CMD).items():
@@ -283,7 +291,7 @@ def bus_health(log: LogData, scenario: Scenario | None = None) -> dict[str, Any]
         for f in frames:
             c = f.msg
             if isinstance(c, m.UnicycleCommand) and c.step in tick_ns:
-                vals.append((f.log_ns - tick_ns[c.step]) / 1e3)
+                vals.append((sent_ns(f) - tick_ns[c.step]) / 1e3)
         lat_all.extend(vals)
         per_robot[str(rid)] = {"p50": _pct(vals, 50), "p99": _pct(vals, 99), "count": len(vals)}
     world_status = [f.msg for f in log.frames.get(keys.status(swarm, keys.WORLD_ID), ()) if isinstance(f.msg, m.AgentStatus)]

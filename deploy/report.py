@@ -33,7 +33,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from deploy.logread import LogData, LogError, bus_health, load_log, run_from_log  # noqa: E402
+from deploy.logread import LogData, LogError, bus_health, load_log, run_from_log, sent_ns  # noqa: E402
 from deploy.sim import RunResult  # noqa: E402
 from protocol import keys  # noqa: E402
 
@@ -150,18 +150,18 @@ def fig_bus(logd: LogData, bus: dict[str, Any], out: Path, swarm: str) -> str:
     fig, ax = plt.subplots(1, 2, figsize=(15, 6))
     tick_ns: dict[int, int] = {}
     for f in logd.frames.get(keys.tick(swarm), ()):
-        tick_ns.setdefault(getattr(f.msg, "step", -1), f.log_ns)
+        tick_ns.setdefault(getattr(f.msg, "step", -1), sent_ns(f))
     for key, frames in sorted(logd.of_kind(keys.TOPIC_CMD).items()):
         ks, lat = [], []
         for f in frames:
             k = getattr(f.msg, "step", None)
             if k in tick_ns:
                 ks.append(k)
-                lat.append((f.log_ns - tick_ns[k]) / 1e3)
+                lat.append((sent_ns(f) - tick_ns[k]) / 1e3)
         if ks:
             ax[0].plot(ks, lat, ".", ms=2, label=f"R{keys.parse(key).sysid}")
     lt = bus["latency_tick_to_cmd_us"]
-    ax[0].set(title=f"tick -> command latency at the recorder (p50 {lt['p50']:.0f} us, p99 {lt['p99']:.0f} us)",
+    ax[0].set(title=f"tick -> command latency, send times (p50 {lt['p50']:.0f} us, p99 {lt['p99']:.0f} us)",
               xlabel="step", ylabel="us")
     ax[0].set_yscale("log")
     ax[0].grid(alpha=0.3)
