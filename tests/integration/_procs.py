@@ -3,9 +3,7 @@
 from __future__ import annotations
 
 import os
-import signal
 import subprocess
-import sys
 import time
 from collections.abc import Iterable
 from pathlib import Path
@@ -13,38 +11,23 @@ from pathlib import Path
 import numpy as np
 
 from protocol import keys
-from protocol.bus import Bus, free_tcp_endpoint, make_config
+from protocol.bus import Bus, make_config
 from protocol.mavlink import Codec
 from protocol.messages import TruePose
-from protocol.signing import generate_key, save_key
+from _busproc import Procs as _BaseProcs  # noqa: E402  (same folder, on sys.path under pytest)
 
 ROOT = Path(__file__).resolve().parents[2]
 
 
-class Procs:
-    """Start processes, collect their output, and make sure none outlives the test."""
-
-    def __init__(self, tmp: Path) -> None:
-        self.tmp = tmp
-        self.procs: dict[str, subprocess.Popen] = {}
-        self.key_file = tmp / "swarm.key"
-        save_key(self.key_file, generate_key())
-        self.endpoint = free_tcp_endpoint()
-
-    def start(self, name: str, module: str, *args: str, listen: bool = False) -> subprocess.Popen:
-        bus = ["--listen", self.endpoint] if listen else ["--connect", self.endpoint]
-        argv = [sys.executable, "-m", module, *args, *bus, "--key-file", str(self.key_file), "--exit-with-parent"]
-        log = open(self.tmp / f"{name}.log", "wb")
-        p = subprocess.Popen(argv, stdout=log, stderr=subprocess.STDOUT, cwd=ROOT, stdin=subprocess.DEVNULL)
-        self.procs[name] = p
-        return p
+class Procs(_BaseProcs):
+    """The recorder tests' process helper (start, log, kill_all), plus robots by role and wait()."""
 
     def start_all_robots(self, scenario_ids: Iterable[tuple[int, str]]) -> None:
         for rid, role in scenario_ids:
             if role == "leader":
-                self.start(f"leader{rid}", "agents.leader", "--id", str(rid))
+                self.module(f"leader{rid}", "agents.leader", "--id", str(rid))
             else:
-                self.start(f"follower{rid}", "agents.follower", "--id", str(rid))
+                self.module(f"follower{rid}", "agents.follower", "--id", str(rid))
 
     def wait(self, timeout: float) -> dict[str, int | None]:
         deadline = time.monotonic() + timeout
@@ -55,23 +38,6 @@ class Procs:
             except subprocess.TimeoutExpired:
                 out[name] = None
         return out
-
-    def log(self, name: str) -> str:
-        return (self.tmp / f"{name}.log").read_text(errors="replace")
-
-    def logs(self) -> str:
-        return "\n".join(f"==== {n}\n{self.log(n)[-3000:]}" for n in self.procs)
-
-    def kill_all(self) -> None:
-        for p in self.procs.values():
-            if p.poll() is None:
-                p.send_signal(signal.SIGTERM)
-        for p in self.procs.values():
-            try:
-                p.wait(5)
-            except subprocess.TimeoutExpired:
-                p.kill()
-                p.wait(5)
 
 
 class TruthTap:

@@ -32,13 +32,13 @@ def _run_processes(tmp_path, world_first: bool, mode: str = "lockstep", duration
     world_args = ["--scenario", "paper_2lm", "--duration", str(duration_s), "--clock", mode]
     try:
         if world_first:
-            procs.start("world", "world", *world_args)
+            procs.module("world", "world", *world_args)
             time.sleep(0.5)
             procs.start_all_robots([(r.id, r.role) for r in reversed(sc.robots)])
         else:
             procs.start_all_robots([(r.id, r.role) for r in sc.robots])
             time.sleep(1.5)  # robots wait for the scenario; the world comes last
-            procs.start("world", "world", *world_args)
+            procs.module("world", "world", *world_args)
         deadline = time.monotonic() + 60 + 3 * duration_s
         while time.monotonic() < deadline and procs.procs["world"].poll() is None:
             tap.collect()
@@ -195,7 +195,7 @@ def test_forged_and_garbled_frames_change_nothing(tmp_path):
                                     cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
         procs.start_all_robots([(r.id, r.role) for r in sc.robots])
         time.sleep(2.0)
-        procs.start("world", "world", "--scenario", "paper_2lm", "--duration", "4.0")
+        procs.module("world", "world", "--scenario", "paper_2lm", "--duration", "4.0")
         deadline = time.monotonic() + 90
         while time.monotonic() < deadline and procs.procs["world"].poll() is None:
             tap.collect()
