@@ -1,15 +1,18 @@
-"""What every robot process shares: start-up, the tick loop, liveliness, heartbeats and status.
+"""What every robot process shares: start-up, the step loop, liveliness, heartbeats and status.
 
 A robot process is a thin shell over its pure core (agents/leader/core.py, agents/follower/core.py):
 
     start: open the bus, fetch the scenario from the world (or --scenario FILE), declare
            subscriptions and publishers, then the liveliness token (so whoever sees the token
            knows our subscriptions exist);
-    loop:  wait for FORMATION_TICK k, gather this robot's inputs for step k (deadline in
-           lockstep; newest in realtime), call the core, publish command, estimate, status;
+    loop:  wait until this robot's own sensing of some step k has arrived (the node's
+           ``next_step``: a follower's RELATIVE_OBSERVATION k, the leader's LANDMARK_BEARINGs of
+           k, or FORMATION_TICK k for a leader without landmarks), gather the other inputs of
+           step k (deadline in lockstep; newest in realtime), call the core, publish command,
+           estimate, status;
     stop:  on the world's STOPPED status, SIGINT/SIGTERM, or the world gone for too long.
 
-Ticks skipped (realtime overload, lost frames) are stepped through with no measurement, so the
+Steps skipped (realtime overload, lost frames) are stepped through with no measurement, so the
 filters predict across the gap instead of jumping.
 """
 
@@ -35,7 +38,7 @@ from protocol.cli import (
     setup_logging,
     signing_key,
 )
-from protocol.messages import AgentStatus, FormationMode, Heartbeat, Tick
+from protocol.messages import AgentStatus, FormationMode, Heartbeat
 from protocol.scenario import Scenario
 
 __all__ = ["AgentShell", "agent_parser", "run_agent", "upper6", "role_problem"]
@@ -92,11 +95,10 @@ class AgentShell:
         self.world_timeout_s = world_timeout_s
         s = sc.bus.swarm
         self.swarm = s
-        self.tick_sub = bus.subscribe(keys.tick(s), maxlen=256, types=(Tick,))
         self.world_status = bus.subscribe(keys.status(s, keys.WORLD_ID), maxlen=16, types=(AgentStatus,))
         self.alive_sub = bus.watch_alive(keys.all_alive(s))
         self.pub_cmd = bus.publisher(keys.cmd(s, robot_id))
-        self.pub_est = bus.publisher(keys.estimate(s, robot_id), express=False)
+        self.pub_est = bus.publisher(keys.estimate(s, robot_id), express=False, only_if_heard=True)
         self.pub_status = bus.publisher(keys.status(s, robot_id))
         self.mode = FormationMode.WAITING
         self.missed = 0
@@ -112,6 +114,17 @@ class AgentShell:
 
     def status(self) -> AgentStatus:
         return agent_status(self.bus, self.mode, self.missed, max(self.last_step, 0))
+
+    def fresh(self, k: int) -> bool:
+        """True if step `k` is still to come (a node files its inputs only then). Warns once if the
+        world has restarted from step 0."""
+        if k > self.last_step:
+            return True
+        if k == 0 and self.last_step > 0 and not self._restart_warned:
+            # Once, not at every step of the new run: resuming a restarted world is future work.
+            self.log.warning("world restarted from step 0: ignoring its steps (restart support is future work)")
+            self._restart_warned = True
+        return False
 
     def _poll_alive(self) -> None:
         if not self.alive_sub.ready():  # every step: skip the lock when nothing happened
@@ -138,33 +151,30 @@ class AgentShell:
             return False
         return any(rx.msg.mode == FormationMode.STOPPED for rx in self.world_status.drain())
 
-    def run(self, step: Callable[[int, bool], None]) -> int:
-        """Loop over ticks. `step(k, gap)` computes and publishes step k (gap: no fresh inputs)."""
+    def run(self, step: Callable[[int, bool], None], next_step: Callable[[float], int | None]) -> int:
+        """Loop over steps. `next_step(timeout)` waits until this robot's sensing of a step has
+        arrived and returns that step (None on timeout); `step(k, gap)` computes and publishes
+        step k (gap: no fresh inputs, predict only)."""
         self.declare_alive()
-        self.log.info("robot %d ready (%s clock, %d steps); waiting for the world's ticks",
+        self.log.info("robot %d ready (%s clock, %d steps); waiting for the world",
                       self.id, self.sc.clock.mode, self.sc.n_steps)
         while True:
-            tick = self.tick_sub.get(timeout=0.2)
+            k = next_step(0.2)
             self._poll_alive()
             if self._world_stopped():
                 self.mode = FormationMode.STOPPED
                 self.pub_status.put(self.status())
                 self.log.info("world stopped at step %d; %s", self.last_step, self._summary())
                 return 0
-            if tick is None:
+            if k is None:
                 if self.world_gone_since is not None and time.monotonic() - self.world_gone_since > self.world_timeout_s:
                     self.log.error("world gone for %.0f s: giving up", self.world_timeout_s)
                     return 3
                 continue
-            k = tick.msg.step
-            if k <= self.last_step:
-                if k == 0 and self.last_step > 0 and not self._restart_warned:
-                    # Once, not at every tick of the new run: resuming a restarted world is future work.
-                    self.log.warning("world restarted from step 0: ignoring its ticks (restart support is future work)")
-                    self._restart_warned = True
+            if not self.fresh(k):
                 continue
             self.mode = FormationMode.OK
-            for j in range(self.last_step + 1, k):  # skipped ticks: predict through them
+            for j in range(self.last_step + 1, k):  # skipped steps: predict through them
                 step(j, True)
             step(k, False)
             self.last_step = k
@@ -181,7 +191,8 @@ class AgentShell:
 def run_agent(
     args: argparse.Namespace,
     name: str,
-    make_node: Callable[[Scenario, Bus, AgentShell], Callable[[int, bool], None]],
+    make_node: Callable[[Scenario, Bus, AgentShell],
+                        tuple[Callable[[int, bool], None], Callable[[float], int | None]]],
     check_role: Callable[[Scenario, int], str | None],
 ) -> int:
     """Common main(): logging, signals, bus, scenario, the role check, the loop."""
@@ -199,8 +210,8 @@ def run_agent(
             if problem:
                 die(problem)
             shell = AgentShell(sc, bus, args.id, log, args.world_timeout)
-            step = make_node(sc, bus, shell)
-            return shell.run(step)
+            step, next_step = make_node(sc, bus, shell)
+            return shell.run(step, next_step)
     except StopRequested as e:
         log.warning("stopped by %s", e)
         return 130

@@ -46,7 +46,7 @@ from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
 from protocol import mavlink as _mav
-from protocol.signing import MAVLINK_EPOCH_UNIX_S
+from protocol.signing import MAVLINK_EPOCH_UNIX_S, unix_ns_from_10us
 
 __all__ = [
     "RAW_ENCODING",
@@ -80,9 +80,8 @@ MESSAGE_NAME: dict[int, str] = dict(_mav.MESSAGE_NAMES)
 _DIALECT_XML = Path(_mav.__file__).resolve().parent / "dialect" / "formation.xml"
 
 
-def signing_ts_to_unix_ns(ts_10us: int) -> int:
-    """MAVLink signing timestamp (10 us since 2015-01-01) -> ns since the Unix epoch."""
-    return (int(ts_10us) + MAVLINK_EPOCH_UNIX_S * 100_000) * 10_000
+signing_ts_to_unix_ns = unix_ns_from_10us
+"""MAVLink signing timestamp (10 us since 2015-01-01) -> ns since the Unix epoch."""
 
 
 def unix_ns_to_signing_ts(t_ns: int) -> int:

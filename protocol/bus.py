@@ -343,16 +343,35 @@ class _LinkStats:
 
 
 class Publisher:
-    """Typed publisher on one key: ``put(msg)`` encodes, signs and sends one frame."""
+    """Typed publisher on one key: ``put(msg)`` encodes, signs and sends one frame.
 
-    def __init__(self, bus: "Bus", key: str, zpub: Any, stats: _LinkStats) -> None:
+    ``only_if_heard``: while no subscriber matches the key (Zenoh's matching status, kept by a
+    listener), ``put`` does nothing and returns None: no encoding, signing or sequence number is
+    spent on a frame nobody receives (the world's TRUE_POSE and the robots' estimates in a run
+    without a recorder). Counted in :attr:`unheard`.
+    """
+
+    def __init__(self, bus: "Bus", key: str, zpub: Any, stats: _LinkStats, only_if_heard: bool = False) -> None:
         self._bus = bus
         self.key = key
         self._pub = zpub
         self._stats = stats
+        self.heard = True
+        self.unheard = 0
+        self._listener = None
+        if only_if_heard:
+            def on_match(status: Any) -> None:
+                self.heard = bool(status.matching)
 
-    def put(self, msg: Message) -> bytes:
-        """Encode and send ``msg``; returns the frame sent. EncodeError on a bad message."""
+            self._listener = zpub.declare_matching_listener(zenoh.handlers.Callback(on_match, indirect=False))
+            self.heard = bool(zpub.matching_status.matching)
+
+    def put(self, msg: Message) -> bytes | None:
+        """Encode and send ``msg``; returns the frame sent (None if not heard, see above).
+        EncodeError on a bad message."""
+        if not self.heard:
+            self.unheard += 1
+            return None
         with self._bus._tx_lock:
             frame = self._bus.codec.encode(msg, self.key)
             self._pub.put(frame)
@@ -361,6 +380,11 @@ class Publisher:
         return frame
 
     def undeclare(self) -> None:
+        if self._listener is not None:
+            try:
+                self._listener.undeclare()
+            except Exception:
+                pass
         self._pub.undeclare()
 
 
@@ -397,6 +421,213 @@ class Subscription(Channel[T]):
             except Exception:  # session already closed
                 pass
             self._zsub = None
+
+
+
+def _wake_key(key: str) -> str:
+    """A concrete key matched by ``key`` (its wildcard chunks replaced): where an Inbox's alarm
+    puts the session-local empty sample that ends a blocking receive."""
+    return "/".join("_wake_" if ("*" in c or "$" in c) else c for c in key.split("/"))
+
+
+class Inbox:
+    """Decoded samples of one key, received on the consumer's own thread.
+
+    Zenoh keeps the samples in a ``RingChannel`` (``maxlen``; when full the oldest are dropped,
+    which the receiver's sequence counters report as lost); :meth:`get`/:meth:`wait` block in
+    Zenoh's ``recv()`` (the GIL released, signals still handled). zenoh-python has no receive
+    with a timeout, so a timeout is an alarm: the Bus's alarm thread puts an empty sample on this
+    key with ``Locality.SESSION_LOCAL`` (it never leaves the process) when the deadline passes.
+    The same interface as :class:`Channel` (``get``, ``wait``, ``ready``, ``drain``, ``latest``).
+    """
+
+    def __init__(self, bus: "Bus", key: str, maxlen: int, decode: Callable[[Any], "Received | None"],
+                 alarm: "_Alarm") -> None:
+        if maxlen < 1:
+            raise ValueError(f"maxlen must be >= 1 (got {maxlen})")
+        self.key = key
+        self.maxlen = maxlen
+        self.dropped = 0  # ring overflows are not visible here: the sequence counters show them as lost
+        self.pushed = 0
+        self._decode = decode
+        self._buf: collections.deque[Received] = collections.deque()
+        self._deadline: float | None = None
+        self._closed = False
+        self._alarm = alarm
+        self._h = bus.session.declare_subscriber(key, zenoh.handlers.RingChannel(maxlen))
+        self._wake_pub = bus.session.declare_publisher(
+            _wake_key(key), allowed_destination=zenoh.Locality.SESSION_LOCAL,
+            congestion_control=zenoh.CongestionControl.DROP)
+        alarm.add(self)
+
+    # ---- receiving ---------------------------------------------------------------------------
+    def _take(self, sample: Any) -> None:
+        if len(sample.payload) == 0:  # the alarm's wake-up (or an empty sample: nothing to decode)
+            return
+        item = self._decode(sample)
+        if item is not None:
+            self.pushed += 1
+            self._buf.append(item)
+
+    def _pull(self) -> None:
+        """Decode everything Zenoh holds for us, without blocking."""
+        h = self._h
+        if h is None:  # closed
+            return
+        while True:
+            try:
+                s = h.try_recv()
+            except zenoh.ZError:  # undeclared
+                self._closed = True
+                return
+            if s is None:
+                return
+            self._take(s)
+
+    def _block(self, deadline: float | None) -> None:
+        """One blocking receive: returns after a sample (maybe the alarm's) or at ``deadline``."""
+        if deadline is not None:
+            self._alarm.arm(self, deadline)
+        try:
+            s = self._h.recv()  # a signal handler's exception (Ctrl-C, SIGTERM) comes out of here
+        except zenoh.ZError:  # undeclared
+            self._closed = True
+            return
+        finally:
+            self._deadline = None
+        self._take(s)
+
+    def _fill(self, timeout: float | None, n: int) -> bool:
+        buf = self._buf
+        if len(buf) < n:
+            self._pull()
+        if len(buf) >= n:
+            return True
+        if timeout == 0 or self._closed:
+            return False
+        deadline = None if timeout is None else _monotonic() + timeout
+        while True:
+            self._block(deadline)
+            if len(buf) >= n:
+                return True
+            if self._closed or (deadline is not None and _monotonic() >= deadline):
+                self._pull()
+                return len(buf) >= n
+
+    def get(self, timeout: float | None = None) -> "Received | None":
+        """Oldest item; wait up to ``timeout`` s (None: forever, 0: don't wait). None on timeout."""
+        if self._buf or self._fill(timeout, 1):
+            return self._buf.popleft()
+        return None
+
+    def wait(self, timeout: float | None = None, min_items: int = 1) -> bool:
+        """True as soon as ``min_items`` items are ready, False on timeout (or when closed)."""
+        return self._fill(timeout, max(1, min_items))
+
+    def ready(self) -> bool:
+        if not self._buf:
+            self._pull()
+        return bool(self._buf)
+
+    def drain(self) -> "list[Received]":
+        self._pull()
+        out = list(self._buf)
+        self._buf.clear()
+        return out
+
+    def latest(self) -> "Received | None":
+        out = self.drain()
+        return out[-1] if out else None
+
+    def __len__(self) -> int:
+        self._pull()
+        return len(self._buf)
+
+    # ---- alarm and lifecycle -----------------------------------------------------------------
+    def _wake(self) -> None:
+        try:
+            self._wake_pub.put(b"")
+        except Exception:  # closing
+            pass
+
+    def close(self) -> None:
+        if self._h is None:
+            return
+        self._closed = True
+        self._alarm.remove(self)
+        for z in (self._h, self._wake_pub):
+            try:
+                z.undeclare()
+            except Exception:
+                pass
+        self._h = None
+
+
+class _Alarm:
+    """One daemon thread per Bus that ends the blocking receives of Inboxes at their deadlines.
+
+    A consumer arms its deadline before it blocks (a store and a comparison under a lock; the
+    thread is woken only if this deadline is earlier than the one it sleeps towards) and disarms
+    it after. The thread sleeps to the earliest armed deadline and wakes the Inboxes past theirs.
+    """
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._inboxes: list[Inbox] = []
+        self._next = float("inf")
+        self._q: queue.SimpleQueue[None] = queue.SimpleQueue()
+        self._stopped = False
+        self._thread = threading.Thread(target=self._run, name="inbox-alarm", daemon=True)
+        self._thread.start()
+
+    def add(self, ib: Inbox) -> None:
+        with self._lock:
+            self._inboxes.append(ib)
+
+    def remove(self, ib: Inbox) -> None:
+        with self._lock:
+            if ib in self._inboxes:
+                self._inboxes.remove(ib)
+
+    def arm(self, ib: Inbox, deadline: float) -> None:
+        with self._lock:
+            ib._deadline = deadline
+            early = deadline < self._next
+            if early:
+                self._next = deadline
+        if early:
+            self._q.put(None)
+
+    def _run(self) -> None:
+        while True:
+            with self._lock:
+                if self._stopped:
+                    return
+                now = _monotonic()
+                nxt = float("inf")
+                due = []
+                for ib in self._inboxes:
+                    d = ib._deadline
+                    if d is None:
+                        continue
+                    if d <= now:
+                        ib._deadline = None
+                        due.append(ib)
+                    elif d < nxt:
+                        nxt = d
+                self._next = nxt
+            for ib in due:
+                ib._wake()
+            try:
+                self._q.get(True, None if nxt == float("inf") else max(0.0, nxt - _monotonic()))
+            except queue.Empty:
+                pass
+
+    def stop(self) -> None:
+        with self._lock:
+            self._stopped = True
+        self._q.put(None)
+        self._thread.join(timeout=2.0)
 
 
 class AliveToken:
@@ -461,6 +692,7 @@ class Bus:
         self._closeables: list[Any] = []
         self._last_log: dict[tuple[str, str], float] = {}
         self._closed = False
+        self._alarm: _Alarm | None = None
 
     @classmethod
     def open(
@@ -499,17 +731,20 @@ class Bus:
         block: bool = True,
         express: bool = True,
         priority: zenoh.Priority | None = None,
+        only_if_heard: bool = False,
     ) -> Publisher:
         """Typed publisher. ``block``: congestion control BLOCK (lockstep loops must not lose
-        frames) rather than DROP (realtime). ``express``: send at once, no batching."""
+        frames) rather than DROP (realtime). ``express``: send at once, no batching.
+        ``only_if_heard``: send nothing while no subscriber matches (see :class:`Publisher`)."""
         zpub = self.session.declare_publisher(
             key,
             congestion_control=zenoh.CongestionControl.BLOCK if block else zenoh.CongestionControl.DROP,
             express=express,
             priority=priority,
         )
-        self._closeables.append(zpub)
-        return Publisher(self, key, zpub, self._link(key))
+        pub = Publisher(self, key, zpub, self._link(key), only_if_heard)
+        self._closeables.append(pub)
+        return pub
 
     def put(self, key: str, msg: Message) -> bytes:
         """One-off typed put (declare a :meth:`publisher` for anything periodic)."""
@@ -539,15 +774,36 @@ class Bus:
         (others counted as ``wrong_type``). ``waker``: set on every received item.
         """
         sub: Subscription[Received] = Subscription(key, maxlen, waker)
+        decode = self._decoder(key, expected_sender, types)
+        push = sub.push
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            try:
+                item = decode(sample)
+            except Exception as e:  # never let anything escape into Zenoh's thread
+                log.exception("subscriber callback on %s failed: %s", key, e)
+                return
+            if item is not None:
+                push(item)
+
+        sub._zsub = self.session.declare_subscriber(key, on_sample)
+        self._closeables.append(sub)
+        return sub
+
+    def _decoder(
+        self, key: str, expected_sender: int | tuple[int, int] | None | str, types: tuple[type, ...] | None
+    ) -> Callable[[zenoh.Sample], "Received | None"]:
+        """``decode(sample)``: the sample as a :class:`Received`, or None if rejected (counted per
+        key, reason and sender; logged at debug level, rate-limited). Used on Zenoh's callback
+        thread by :meth:`subscribe` and on the consumer's thread by :meth:`inbox`."""
         stats = self._link(key)
         codec = self.codec
         rx_lock = self._rx_lock
         auto = expected_sender == "auto"
         sender_cache: dict[str, int | None] = {}
-
         concrete = not any(c in key for c in "*$")  # then every sample's key is `key` itself
 
-        def on_sample(sample: zenoh.Sample) -> None:
+        def decode(sample: zenoh.Sample) -> Received | None:
             k = key if concrete else str(sample.key_expr)
             data = sample.payload.to_bytes()
             if auto:
@@ -575,17 +831,31 @@ class Bus:
                     per = stats.by_sender.setdefault(sender, {})
                     per[e.reason] = per.get(e.reason, 0) + 1
                 self._rate_limited_debug(key, e.reason, f"{e} (key {k}, {len(data)} bytes)")
-                return
-            except Exception as e:  # never let anything escape into Zenoh's thread
-                log.exception("subscriber callback on %s failed: %s", key, e)
-                return
+                return None
             with stats.lock:
                 stats.rx += 1
-            sub.push(_tnew(Received, (k, out[0], out[1], time.time_ns())))
+            return _tnew(Received, (k, out[0], out[1], time.time_ns()))
 
-        sub._zsub = self.session.declare_subscriber(key, on_sample)
-        self._closeables.append(sub)
-        return sub
+        return decode
+
+    def inbox(
+        self,
+        key: str,
+        maxlen: int = 256,
+        *,
+        expected_sender: int | tuple[int, int] | None | str = "auto",
+        types: tuple[type, ...] | None = None,
+    ) -> "Inbox":
+        """Like :meth:`subscribe`, but the samples wait in Zenoh's own ring (a
+        ``zenoh.handlers.RingChannel``) and are decoded on the consumer's thread when it takes
+        them: no Python callback thread, no hand-over between two Python threads per sample.
+        For the hot inputs of a step loop (a robot's sensing and its leader's command, the
+        world's commands). Only one thread may consume an Inbox."""
+        if self._alarm is None:
+            self._alarm = _Alarm()
+        ib = Inbox(self, key, maxlen, self._decoder(key, expected_sender, types), self._alarm)
+        self._closeables.append(ib)
+        return ib
 
     # ----------------------------------------------------------------- raw bytes
     def raw_publisher(self, key: str, *, block: bool = True, express: bool = True) -> RawPublisher:
@@ -706,7 +976,7 @@ class Bus:
         with self._stats_lock:
             links = {k: v.as_dict() for k, v in self._stats.items()}
         for c in self._closeables:
-            if isinstance(c, Subscription) and c.key in links:
+            if isinstance(c, (Subscription, Inbox)) and c.key in links:
                 links[c.key]["dropped"] = links[c.key].get("dropped", 0) + c.dropped
         with self._rx_lock, self._tx_lock:
             codec = self.codec.counters()
@@ -735,13 +1005,17 @@ class Bus:
             try:
                 if isinstance(c, HeartbeatThread):
                     c.stop()
-                elif isinstance(c, (Subscription, AliveToken)):
-                    c.close() if isinstance(c, Subscription) else c.undeclare()
+                elif isinstance(c, (Subscription, Inbox)):
+                    c.close()
+                elif isinstance(c, AliveToken):
+                    c.undeclare()
                 else:
                     c.undeclare()
             except Exception:
                 pass
         self._closeables.clear()
+        if self._alarm is not None:
+            self._alarm.stop()
         try:
             self.session.close()
         except Exception as e:  # pragma: no cover
@@ -760,6 +1034,7 @@ __all__ = [
     "Bus",
     "Channel",
     "HeartbeatThread",
+    "Inbox",
     "ProtocolError",
     "Publisher",
     "RawPublisher",

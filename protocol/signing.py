@@ -45,6 +45,11 @@ def now_10us() -> int:
     return (time.time_ns() // 10_000) - MAVLINK_EPOCH_UNIX_S * 100_000
 
 
+def unix_ns_from_10us(ts_10us: int) -> int:
+    """A signing timestamp (10 us units since 2015-01-01) as ns since the Unix epoch."""
+    return (int(ts_10us) + MAVLINK_EPOCH_UNIX_S * 100_000) * 10_000
+
+
 def check_key(key: bytes) -> bytes:
     if not isinstance(key, (bytes, bytearray)) or len(key) != KEY_LEN:
         raise ValueError(f"a MAVLink signing key is {KEY_LEN} bytes (got {type(key).__name__} of length {len(key) if hasattr(key, '__len__') else '?'})")

@@ -2,9 +2,12 @@
 
     python -m world --scenario paper_2lm --key-file swarm.key [--clock lockstep|realtime]
 
-Each step k it publishes, in this order: TRUE_POSE per robot (truth keys, read only by the recorder
-and the report), LANDMARK_BEARING per landmark to the leader, RELATIVE_OBSERVATION to each follower,
-then FORMATION_TICK k. Then it collects every live robot's UNICYCLE_COMMAND for step k:
+Each step k it publishes, in this order: LANDMARK_BEARING per landmark to the leader (every
+landmark, flagged invalid when unseen), RELATIVE_OBSERVATION to each follower (every step, flagged
+invalid when the leader is unseen), FORMATION_TICK k, then TRUE_POSE per robot (truth keys, read only
+by the recorder and the report). A robot's step starts when its own sensing of the step has arrived;
+tick and truth are sent only while someone subscribes to them. Then it collects every live robot's
+UNICYCLE_COMMAND for step k:
 
 - lockstep: waits for each live robot's command of step k until the scenario's deadline; a miss is
   counted and that robot's last command is held;
@@ -48,6 +51,7 @@ from protocol.messages import (
     UnicycleCommand,
 )
 from protocol.scenario import Scenario, to_msgpack
+from protocol.signing import unix_ns_from_10us
 from world.core import WorldCore
 
 log = logging.getLogger("world")
@@ -110,10 +114,13 @@ class WorldNode:
         s = self.swarm
         self.payload = to_msgpack(sc)
         bus.serve_bytes(keys.scenario(s), lambda: self.payload)
-        self.cmd_sub = bus.subscribe(keys.all_of_topic(s, keys.TOPIC_CMD), maxlen=4096, types=(UnicycleCommand,))
+        self.cmd_sub = bus.inbox(keys.all_of_topic(s, keys.TOPIC_CMD), maxlen=4096, types=(UnicycleCommand,))
         self.alive_sub = bus.watch_alive(keys.all_alive(s))
-        self.pub_tick = bus.publisher(keys.tick(s))
-        self.pub_truth = {r: bus.publisher(keys.truth(s, r), express=False) for r in self.robot_ids}
+        # tick and truth only when someone listens (a recorder, a leader without landmarks, a test):
+        # the robots' clock is their own sensing
+        self.pub_tick = bus.publisher(keys.tick(s), only_if_heard=True)
+        self.pub_truth = {r: bus.publisher(keys.truth(s, r), express=False, only_if_heard=True)
+                          for r in self.robot_ids}
         self.pub_bearing = {r.id: bus.publisher(keys.bearing(s, r.id), express=False) for r in sc.robots if r.role == "leader"}
         self.pub_relobs = {r.id: bus.publisher(keys.relobs(s, r.id), express=False) for r in sc.followers}
         self.pub_status = bus.publisher(keys.status(s, keys.WORLD_ID))
@@ -125,7 +132,7 @@ class WorldNode:
         self.stale = 0
         self.late_ticks = 0
         self.latency_ns: list[int] = []
-        self._tick_sent_ns = 0
+        self._tick_ns: dict[int, int] = {}  # when tick k was sent (wall clock, ns), the last 64 steps
         self.hb = bus.start_heartbeat(keys.heartbeat(s, keys.WORLD_ID), self._heartbeat)
         self.token = bus.alive(keys.alive(s, keys.WORLD_ID))
 
@@ -178,8 +185,12 @@ class WorldNode:
                 continue
             self.held[rid] = (c.v_mps, c.w_radps)
             self.cmd_step[rid] = c.step
-            if c.step == k and self._tick_sent_ns:
-                self.latency_ns.append(rx.recv_ns - self._tick_sent_ns)
+            t_tick = self._tick_ns.get(c.step)
+            if t_tick is not None:  # late ones too (realtime: taken at a later tick)
+                # when the command was sent (its signing timestamp; the receive time if unsigned)
+                ts = rx.header.timestamp_10us
+                sent = unix_ns_from_10us(ts) if ts is not None else rx.recv_ns
+                self.latency_ns.append(sent - t_tick)
 
     def _collect_lockstep(self, k: int) -> None:
         deadline = time.monotonic() + self.sc.clock.deadline_s
@@ -199,18 +210,11 @@ class WorldNode:
             self.cmd_sub.wait(min(remaining, 0.05), min_items=len(waiting))
 
     def _collect_realtime(self, k: int, t_next: float) -> None:
-        while True:
-            remaining = t_next - time.monotonic()
-            if remaining <= 0:
-                break
-            # wake once the commands still missing for step k are queued, not for each one; with
-            # none missing, sleep to the tick (the same commands are taken, in the same order)
-            missing = sum(1 for r in self.robot_ids if r in self.alive and self.cmd_step[r] < k)
-            if missing:
-                self.cmd_sub.wait(remaining, min_items=missing)
-            else:
-                time.sleep(remaining)
-            self._take_commands(k)
+        # Sleep to the next tick, then take the newest command of each robot: waking for every
+        # command would only spend the robots' CPU in the busiest part of the step.
+        remaining = t_next - time.monotonic()
+        if remaining > 0:
+            time.sleep(remaining)
         self._take_commands(k)
         self._poll_alive()
         self.stale += sum(1 for r in self.robot_ids if r in self.alive and self.cmd_step[r] < k)
@@ -224,7 +228,6 @@ class WorldNode:
     def _publish_step(self, k: int) -> None:
         obs = self.core.observe()
         sens = self.sc.sensors
-        self._publish_truth(k)
         for rid, readings in obs.bearings.items():
             for b in readings:
                 self.pub_bearing[rid].put(LandmarkBearing(k, rid, b.landmark_id, b.bearing_rad,
@@ -232,8 +235,10 @@ class WorldNode:
         for fid, r in obs.relative.items():
             self.pub_relobs[fid].put(RelativeObservation(k, fid, r.leader_id, r.phi_rad, r.alpha_rad,
                                                          sens.phi_std_rad ** 2, sens.alpha_std_rad ** 2, r.valid))
-        self._tick_sent_ns = time.time_ns()
+        self._tick_ns[k] = time.time_ns()
+        self._tick_ns.pop(k - 64, None)
         self.pub_tick.put(Tick(k, obs.time_s, self.sc.clock.dt_s))
+        self._publish_truth(k)  # after the robots' inputs: off the step's critical path
 
     def status(self, mode: FormationMode) -> AgentStatus:
         return agent_status(self.bus, mode, self.missed, max(self.core.step - 1, 0))

@@ -2,11 +2,12 @@
 
     python -m agents.follower --id 2 --key-file swarm.key [--connect tcp/HOST:7447]
 
-Each step k: gathers its RELATIVE_OBSERVATION of step k and its leader's UNICYCLE_COMMAND of step
-k-1 (the leader's broadcast, one tick late, is what a real follower has), runs FollowerCore, and
-publishes its own UNICYCLE_COMMAND k (read by the world and by its own followers) and
-RELATIVE_STATE_ESTIMATE k. In lockstep it waits for both inputs up to the deadline; in realtime it
-uses the newest leader command it has.
+Step k starts when its RELATIVE_OBSERVATION of step k arrives (the world sends one every step,
+flagged invalid when the leader is out of sight, so it is the follower's clock as well). It then
+takes its leader's UNICYCLE_COMMAND of step k-1 (the leader's broadcast, one tick late, is what a
+real follower has), runs FollowerCore, and publishes its own UNICYCLE_COMMAND k (read by the world
+and by its own followers) and RELATIVE_STATE_ESTIMATE k. In lockstep it waits for the leader's
+command up to the deadline; in realtime it uses the newest one it has.
 """
 
 from __future__ import annotations
@@ -18,7 +19,7 @@ import time
 from agents.follower.core import FollowerCore
 from agents.shell import AgentShell, agent_parser, role_problem, run_agent, upper6
 from protocol import keys
-from protocol.bus import Bus, Waker
+from protocol.bus import Bus
 from protocol.messages import RelativeObservation, RelativeStateEstimate, UnicycleCommand
 from protocol.scenario import Scenario
 
@@ -35,18 +36,17 @@ def make_node(sc: Scenario, bus: Bus, shell: AgentShell):
     lid = spec.leader_id
     core = FollowerCore(sc, rid)
     s = sc.bus.swarm
-    waker = Waker()
-    obs_sub = bus.subscribe(keys.relobs(s, rid), maxlen=256, types=(RelativeObservation,), waker=waker)
-    lead_sub = bus.subscribe(keys.cmd(s, lid), maxlen=256, types=(UnicycleCommand,), waker=waker)
+    obs_sub = bus.inbox(keys.relobs(s, rid), maxlen=256, types=(RelativeObservation,))
+    lead_sub = bus.inbox(keys.cmd(s, lid), maxlen=256, types=(UnicycleCommand,))
     obs: dict[int, RelativeObservation] = {}
     lead: dict[int, tuple[float, float]] = {}
     newest_lead = [-1, (0.0, 0.0)]
     lockstep = sc.clock.mode == "lockstep"
-    wait_s = sc.clock.deadline_s if lockstep else 0.2 * sc.clock.dt_s
+    wait_s = sc.clock.deadline_s
 
     def take() -> None:
         for rx in obs_sub.drain():
-            if rx.msg.target_system == rid:
+            if rx.msg.target_system == rid and shell.fresh(rx.msg.step):
                 obs[rx.msg.step] = rx.msg
         for rx in lead_sub.drain():
             c = rx.msg
@@ -55,20 +55,25 @@ def make_node(sc: Scenario, bus: Bus, shell: AgentShell):
                 if c.step > newest_lead[0]:
                     newest_lead[0], newest_lead[1] = c.step, (c.v_mps, c.w_radps)
 
-    def have(k: int) -> bool:
-        return k in obs and (k == 0 or not lockstep or (k - 1) in lead)
+    def next_step(timeout: float) -> int | None:
+        """The oldest step whose observation has arrived (waiting up to `timeout`), or None."""
+        take()
+        if not obs:
+            obs_sub.wait(timeout)
+            take()
+        return min(obs) if obs else None
 
     def step(k: int, gap: bool) -> None:
         take()
-        if not gap:
+        if not gap and lockstep and k > 0 and (k - 1) not in lead:
             deadline = time.monotonic() + wait_s
-            while not have(k):
+            while (k - 1) not in lead:
                 remaining = deadline - time.monotonic()
                 if remaining <= 0:
                     shell.missed += 1
-                    shell.log.warning("step %d: %s late", k, "observation" if k not in obs else f"leader {lid}'s command")
+                    shell.log.warning("step %d: leader %d's command late", k, lid)
                     break
-                waker.wait(remaining)
+                lead_sub.wait(remaining)
                 take()
         u1 = (0.0, 0.0) if k == 0 else lead.get(k - 1, newest_lead[1])
         o = None if gap else obs.get(k)
@@ -85,7 +90,7 @@ def make_node(sc: Scenario, bus: Bus, shell: AgentShell):
         x = out.s.tolist()
         shell.pub_est.put(RelativeStateEstimate(k, lid, x[0], x[1], x[2], upper6(out.P)))
 
-    return step
+    return step, next_step
 
 
 def main(argv: list[str] | None = None) -> int:

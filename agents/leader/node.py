@@ -2,22 +2,23 @@
 
     python -m agents.leader [--id 1] --key-file swarm.key [--connect tcp/HOST:7447]
 
-Fetches the scenario from the world (or takes --scenario FILE), then each step k: gathers its
-LANDMARK_BEARINGs of step k, runs LeaderCore (PF predict with its own last command, update, then the
-scenario's velocity profile or waypoint tracking on the estimate), and publishes UNICYCLE_COMMAND k
-(read by the world and by its followers) and POSE_ESTIMATE k.
+Fetches the scenario from the world (or takes --scenario FILE). Step k starts when all its
+LANDMARK_BEARINGs of step k have arrived (the world sends one per landmark every step, flagged
+invalid when the landmark is not seen); a leader in a scenario without landmarks starts step k on
+FORMATION_TICK k instead. It runs LeaderCore (PF predict with its own last command, update, then
+the scenario's velocity profile or waypoint tracking on the estimate) and publishes
+UNICYCLE_COMMAND k (read by the world and by its followers) and POSE_ESTIMATE k. A step whose
+bearings are incomplete (a frame lost in realtime) when a later one is complete is stepped
+through without measurements.
 """
 
 from __future__ import annotations
-
-import time
-
 
 from agents.leader.core import LeaderCore
 from agents.shell import AgentShell, agent_parser, role_problem, run_agent, upper6
 from protocol import keys
 from protocol.bus import Bus
-from protocol.messages import LandmarkBearing, PoseEstimate, UnicycleCommand
+from protocol.messages import LandmarkBearing, PoseEstimate, Tick, UnicycleCommand
 from protocol.scenario import Scenario
 
 __all__ = ["main", "make_node"]
@@ -30,35 +31,43 @@ def check_role(sc: Scenario, robot_id: int) -> str | None:
 def make_node(sc: Scenario, bus: Bus, shell: AgentShell):
     rid = shell.id
     core = LeaderCore(sc, rid, sc.rng("agent", rid))
-    sub = bus.subscribe(keys.bearing(sc.bus.swarm, rid), maxlen=1024, types=(LandmarkBearing,))
+    s = sc.bus.swarm
     n_lm = len(sc.landmarks)
+    # the leader's clock: its bearings (n_lm per step), or the world's tick without landmarks
+    sub = (bus.inbox(keys.bearing(s, rid), maxlen=1024, types=(LandmarkBearing,)) if n_lm
+           else bus.inbox(keys.tick(s), maxlen=256, types=(Tick,)))
     pending: dict[int, dict[int, tuple[int, float, bool]]] = {}
-    lockstep = sc.clock.mode == "lockstep"
-    wait_s = sc.clock.deadline_s if lockstep else 0.2 * sc.clock.dt_s
+    complete: list[int] = []
 
     def take() -> None:
         for rx in sub.drain():
-            b = rx.msg
-            if b.target_system != rid:
+            msg = rx.msg
+            if not shell.fresh(msg.step):
                 continue
-            pending.setdefault(b.step, {})[b.landmark_id] = (b.landmark_id, b.bearing_rad, bool(b.valid))
+            if not n_lm:
+                complete.append(msg.step)
+                continue
+            if msg.target_system != rid:
+                continue
+            got = pending.setdefault(msg.step, {})
+            got[msg.landmark_id] = (msg.landmark_id, msg.bearing_rad, bool(msg.valid))
+            if len(got) == n_lm:
+                complete.append(msg.step)
+
+    def next_step(timeout: float) -> int | None:
+        """The oldest step whose bearings have all arrived (waiting up to `timeout`), or None."""
+        take()
+        if not complete:
+            # the missing bearings of the oldest pending step (or the next step's n_lm)
+            sub.wait(timeout, min_items=max(1, n_lm - max((len(v) for v in pending.values()), default=0)))
+            take()
+        return min(complete) if complete else None
 
     def step(k: int, gap: bool) -> None:
-        readings: list[tuple[int, float, bool]] = []
-        if not gap and n_lm:
-            deadline = time.monotonic() + wait_s
-            take()
-            while len(pending.get(k, {})) < n_lm:
-                remaining = deadline - time.monotonic()
-                if remaining <= 0:
-                    shell.missed += 1
-                    shell.log.warning("step %d: %d of %d bearings arrived in time", k, len(pending.get(k, {})), n_lm)
-                    break
-                sub.wait(remaining)
-                take()
-            readings = sorted(pending.get(k, {}).values())
-        for old in [s for s in pending if s <= k]:
+        readings = [] if gap else sorted(pending.get(k, {}).values())
+        for old in [j for j in pending if j <= k]:
             del pending[old]
+        complete[:] = [j for j in complete if j > k]
         out = core.step(k, readings)
         v, w = out.command
         shell.pub_cmd.put(UnicycleCommand(k, rid, float(v), float(w)))
@@ -66,7 +75,7 @@ def make_node(sc: Scenario, bus: Bus, shell: AgentShell):
         shell.pub_est.put(PoseEstimate(k, m[0], m[1], m[2], upper6(out.cov),
                                        float(out.n_eff), float(max(out.obs_sv, 0.0))))
 
-    return step
+    return step, next_step
 
 
 def main(argv: list[str] | None = None) -> int:

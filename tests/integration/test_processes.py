@@ -18,18 +18,19 @@ from _procs import ROOT, Procs, TruthTap
 DURATION_S = 3.0
 
 
-def _scenario(duration_s: float = DURATION_S, mode: str = "lockstep"):
-    sc = load("paper_2lm")
+def _scenario(duration_s: float = DURATION_S, mode: str = "lockstep", name: str = "paper_2lm"):
+    sc = load(name)
     return sc.replace(clock=dataclasses.replace(sc.clock, duration_s=duration_s, mode=mode))
 
 
-def _run_processes(tmp_path, world_first: bool, mode: str = "lockstep", duration_s: float = DURATION_S):
-    sc = _scenario(duration_s, mode)
+def _run_processes(tmp_path, world_first: bool, mode: str = "lockstep", duration_s: float = DURATION_S,
+                   name: str = "paper_2lm"):
+    sc = _scenario(duration_s, mode, name)
     procs = Procs(tmp_path)
     # The test's own session listens; every process connects to it (as on several hosts, where
     # each process is told where the router is). The tap also records the truth.
     tap = TruthTap(procs, listen=True)
-    world_args = ["--scenario", "paper_2lm", "--duration", str(duration_s), "--clock", mode]
+    world_args = ["--scenario", name, "--duration", str(duration_s), "--clock", mode]
     try:
         if world_first:
             procs.module("world", "world", *world_args)
@@ -51,9 +52,11 @@ def _run_processes(tmp_path, world_first: bool, mode: str = "lockstep", duration
     return sc, procs, codes, truth
 
 
-@pytest.mark.parametrize("world_first", [True, False], ids=["world-first", "world-last"])
-def test_lockstep_processes_match_in_process_bit_for_bit(tmp_path, world_first):
-    sc, procs, codes, truth = _run_processes(tmp_path, world_first)
+@pytest.mark.parametrize("world_first,name", [(True, "paper_2lm"), (False, "paper_2lm"), (True, "paper_0lm")],
+                         ids=["world-first", "world-last", "no-landmarks"])
+def test_lockstep_processes_match_in_process_bit_for_bit(tmp_path, world_first, name):
+    """no-landmarks: the leader has no bearings to start its steps on and uses the world's tick."""
+    sc, procs, codes, truth = _run_processes(tmp_path, world_first, name=name)
     assert all(c == 0 for c in codes.values()), f"exit codes {codes}\n{procs.logs()}"
     assert not np.isnan(truth).any(), "some TRUE_POSE frames never arrived"
     ref = run_in_process(sc)

@@ -299,3 +299,92 @@ def test_waker_shared_by_two_subscriptions(pair) -> None:
     p1.put(m.UnicycleCommand(1, 3, 0.0, 0.0))
     assert w.wait(2.0)
     assert _until(lambda: len(s1) == 1)
+
+
+# --------------------------------------------------------------------------- Inbox
+
+
+def test_inbox_round_trip_decodes_on_the_consumer_thread(pair) -> None:
+    a, b, _ = pair
+    ib = a.inbox(keys.all_of_topic(S, "cmd"), maxlen=1000)
+    pub = b.publisher(keys.cmd(S, 3))
+    _settle(lambda: pub.put(m.UnicycleCommand(0, 3, 0.0, 0.0)), ib)
+    sent = [m.UnicycleCommand(i, 3, 0.1 * i, -0.2 * i) for i in range(1, 101)]
+    for msg in sent:
+        pub.put(msg)
+    assert ib.wait(5.0, min_items=100)
+    got = ib.drain()
+    assert [r.msg for r in got] == sent
+    assert {r.key for r in got} == {keys.cmd(S, 3)} and all(r.header.sysid == 3 for r in got)
+    assert threading.current_thread() is threading.main_thread()  # nobody else decoded them
+    assert not ib.ready() and ib.get(timeout=0) is None
+    c = a.counters()["links"][keys.all_of_topic(S, "cmd")]
+    assert c["rx"] >= 100 and c["lost"] == 0 and c["rejected"] == 0
+
+
+def test_inbox_timeouts_end_the_blocking_receive(pair) -> None:
+    """zenoh-python's recv() has no timeout: the Bus's alarm thread ends it with a session-local
+    empty sample, which nobody else sees and which is not a frame."""
+    a, b, _ = pair
+    ib = a.inbox(keys.cmd(S, 3))
+    other = b.subscribe(keys.cmd(S, 3))  # a remote subscriber of the same key
+    for timeout in (0.25, 0.02, 0.1):
+        t0 = time.monotonic()
+        assert ib.get(timeout=timeout) is None
+        took = time.monotonic() - t0
+        assert timeout <= took < timeout + 0.2, (timeout, took)
+    t0 = time.monotonic()
+    assert not ib.wait(0.1, min_items=2)
+    assert time.monotonic() - t0 < 0.4
+    time.sleep(0.1)
+    assert len(other) == 0  # the alarm's wake-ups never left process a
+    assert a.counters()["links"][keys.cmd(S, 3)]["rejected"] == 0
+
+
+def test_inbox_wakes_for_a_sample_before_the_timeout(pair) -> None:
+    a, b, _ = pair
+    ib = a.inbox(keys.cmd(S, 3))
+    pub = b.publisher(keys.cmd(S, 3))
+    _settle(lambda: pub.put(m.UnicycleCommand(0, 3, 0.0, 0.0)), ib)
+    timer = threading.Timer(0.1, lambda: pub.put(m.UnicycleCommand(7, 3, 0.5, 0.0)))
+    timer.start()
+    t0 = time.monotonic()
+    rx = ib.get(timeout=5.0)
+    took = time.monotonic() - t0
+    timer.join()
+    assert rx is not None and rx.msg.step == 7
+    assert took < 2.0
+
+
+def test_inbox_rejects_are_counted_and_skipped(pair) -> None:
+    a, b, _ = pair
+    ib = a.inbox(keys.cmd(S, 3))
+    pub = b.publisher(keys.cmd(S, 3))
+    _settle(lambda: pub.put(m.UnicycleCommand(0, 3, 0.0, 0.0)), ib)
+    b.put_raw(keys.cmd(S, 3), b"\xfdgarbage")
+    pub.put(m.UnicycleCommand(1, 3, 0.1, 0.0))
+    rx = ib.get(timeout=5.0)
+    assert rx is not None and rx.msg.step == 1
+    assert a.counters()["links"][keys.cmd(S, 3)]["rejected"] == 1
+
+
+def test_inbox_closed_returns_none(pair) -> None:
+    a, _, _ = pair
+    ib = a.inbox(keys.cmd(S, 3))
+    ib.close()
+    assert ib.get(timeout=1.0) is None and ib.drain() == [] and not ib.wait(0.1)
+
+
+def test_publisher_only_if_heard_sends_nothing_unheard(pair) -> None:
+    a, b, _ = pair
+    pub = a.publisher(keys.truth(S, 3), only_if_heard=True)  # a is the world: truth is its to send
+    time.sleep(0.1)
+    assert pub.put(m.TruePose(0, 3, 0.0, 0.0, 0.0)) is None and pub.unheard == 1
+    sub = b.subscribe(keys.all_truth(S), maxlen=100)
+    assert _until(lambda: pub.heard), "the matching listener never saw the subscriber"
+    frame = pub.put(m.TruePose(1, 3, 1.0, 2.0, 3.0))
+    assert frame is not None
+    rx = sub.get(timeout=5.0)
+    assert rx is not None and rx.msg.step == 1 and rx.header.seq == 0  # no sequence number spent unheard
+    sub.close()
+    assert _until(lambda: not pub.heard)
