@@ -16,6 +16,9 @@
      channel (the shape every agent uses);
    * ``framed-loop``: the same with signed MAVLink frames, encoded and decoded/verified
      at both ends (Bus.publisher / Bus.subscribe).
+   * ``framed-inbox``: framed-loop with Bus.inbox at both ends (samples wait in Zenoh's ring
+     and are decoded on the loop's thread: no callback thread, no hand-over), the shape the
+     world and the robots use for their hot inputs.
    Goal: framing adds <= 50 % to the p50.
 """
 
@@ -105,8 +108,20 @@ def echo(endpoint: str) -> int:
         raw_out = bus.raw_publisher(_k("raw-loop/pong"))
         fr_in = bus.subscribe(_k("framed-loop/ping"), expected_sender=250)
         fr_out = bus.publisher(_k("framed-loop/pong"))
+        fi_in = bus.inbox(_k("framed-inbox/ping"), expected_sender=250)
+        fi_out = bus.publisher(_k("framed-inbox/pong"))
         stop = bus.subscribe_raw(_k("stop"))
         bus.alive(keys.alive(SWARM, 4))
+
+        def inbox_loop() -> None:
+            while not stop.wait(0):
+                r = fi_in.get(timeout=0.5)
+                if r is not None:
+                    c = r.msg
+                    fi_out.put(m.UnicycleCommand(c.step, 4, c.v_mps, c.w_radps))
+
+        th_in = threading.Thread(target=inbox_loop, daemon=True)
+        th_in.start()
 
         def raw_loop() -> None:
             while True:
@@ -124,6 +139,7 @@ def echo(endpoint: str) -> int:
                 c = r.msg
                 fr_out.put(m.UnicycleCommand(c.step, 4, c.v_mps, c.w_radps))
         th.join(2)
+        th_in.join(2)
     return 0
 
 
@@ -193,9 +209,19 @@ def bench_pingpong(rounds: int, warmup: int = 500) -> dict[str, dict[str, float]
                 r = fr_in.get(timeout=2.0)
                 return r is not None and r.msg.step == step[0]
 
+            fi_in = bus.inbox(_k("framed-inbox/pong"), expected_sender=4)
+            fi_out = bus.publisher(_k("framed-inbox/ping"))
+            istep = [0]
+
+            def inbox_round() -> bool:
+                istep[0] += 1
+                fi_out.put(m.UnicycleCommand(istep[0] & 0xFFFFFFFF, 3, 0.1, 0.2))
+                r = fi_in.get(timeout=2.0)
+                return r is not None and r.msg.step == istep[0]
+
             time.sleep(0.5)
             modes = [("raw-cb", raw_cb_round), ("framed-cb", framed_cb_round), ("raw-loop", raw_loop_round),
-                     ("framed-loop", framed_round)]
+                     ("framed-loop", framed_round), ("framed-inbox", inbox_round)]
             for name, fn in modes:
                 for _ in range(warmup):
                     if not fn():
@@ -248,6 +274,9 @@ def main() -> int:
         out["ratio_p50_framed_vs_raw_cb"] = r_cb
         print(f"  framing adds {100 * (r_cb - 1):.0f} % to p50 in callbacks (framed-cb vs raw-cb), "
               f"{100 * (r_loop - 1):.0f} % with loop threads (framed-loop vs raw-loop)")
+        r_in = pp["framed-inbox"]["p50_us"] / pp["framed-loop"]["p50_us"]
+        out["ratio_p50_inbox_vs_framed_loop"] = r_in
+        print(f"  Bus.inbox instead of Bus.subscribe: p50 x{r_in:.2f} (framed-inbox vs framed-loop)")
     if a.json:
         print(json.dumps(out))
     return 0

@@ -7,7 +7,7 @@ sender. Roles and who publishes what:
 =====================================  ==================  ========================  ===============
 key                                    payload             published by (sender)     read by
 =====================================  ==================  ========================  ===============
-``swarm/<s>/250/tick``                 FORMATION_TICK      world (250)               every agent
+``swarm/<s>/250/tick``                 FORMATION_TICK      world (250)               recorder, leader*
 ``swarm/<s>/<id>/bearing``             LANDMARK_BEARING    world (250)               robot <id>
 ``swarm/<s>/<id>/relobs``              RELATIVE_OBSERV.    world (250)               follower <id>
 ``swarm/<s>/<id>/cmd``                 UNICYCLE_COMMAND    robot <id>                world, followers
@@ -18,6 +18,8 @@ key                                    payload             published by (sender)
 ``swarm/<s>/alive/<id>``               liveliness token    process <id>              launcher, world
 ``swarm/<s>/scenario``                 queryable (msgpack) world / launcher          agents at start
 =====================================  ==================  ========================  ===============
+
+(*) a leader without landmarks; every other robot starts a step on its own sensing.
 
 Wildcards: :func:`everything` (``swarm/<s>/**``, the recorder), :func:`all_alive`,
 :func:`all_truth`, :func:`all_of_topic` (e.g. every robot's ``cmd``).
