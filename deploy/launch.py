@@ -105,11 +105,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--clock", choices=("lockstep", "realtime"), help="override the scenario's clock mode")
     p.add_argument("--zenoh-mode", choices=("client", "peer"), default="client",
                    help="robots as clients of the router (star, default) or peers (direct links)")
-    p.add_argument("--recorder-nice", type=int, default=0, metavar="N",
-                   help="run the recorder N nice levels lower (default 0: same priority). At 10 it leaves the cores "
-                        "to the world and the robots (lockstep ~8%% faster on 2 cores) and catches up from its queue "
-                        "when they wait; but a recorder killed mid-run then loses its backlog, not only the last "
-                        "flush period, and a backlog past its 131,072-frame ring is dropped (counted)")
+    p.add_argument("--recorder-nice", type=int, default=None, metavar="N",
+                   help="run the recorder N nice levels lower. Default: 10 with the realtime clock (the machine "
+                        "idles between ticks, so the recorder still keeps up within a few ms, and the robots get "
+                        "the cores right after each tick: tick->command p99 2.4 -> 1.8-2.1 ms on 2 cores), 0 in "
+                        "lockstep, where a lower priority makes it ~8%% faster but lets the recorder fall behind, "
+                        "so that one killed mid-run loses its backlog, not only the last flush period, and a backlog "
+                        "past its 131,072-frame ring is dropped (counted)")
     p.add_argument("--no-signing", action="store_true", help="unsigned frames (debugging only)")
     p.add_argument("--no-report", action="store_true", help="skip the report at the end")
     p.add_argument("--timeout", type=float, metavar="S", help="wall-clock limit for the run (default: generous)")
@@ -168,6 +170,11 @@ class Launcher:
             a += ["--clock", self.args.clock]
         return a + self._bus_args(self.args.zenoh_mode)
 
+    def _recorder_nice(self) -> int:
+        if self.args.recorder_nice is not None:
+            return max(0, self.args.recorder_nice)
+        return 10 if self.sc.clock.mode == "realtime" else 0
+
     def plan(self) -> None:
         mode = self.args.zenoh_mode
         L = self.logs
@@ -176,7 +183,7 @@ class Launcher:
                                    L / "router.log"))
         self.children.append(Child("recorder", [self.py, "-m", "deploy.record", "--out", str(self.out / "bus.mcap"),
                                                 "--swarm", self.sc.bus.swarm] + self._bus_args("client"),
-                                   L / "recorder.log", nice=max(0, self.args.recorder_nice)))
+                                   L / "recorder.log", nice=self._recorder_nice()))
         self.children.append(Child("world", self._world_argv(), L / "world.log"))
         for r in self.sc.robots:
             mod = "agents.leader" if r.role == "leader" else "agents.follower"
