@@ -98,10 +98,13 @@ class FormationController:
         self.side = 1.0 if cd > 0 else -1.0
 
     def terms(self, s: FloatArray, u1: tuple[float, float]) -> ControlTerms:
-        """Evaluate the law at estimate s = [rho, phi, alpha] (3,) with leader input u1 = (v1, w1)."""
-        if np.shape(s) != (3,):
+        """Evaluate the law at estimate s = [rho, phi, alpha] (3,) with leader input u1 = (v1, w1).
+
+        s and u1 may be arrays or tuples of floats (the follower core passes tuples)."""
+        # (np.shape costs ~1 us a call; tuples of the right length skip it)
+        if not (type(s) is tuple and len(s) == 3) and np.shape(s) != (3,):
             raise ValueError(f"s must have shape (3,), got {np.shape(s)}")
-        if np.shape(u1) != (2,):
+        if not (type(u1) is tuple and len(u1) == 2) and np.shape(u1) != (2,):
             raise ValueError(f"u1 must have shape (2,) (v1, w1), got {np.shape(u1)}")
         p = self.params
         rho = float(s[0])

@@ -34,6 +34,12 @@ Discrete step used by the UKF. Two are offered:
 
 All functions broadcast over a leading axis of states: s has shape (3,) or (N, 3).
 Every output angle is wrapped to [-pi, pi).
+
+Scalar twins for the UKF's hot path (plain floats and ``math``, no numpy: at 7 sigma points numpy's
+per-call overhead is most of the cost): ``step_exact_scalar`` / ``step_euler_scalar`` take one state
+as three floats and return a tuple, ``step_exact_points`` / ``step_euler_points`` map a sequence of
+(rho, phi, alpha) tuples with the input-only terms computed once. Same formulas and order of
+operations as the numpy versions, so they agree to rounding (tests/unit/test_scalar_hot_path.py).
 """
 
 from __future__ import annotations
@@ -51,6 +57,10 @@ __all__ = [
     "f_continuous",
     "step_euler",
     "step_exact",
+    "step_euler_scalar",
+    "step_exact_scalar",
+    "step_euler_points",
+    "step_exact_points",
     "measure",
     "L_matrix",
     "M_matrix",
@@ -148,6 +158,72 @@ def step_exact(s: FloatArray, u1: tuple[float, float], u2: tuple[float, float], 
     out[..., 1] = wrap(np.angle(r) - 2.0 * h2)
     out[..., 2] = wrap(alpha + (w1 - w2) * dt_s)
     return out
+
+
+def _pair(u, name: str) -> tuple[float, float]:
+    """(v, w) as two floats; a tuple of two floats passes as is, anything else goes through _input."""
+    if type(u) is tuple and len(u) == 2 and type(u[0]) is float and type(u[1]) is float:
+        return u
+    return _input(u, name)
+
+
+State3 = tuple[float, float, float]
+
+
+def step_exact_points(states, u1: tuple[float, float], u2: tuple[float, float], dt_s: float) -> list[State3]:
+    """step_exact over a sequence of states given as (rho, phi, alpha) float tuples; returns a list.
+
+    Plain floats: r = (rx, ry) as in step_exact (rho cos phi + (c1 cos(alpha + h1) - c2 cos h2), ...),
+    rho+ = hypot, phi+ = wrap(atan2 - 2 h2), alpha+ = wrap(alpha + (w1 - w2) dt), rho+ >= RHO_FLOOR_M.
+    """
+    v1, w1 = _pair(u1, "u1")
+    v2, w2 = _pair(u2, "u2")
+    c1, c2 = chord(v1, w1, dt_s), chord(v2, w2, dt_s)
+    h1, h2 = 0.5 * w1 * dt_s, 0.5 * w2 * dt_s
+    kx, ky = c2 * math.cos(h2), c2 * math.sin(h2)
+    turn = 2.0 * h2
+    dal = (w1 - w2) * dt_s
+    cos, sin, atan2, hypot = math.cos, math.sin, math.atan2, math.hypot
+    pi, tau, floor = math.pi, _TWO_PI, RHO_FLOOR_M
+    out = []
+    for rho, phi, alpha in states:
+        a = alpha + h1
+        rx = rho * cos(phi) + (c1 * cos(a) - kx)
+        ry = rho * sin(phi) + (c1 * sin(a) - ky)
+        r = hypot(rx, ry)
+        out.append((floor if r < floor else r,
+                    (atan2(ry, rx) - turn + pi) % tau - pi,
+                    (alpha + dal + pi) % tau - pi))
+    return out
+
+
+def step_exact_scalar(rho: float, phi: float, alpha: float, u1: tuple[float, float],
+                      u2: tuple[float, float], dt_s: float) -> State3:
+    """step_exact for one state in plain floats: returns (rho+, phi+, alpha+)."""
+    return step_exact_points(((rho, phi, alpha),), u1, u2, dt_s)[0]
+
+
+def step_euler_points(states, u1: tuple[float, float], u2: tuple[float, float], dt_s: float) -> list[State3]:
+    """step_euler over a sequence of (rho, phi, alpha) float tuples; returns a list of tuples."""
+    v1, w1 = _pair(u1, "u1")
+    v2, w2 = _pair(u2, "u2")
+    cos, sin = math.cos, math.sin
+    pi, tau, floor = math.pi, _TWO_PI, RHO_FLOOR_M
+    da = dt_s * (w1 - w2)
+    out = []
+    for rho, phi, alpha in states:
+        rg = floor if rho < floor else rho
+        delta = phi - alpha
+        r = rho + dt_s * (v1 * cos(delta) - v2 * cos(phi))
+        p = phi + dt_s * ((-v1 * sin(delta) + v2 * sin(phi)) / rg - w2)
+        out.append((floor if r < floor else r, (p + pi) % tau - pi, (alpha + da + pi) % tau - pi))
+    return out
+
+
+def step_euler_scalar(rho: float, phi: float, alpha: float, u1: tuple[float, float],
+                      u2: tuple[float, float], dt_s: float) -> State3:
+    """step_euler for one state in plain floats: returns (rho+, phi+, alpha+)."""
+    return step_euler_points(((rho, phi, alpha),), u1, u2, dt_s)[0]
 
 
 def measure(s: FloatArray) -> FloatArray:

@@ -8,9 +8,8 @@ Model (agents/estimation/relative_model.py, reading 1):
 F is the exact arc map (default) or the paper's Euler step (Eq. 32).
 
 The filter is filterpy's ``UnscentedKalmanFilter`` with ``MerweScaledSigmaPoints`` (n = 3,
-2n + 1 = 7 points), written with numpy over all sigma points at once. Same algorithm, same order
-of operations, so tests/unit/test_ukf.py can hold it to filterpy (with the same hooks) to ~1e-9
-over many steps:
+2n + 1 = 7 points). Same algorithm, so tests/unit/test_ukf.py can hold it to filterpy (with the
+same hooks) to ~1e-9 over many steps:
 
     lambda = a^2 (n + kappa) - n,  Wm0 = lambda / (n + lambda),
     Wc0 = Wm0 + 1 - a^2 + beta,    Wm_i = Wc_i = 1 / (2 (n + lambda))
@@ -36,6 +35,13 @@ Known limit: rho enters phi' as 1/rho. With a wide prior on rho (the paper's P =
 0.45 m guess) and R matched to a 0.02 rad sensor, an update can throw rho far off in the noisy
 world and the loop runs away; docs/follower.md has the numbers. A log-range state would remove it.
 
+Implementation: predict and update run in plain Python floats (``math``, tuples), not numpy: at
+3 states, 7 points and 2 outputs numpy's ~1 us per call (several times that with cold caches, as in
+the deployed follower) was most of the cost. The state, covariance and sigma points are held as
+float tuples; ``x``, ``P``, ``sigmas_f``, ``innovation`` and ``S`` are numpy arrays built on first
+read after a step. The module-level hooks stay vectorised numpy (filterpy calls them with arrays).
+The positive-definiteness repair stays numpy (it never runs normally).
+
 Units: rho in m, angles in rad, dt in s, Q per step, R in rad^2.
 """
 
@@ -46,7 +52,7 @@ import math
 import numpy as np
 from numpy.typing import NDArray
 
-from agents.estimation.relative_model import RHO_FLOOR_M, step_euler, step_exact, wrap
+from agents.estimation.relative_model import RHO_FLOOR_M, _pair, step_euler_points, step_exact_points, wrap
 from protocol.scenario import UKFParams
 
 FloatArray = NDArray[np.float64]
@@ -113,6 +119,19 @@ def _vec(a, n: int, name: str) -> FloatArray:
     return arr
 
 
+def _readonly(a: FloatArray) -> FloatArray:
+    a.flags.writeable = False
+    return a
+
+
+_PI = math.pi
+_TAU = 2.0 * math.pi
+_isfinite = math.isfinite
+
+# A 3 x 3 matrix is a row-major 9-tuple (p00, p01, p02, p10, ..., p22); a lower Cholesky factor
+# is the 6-tuple (l00, l10, l11, l20, l21, l22).
+
+
 class RelativeUKF:
     """UKF over s = [rho (m), phi (rad), alpha (rad)] from outputs y = [phi, alpha] (rad).
 
@@ -121,13 +140,14 @@ class RelativeUKF:
     s0: (3,) initial state; P0: (3, 3) or (3,) (diagonal) initial covariance.
     model: "exact" (closed-form arcs, default) or "euler" (Eq. 32).
 
-    ``x`` (3,) and ``P`` (3, 3) are the current estimate (read-only views; copy to keep).
+    ``x`` (3,) and ``P`` (3, 3) are the current estimate (read-only arrays; copy to keep);
+    ``x_tuple`` and ``P_tuple`` (row-major) are the same as float tuples.
     """
 
     def __init__(self, params: UKFParams, s0: FloatArray, P0: FloatArray, *, model: str = "exact") -> None:
         if model not in ("exact", "euler"):
             raise ValueError(f"model must be 'exact' or 'euler', got {model!r}")
-        self._fx = step_exact if model == "exact" else step_euler
+        self._fx = step_exact_points if model == "exact" else step_euler_points
         self.model = model
         self.params = params
         x = _vec(s0, _N, "s0").copy()
@@ -138,10 +158,10 @@ class RelativeUKF:
             P = np.diag(P)
         if P.shape != (_N, _N):
             raise ValueError(f"P0 must have shape (3, 3) or (3,), got {P.shape}")
-        self._x = x
-        self._P = P.copy()
         self.Q = np.diag(_vec(params.q, _N, "UKFParams.q"))
         self.R = np.diag(_vec(params.r, _NZ, "UKFParams.r"))
+        self._q = tuple(float(v) for v in np.diag(self.Q))
+        self._r = tuple(float(v) for v in np.diag(self.R))
         a, b, k = float(params.alpha), float(params.beta), float(params.kappa)
         lam = a * a * (_N + k) - _N
         if not (_N + lam) > 0:
@@ -152,107 +172,273 @@ class RelativeUKF:
         self.Wc = np.full(2 * _N + 1, c)
         self.Wm[0] = lam / (_N + lam)
         self.Wc[0] = lam / (_N + lam) + (1.0 - a * a + b)
+        self._wm0, self._wc0, self._wi = float(self.Wm[0]), float(self.Wc[0]), float(c)
         self.repairs = 0  # how many times P had to be made positive definite again
-        Lc, self._P = self._factor(self._P)
-        self._sigmas_f = self._points(self._x, Lc)
+        self._xt: tuple[float, float, float] = tuple(x.tolist())
+        self._Pt: tuple[float, ...] = tuple(P.ravel().tolist())
+        self._x_arr = self._P_arr = self._sf_arr = None
+        L, self._Pt = self._factor(self._Pt)
+        self._sf = self._points(self._xt, L)
+        self._y: tuple[float, float] | None = None
+        self._St: tuple[float, float, float, float] | None = None
+        self._y_arr = self._S_arr = None
 
-    # -- state -------------------------------------------------------------------------------------
+    # -- state (numpy views of the float tuples, built on first read) -------------------------------
     @property
     def x(self) -> FloatArray:
-        v = self._x.view()
-        v.flags.writeable = False
+        v = self._x_arr
+        if v is None:
+            v = self._x_arr = _readonly(np.array(self._xt))
         return v
 
     @property
     def P(self) -> FloatArray:
-        v = self._P.view()
-        v.flags.writeable = False
+        v = self._P_arr
+        if v is None:
+            v = self._P_arr = _readonly(np.array(self._Pt).reshape(_N, _N))
         return v
+
+    @property
+    def x_tuple(self) -> tuple[float, float, float]:
+        """x as three floats (rho, phi, alpha), without building an array."""
+        return self._xt
+
+    @property
+    def P_tuple(self) -> tuple[float, ...]:
+        """P as nine floats, row-major, without building an array."""
+        return self._Pt
 
     @property
     def sigmas_f(self) -> FloatArray:
         """(7, 3) sigma points the next update uses."""
-        return self._sigmas_f
+        v = self._sf_arr
+        if v is None:
+            v = self._sf_arr = _readonly(np.array(self._sf))
+        return v
+
+    @property
+    def innovation(self) -> FloatArray:
+        """(2,) wrap(z - z^) of the last update (rad)."""
+        if self._y is None:
+            raise AttributeError("innovation is set by the first update")
+        v = self._y_arr
+        if v is None:
+            v = self._y_arr = _readonly(np.array(self._y))
+        return v
+
+    @property
+    def S(self) -> FloatArray:
+        """(2, 2) innovation covariance of the last update (rad^2)."""
+        if self._St is None:
+            raise AttributeError("S is set by the first update")
+        v = self._S_arr
+        if v is None:
+            v = self._S_arr = _readonly(np.array(self._St).reshape(_NZ, _NZ))
+        return v
+
+    # The raw state as arrays, assignable (tests poke a broken P in through _P).
+    @property
+    def _x(self) -> FloatArray:
+        return np.array(self._xt)
+
+    @_x.setter
+    def _x(self, value) -> None:
+        self._xt = tuple(float(v) for v in np.asarray(value, dtype=np.float64).reshape(_N))
+        self._x_arr = None
+
+    @property
+    def _P(self) -> FloatArray:
+        return np.array(self._Pt).reshape(_N, _N)
+
+    @_P.setter
+    def _P(self, value) -> None:
+        self._Pt = tuple(float(v) for v in np.asarray(value, dtype=np.float64).reshape(_N * _N))
+        self._P_arr = None
 
     # -- sigma points -------------------------------------------------------------------------------
-    def _factor(self, P: FloatArray) -> tuple[FloatArray, FloatArray]:
-        """Lower Cholesky factor of (n + lambda) P, and the P it factors.
+    def _factor(self, P: tuple[float, ...]) -> tuple[tuple[float, ...], tuple[float, ...]]:
+        """Lower Cholesky factor of (n + lambda) P, and the P it factors (9-tuples / 6-tuple).
 
         If P has lost positive definiteness (the negative Wc0 of small-alpha Merwe points can do
         that when the model is strongly nonlinear across the points, e.g. rho near its floor), it
         is symmetrised and its eigenvalues lifted to >= 1e-9 first; the repaired P is returned so
         the filter carries it on. Never triggered in normal operation (then this is filterpy's
-        cholesky exactly).
+        cholesky exactly, reading the lower triangle as LAPACK's potrf does).
         """
         s = self._scale
-        (a00, _, _), (a10, a11, _), (a20, a21, a22) = P.tolist()
-        # 3 x 3 Cholesky of s P (lower triangle, as LAPACK's potrf reads it) in scalar floats:
-        # a third of the cost of np.linalg.cholesky at this size.
-        d0 = s * a00
+        d0 = s * P[0]
         if d0 > 0.0:
             l00 = math.sqrt(d0)
-            l10, l20 = s * a10 / l00, s * a20 / l00
-            d1 = s * a11 - l10 * l10
+            l10, l20 = s * P[3] / l00, s * P[6] / l00
+            d1 = s * P[4] - l10 * l10
             if d1 > 0.0:
                 l11 = math.sqrt(d1)
-                l21 = (s * a21 - l20 * l10) / l11
-                d2 = s * a22 - l20 * l20 - l21 * l21
-                if d2 > 0.0 and math.isfinite(d2):
-                    return np.array([[l00, 0.0, 0.0], [l10, l11, 0.0], [l20, l21, math.sqrt(d2)]]), P
-        Ps = 0.5 * (P + P.T)
+                l21 = (s * P[7] - l20 * l10) / l11
+                d2 = s * P[8] - l20 * l20 - l21 * l21
+                if d2 > 0.0 and _isfinite(d2):
+                    return (l00, l10, l11, l20, l21, math.sqrt(d2)), P
+        Pa = np.array(P).reshape(_N, _N)
+        Ps = 0.5 * (Pa + Pa.T)
         w, V = np.linalg.eigh(np.nan_to_num(Ps, nan=0.0, posinf=1e6, neginf=-1e6))
         Ps = (V * np.maximum(w, 1e-9)) @ V.T
         self.repairs += 1
-        return np.linalg.cholesky(self._scale * Ps), Ps
+        Lc = np.linalg.cholesky(s * Ps)
+        return (float(Lc[0, 0]), float(Lc[1, 0]), float(Lc[1, 1]), float(Lc[2, 0]), float(Lc[2, 1]),
+                float(Lc[2, 2])), tuple(Ps.ravel().tolist())
 
     def sigma_points(self, x: FloatArray, P: FloatArray) -> FloatArray:
         """(2n+1, n) Merwe points [x, x + U_k, x - U_k], U = upper Cholesky of (n + lambda) P."""
-        Lc, _ = self._factor(P)
-        return self._points(x, Lc)
+        L, _ = self._factor(tuple(float(v) for v in np.asarray(P, dtype=np.float64).reshape(_N * _N)))
+        xt = tuple(float(v) for v in np.asarray(x, dtype=np.float64).reshape(_N))
+        return np.array(self._points(xt, L))
 
     @staticmethod
-    def _points(x: FloatArray, Lc: FloatArray) -> FloatArray:
-        U = Lc.T  # rows of the upper factor = columns of the lower one
-        sig = np.empty((2 * _N + 1, _N))
-        sig[0] = x
-        sig[1:_N + 1] = x + U
-        sig[_N + 1:] = x - U
-        return sig
+    def _points(x: tuple[float, float, float], L: tuple[float, ...]) -> list[tuple[float, float, float]]:
+        """[x, x + U_0, x + U_1, x + U_2, x - U_0, x - U_1, x - U_2]; U_k = column k of L."""
+        x0, x1, x2 = x
+        l00, l10, l11, l20, l21, l22 = L
+        return [(x0, x1, x2),
+                (x0 + l00, x1 + l10, x2 + l20), (x0, x1 + l11, x2 + l21), (x0, x1, x2 + l22),
+                (x0 - l00, x1 - l10, x2 - l20), (x0, x1 - l11, x2 - l21), (x0, x1, x2 - l22)]
 
     # -- filter steps -------------------------------------------------------------------------------
     def predict(self, u1: tuple[float, float], u2: tuple[float, float], dt_s: float) -> None:
         """Propagate over dt_s (s) with leader input u1 = (v1, w1) and own input u2 = (v2, w2)."""
-        if not (dt_s >= 0 and math.isfinite(dt_s)):
+        if not (dt_s >= 0 and _isfinite(dt_s)):
             raise ValueError(f"dt_s must be finite and >= 0, got {dt_s}")
-        Lc, self._P = self._factor(self._P)
-        sf = self._fx(self._points(self._x, Lc), u1, u2, dt_s)
-        x = state_mean(sf, self.Wm)
-        d = sf - x
-        d[:, 1:] = wrap(d[:, 1:])
-        P = (d.T * self.Wc) @ d + self.Q
-        Lc, P = self._factor(P)
-        self._x, self._P = x, P
-        self._sigmas_f = self._points(x, Lc)
+        u1 = _pair(u1, "u1")
+        u2 = _pair(u2, "u2")
+        L, self._Pt = self._factor(self._Pt)
+        sf = self._fx(self._points(self._xt, L), u1, u2, dt_s)
+        cos, sin, atan2 = math.cos, math.sin, math.atan2
+        pi, tau = _PI, _TAU
+        wm0, wc0, wi = self._wm0, self._wc0, self._wi
+        # mean: linear in rho, circular in phi and alpha
+        (r0, p0, a0), *rest = sf
+        sr = sc1 = ss1 = sc2 = ss2 = 0.0
+        for r, p, a in rest:
+            sr += r
+            sc1 += cos(p)
+            ss1 += sin(p)
+            sc2 += cos(a)
+            ss2 += sin(a)
+        x0 = wm0 * r0 + wi * sr
+        x1 = atan2(wm0 * sin(p0) + wi * ss1, wm0 * cos(p0) + wi * sc1)
+        x2 = atan2(wm0 * sin(a0) + wi * ss2, wm0 * cos(a0) + wi * sc2)
+        # covariance: sum Wc_i d_i d_i^T + Q, d_i = res_x(chi_f_i, x)
+        d0 = r0 - x0
+        d1 = (p0 - x1 + pi) % tau - pi
+        d2 = (a0 - x2 + pi) % tau - pi
+        s00 = s10 = s11 = s20 = s21 = s22 = 0.0
+        for r, p, a in rest:
+            e0 = r - x0
+            e1 = (p - x1 + pi) % tau - pi
+            e2 = (a - x2 + pi) % tau - pi
+            s00 += e0 * e0
+            s10 += e1 * e0
+            s11 += e1 * e1
+            s20 += e2 * e0
+            s21 += e2 * e1
+            s22 += e2 * e2
+        q0, q1, q2 = self._q
+        p10 = wc0 * (d1 * d0) + wi * s10
+        p20 = wc0 * (d2 * d0) + wi * s20
+        p21 = wc0 * (d2 * d1) + wi * s21
+        P = (wc0 * (d0 * d0) + wi * s00 + q0, p10, p20,
+             p10, wc0 * (d1 * d1) + wi * s11 + q1, p21,
+             p20, p21, wc0 * (d2 * d2) + wi * s22 + q2)
+        L, P = self._factor(P)
+        x = (x0, x1, x2)
+        self._xt, self._Pt = x, P
+        self._sf = self._points(x, L)
+        self._x_arr = self._P_arr = self._sf_arr = None
 
     def update(self, z: FloatArray) -> None:
         """Correct with a measurement z = (phi, alpha) (rad), shape (2,)."""
-        z = _vec(z, _NZ, "z")
-        sf = self._sigmas_f
-        Y = sf[:, 1:3]
-        zp = z_mean(Y, self.Wm)
-        e = wrap(Y - zp)
-        eW = e.T * self.Wc
-        S = eW @ e + self.R
-        dx = sf - self._x
-        dx[:, 1:] = wrap(dx[:, 1:])
-        Pxz = (dx.T * self.Wc) @ e
-        # S^-1 of the 2 x 2 innovation covariance in closed form (np.linalg.inv costs ~5 us here).
-        a, b, c, d = S[0, 0], S[0, 1], S[1, 0], S[1, 1]
-        det = a * d - b * c
-        Si = np.array([[d, -b], [-c, a]]) / det
-        K = Pxz @ Si
-        y = wrap(z - zp)
-        self._x = state_add(self._x, K @ y)
-        self._P = self._P - K @ S @ K.T
-        self.innovation = y
-        self.S = S
+        if type(z) is np.ndarray and z.shape == (2,) and z.dtype == np.float64:
+            z0, z1 = z.tolist()
+        elif type(z) is tuple and len(z) == 2 and type(z[0]) is float and type(z[1]) is float:
+            z0, z1 = z
+        else:
+            z0, z1 = _vec(z, _NZ, "z").tolist()
+        if not (_isfinite(z0) and _isfinite(z1)):
+            _vec(z, _NZ, "z")  # raises with the message naming z
+        cos, sin, atan2 = math.cos, math.sin, math.atan2
+        pi, tau = _PI, _TAU
+        wm0, wc0, wi = self._wm0, self._wc0, self._wi
+        sf = self._sf
+        (_, p0, a0), *rest = sf
+        # z^ = circular mean of the points' (phi, alpha)
+        sc1 = ss1 = sc2 = ss2 = 0.0
+        for _, p, a in rest:
+            sc1 += cos(p)
+            ss1 += sin(p)
+            sc2 += cos(a)
+            ss2 += sin(a)
+        zp0 = atan2(wm0 * sin(p0) + wi * ss1, wm0 * cos(p0) + wi * sc1)
+        zp1 = atan2(wm0 * sin(a0) + wi * ss2, wm0 * cos(a0) + wi * sc2)
+        # S = sum Wc_i e_i e_i^T + R,  Pxz = sum Wc_i dx_i e_i^T;  e_i = res_z(Y_i, z^), dx_i = res_x(chi_i, x)
+        x0, x1, x2 = self._xt
+        r = sf[0][0]
+        e0 = (p0 - zp0 + pi) % tau - pi
+        e1 = (a0 - zp1 + pi) % tau - pi
+        d0 = r - x0
+        d1 = (p0 - x1 + pi) % tau - pi
+        d2 = (a0 - x2 + pi) % tau - pi
+        w00, w01, w11 = e0 * e0, e0 * e1, e1 * e1  # point 0 (weight Wc0)
+        c00, c01, c10, c11, c20, c21 = d0 * e0, d0 * e1, d1 * e0, d1 * e1, d2 * e0, d2 * e1
+        t00 = t01 = t11 = u00 = u01 = u10 = u11 = u20 = u21 = 0.0  # points 1..6 (weight Wc_i)
+        for r, p, a in rest:
+            e0 = (p - zp0 + pi) % tau - pi
+            e1 = (a - zp1 + pi) % tau - pi
+            d0 = r - x0
+            d1 = (p - x1 + pi) % tau - pi
+            d2 = (a - x2 + pi) % tau - pi
+            t00 += e0 * e0
+            t01 += e0 * e1
+            t11 += e1 * e1
+            u00 += d0 * e0
+            u01 += d0 * e1
+            u10 += d1 * e0
+            u11 += d1 * e1
+            u20 += d2 * e0
+            u21 += d2 * e1
+        r0, r1 = self._r
+        S00 = wc0 * w00 + wi * t00 + r0
+        S01 = wc0 * w01 + wi * t01
+        S11 = wc0 * w11 + wi * t11 + r1
+        X00 = wc0 * c00 + wi * u00
+        X01 = wc0 * c01 + wi * u01
+        X10 = wc0 * c10 + wi * u10
+        X11 = wc0 * c11 + wi * u11
+        X20 = wc0 * c20 + wi * u20
+        X21 = wc0 * c21 + wi * u21
+        # K = Pxz S^-1, with the 2 x 2 inverse in closed form
+        det = S00 * S11 - S01 * S01
+        i00, i01, i11 = S11 / det, -S01 / det, S00 / det
+        K00, K01 = X00 * i00 + X01 * i01, X00 * i01 + X01 * i11
+        K10, K11 = X10 * i00 + X11 * i01, X10 * i01 + X11 * i11
+        K20, K21 = X20 * i00 + X21 * i01, X20 * i01 + X21 * i11
+        y0 = (z0 - zp0 + pi) % tau - pi
+        y1 = (z1 - zp1 + pi) % tau - pi
+        # x+ = x (+) K y
+        n0 = x0 + (K00 * y0 + K01 * y1)
+        if n0 < RHO_FLOOR_M:
+            n0 = RHO_FLOOR_M
+        n1 = (x1 + (K10 * y0 + K11 * y1) + pi) % tau - pi
+        n2 = (x2 + (K20 * y0 + K21 * y1) + pi) % tau - pi
+        # P+ = P - K S K^T  (K S K^T symmetric: 6 entries)
+        A00, A01 = K00 * S00 + K01 * S01, K00 * S01 + K01 * S11
+        A10, A11 = K10 * S00 + K11 * S01, K10 * S01 + K11 * S11
+        A20, A21 = K20 * S00 + K21 * S01, K20 * S01 + K21 * S11
+        m10 = A10 * K00 + A11 * K01
+        m20 = A20 * K00 + A21 * K01
+        m21 = A20 * K10 + A21 * K11
+        P = self._Pt
+        self._Pt = (P[0] - (A00 * K00 + A01 * K01), P[1] - m10, P[2] - m20,
+                    P[3] - m10, P[4] - (A10 * K10 + A11 * K11), P[5] - m21,
+                    P[6] - m20, P[7] - m21, P[8] - (A20 * K20 + A21 * K21))
+        self._xt = (n0, n1, n2)
+        self._y = (y0, y1)
+        self._St = (S00, S01, S01, S11)
+        self._x_arr = self._P_arr = self._y_arr = self._S_arr = None

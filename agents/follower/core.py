@@ -65,7 +65,7 @@ class FollowerCore:
              leader_cmd: tuple[float, float]) -> FollowerOutput:
         """Advance to step `step` with the measurement (phi_rad, alpha_rad, valid) of that step and
         the leader's command of step-1; returns this step's command and estimate."""
-        if np.shape(leader_cmd) != (2,):
+        if not (type(leader_cmd) is tuple and len(leader_cmd) == 2) and np.shape(leader_cmd) != (2,):
             raise ValueError(f"leader_cmd must have shape (2,) (v_mps, w_radps), got {np.shape(leader_cmd)}")
         u1 = (float(leader_cmd[0]), float(leader_cmd[1]))
         meas_ok = bool(valid) and math.isfinite(phi_rad) and math.isfinite(alpha_rad)
@@ -86,9 +86,9 @@ class FollowerCore:
             for _ in range(gap):
                 self.ukf.predict(u1, self._last_cmd, self.dt_s)
         if meas_ok:
-            self.ukf.update(np.array([phi_rad, alpha_rad]))
-        s = self.ukf.x
+            self.ukf.update((float(phi_rad), float(alpha_rad)))
+        s = self.ukf.x_tuple  # floats: no array round trip on the hot path
         cmd = self.controller.command(s, u1)
         self._last_cmd = cmd
         self._last_step = step
-        return FollowerOutput(command=cmd, s=np.array(s), P=np.array(self.ukf.P))
+        return FollowerOutput(command=cmd, s=np.array(s), P=np.array(self.ukf.P_tuple).reshape(3, 3))
