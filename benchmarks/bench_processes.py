@@ -7,7 +7,8 @@ Prints, as medians over --reps runs (each configuration run in turn, interleaved
     a) world + 4 robots as Zenoh peers (direct links), no recorder;
     b) the full launcher: router, recorder, world, 4 robots as clients of the router (a star);
     c) the full launcher with peers;
-- realtime (Tc = 10 ms, 4 robots): tick-to-command latency p50/p99 and the fraction of late ticks;
+- realtime (Tc = 10 ms, 4 robots), direct peers and the launcher: tick-to-command latency p50/p99
+  (send time of the command minus that of the tick) and the fraction of late ticks;
 - CPU per simulation step of every process, split by thread (main thread, other Python threads,
   Zenoh's runtime threads), for the direct-peer and realtime runs;
 - resident memory per process (max RSS sampled every 0.5 s).
@@ -117,10 +118,11 @@ def run_direct(tmp: Path, duration: float, clock: str) -> dict:
     return out
 
 
-def run_launcher(tmp: Path, duration: float, mode: str, rep: int) -> dict:
-    out = tmp / f"launch-{mode}-{rep}"
+def run_launcher(tmp: Path, duration: float, mode: str, rep: int, clock: str = "lockstep") -> dict:
+    out = tmp / f"launch-{mode}-{clock}-{rep}"
     subprocess.run([PY, "-m", "deploy.launch", "--duration", str(duration), "--out", str(out), "--quiet",
-                    "--no-report", "--zenoh-mode", mode, "--log-level", "WARNING"], cwd=ROOT, check=True)
+                    "--no-report", "--zenoh-mode", mode, "--clock", clock, "--log-level", "WARNING"],
+                   cwd=ROOT, check=True)
     return json.loads((out / "world_summary.json").read_text())
 
 
@@ -129,7 +131,8 @@ def main() -> int:
     ap.add_argument("--reps", type=int, default=3)
     ap.add_argument("--duration", type=float, default=8.0, help="simulated seconds per run")
     args = ap.parse_args()
-    res: dict[str, list[dict]] = {"direct_peers": [], "launch_client": [], "launch_peer": [], "realtime": []}
+    res: dict[str, list[dict]] = {"direct_peers": [], "launch_client": [], "launch_peer": [], "realtime": [],
+                                  "launch_realtime": []}
     with tempfile.TemporaryDirectory() as d:
         tmp = Path(d)
         for rep in range(args.reps):
@@ -137,6 +140,7 @@ def main() -> int:
             res["launch_client"].append(run_launcher(tmp, args.duration, "client", rep))
             res["launch_peer"].append(run_launcher(tmp, args.duration, "peer", rep))
             res["realtime"].append(run_direct(tmp, args.duration, "realtime"))
+            res["launch_realtime"].append(run_launcher(tmp, args.duration, "client", rep, "realtime"))
             print(f"rep {rep + 1}/{args.reps} done", file=sys.stderr)
     med = statistics.median
     print(f"load average at the end: {psutil.getloadavg()}")
@@ -147,11 +151,15 @@ def main() -> int:
         print(f"  {k:14s} {med(sp):5.2f}x  (runs {', '.join(f'{s:.2f}' for s in sp)}); "
               f"tick->cmd p50 {med(lat):.0f} us; missed {sum(r['missed_deadlines'] for r in res[k])}")
     rt = res["realtime"]
-    print("realtime, Tc = 10 ms, 4 robots:")
-    print(f"  tick->cmd latency p50 {med(r['latency_tick_to_cmd_us']['p50'] for r in rt):.0f} us, "
-          f"p99 {med(r['latency_tick_to_cmd_us']['p99'] for r in rt):.0f} us; late ticks "
-          f"{100 * med(r['late_tick_fraction'] for r in rt):.2f} %; stale commands "
-          f"{med(r['stale_commands'] for r in rt):.0f} of {rt[0]['steps'] * 4}")
+    print("realtime, Tc = 10 ms, 4 robots (tick->cmd: send time of command k minus that of tick k):")
+    for k in ("realtime", "launch_realtime"):
+        runs = res[k]
+        p99s = [r["latency_tick_to_cmd_us"]["p99"] for r in runs]
+        print(f"  {'direct peers' if k == 'realtime' else 'launcher':12s} tick->cmd latency p50 "
+              f"{med(r['latency_tick_to_cmd_us']['p50'] for r in runs):.0f} us, p99 {med(p99s):.0f} us "
+              f"(runs {', '.join(f'{x:.0f}' for x in p99s)}); late ticks "
+              f"{100 * med(r['late_tick_fraction'] for r in runs):.2f} %; stale commands "
+              f"{med(r['stale_commands'] for r in runs):.0f} of {runs[0]['steps'] * 4}")
     print("CPU per simulation step (us, median of the runs; main = Python main thread, python = other Python"
           " threads incl. zenoh-python's callback threads, rx/tx/net/acc = Zenoh's runtime threads):")
     for k in ("direct_peers", "realtime"):
