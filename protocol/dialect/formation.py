@@ -6554,9 +6554,10 @@ MAVLINK_MSG_ID_HEARTBEAT = 0
 
 class MAVLink_formation_tick_message(MAVLink_message):
     """
-    Simulation clock tick from the world: the measurements of step
-    `step` follow; agents answer with UNICYCLE_COMMAND for the same
-    step.
+    Simulation clock tick from the world, sent after the measurements
+    of step `step`; agents answer every step with UNICYCLE_COMMAND for
+    the same step. Robots start a step on their own measurements; the
+    tick is for the log, and for a leader without landmarks.
     """
 
     id = MAVLINK_MSG_ID_FORMATION_TICK
@@ -17591,8 +17592,11 @@ class MAVLink(object):
 
     def formation_tick_encode(self, step: int, sim_time_s: float, dt_s: float) -> MAVLink_formation_tick_message:
         """
-        Simulation clock tick from the world: the measurements of step `step`
-        follow; agents answer with UNICYCLE_COMMAND for the same step.
+        Simulation clock tick from the world, sent after the measurements of
+        step `step`; agents answer every step with UNICYCLE_COMMAND
+        for the same step. Robots start a step on their own
+        measurements; the tick is for the log, and for a leader
+        without landmarks.
 
         step                      : Simulation step index k (0-based). (type:uint32_t)
         sim_time_s                : Simulation time at step k, seconds. [s] (type:double)
@@ -17603,8 +17607,11 @@ class MAVLink(object):
 
     def formation_tick_send(self, step: int, sim_time_s: float, dt_s: float, force_mavlink1: bool = False) -> None:
         """
-        Simulation clock tick from the world: the measurements of step `step`
-        follow; agents answer with UNICYCLE_COMMAND for the same step.
+        Simulation clock tick from the world, sent after the measurements of
+        step `step`; agents answer every step with UNICYCLE_COMMAND
+        for the same step. Robots start a step on their own
+        measurements; the tick is for the log, and for a leader
+        without landmarks.
 
         step                      : Simulation step index k (0-based). (type:uint32_t)
         sim_time_s                : Simulation time at step k, seconds. [s] (type:double)

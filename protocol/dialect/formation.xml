@@ -32,7 +32,7 @@
   </enums>
   <messages>
     <message id="59000" name="FORMATION_TICK">
-      <description>Simulation clock tick from the world: the measurements of step `step` follow; agents answer with UNICYCLE_COMMAND for the same step.</description>
+      <description>Simulation clock tick from the world, sent after the measurements of step `step`; agents answer every step with UNICYCLE_COMMAND for the same step. Robots start a step on their own measurements; the tick is for the log, and for a leader without landmarks.</description>
       <field type="uint32_t" name="step">Simulation step index k (0-based).</field>
       <field type="double" name="sim_time_s" units="s">Simulation time at step k, seconds.</field>
       <field type="double" name="dt_s" units="s">Step length Tc, seconds.</field>
