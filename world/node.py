@@ -222,8 +222,10 @@ class WorldNode:
     # ---- publishing ----------------------------------------------------------------------------
     def _publish_truth(self, k: int) -> None:
         for rid in self.robot_ids:
-            p = self.core.pose(rid)
-            self.pub_truth[rid].put(TruePose(k, rid, float(p[0]), float(p[1]), float(p[2])))
+            pub = self.pub_truth[rid]
+            if pub.heard:  # else not even the message is built
+                p = self.core.pose(rid)
+                pub.put(TruePose(k, rid, float(p[0]), float(p[1]), float(p[2])))
 
     def _publish_step(self, k: int) -> None:
         obs = self.core.observe()
@@ -237,7 +239,8 @@ class WorldNode:
                                                          sens.phi_std_rad ** 2, sens.alpha_std_rad ** 2, r.valid))
         self._tick_ns[k] = time.time_ns()
         self._tick_ns.pop(k - 64, None)
-        self.pub_tick.put(Tick(k, obs.time_s, self.sc.clock.dt_s))
+        if self.pub_tick.heard:
+            self.pub_tick.put(Tick(k, obs.time_s, self.sc.clock.dt_s))
         self._publish_truth(k)  # after the robots' inputs: off the step's critical path
 
     def status(self, mode: FormationMode) -> AgentStatus:
