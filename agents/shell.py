@@ -112,6 +112,25 @@ class AgentShell:
     def declare_alive(self) -> None:
         self.token = self.bus.alive(keys.alive(self.swarm, self.id))
 
+    def await_peers(self, ids: set[int], timeout_s: float = 120.0) -> None:
+        """Before declaring our token, wait until the processes we take inputs from directly (a
+        follower's leader) are seen alive. Seeing a peer's token means a link (or a route) to it
+        exists and our subscriptions have been declared over it; the world starts when it sees our
+        token, so the peer's first frame for us is not lost. Without this, Zenoh peers that mesh
+        after the world has started lose the leader's command of step 0 (a missed deadline)."""
+        deadline = time.monotonic() + timeout_s
+        last_log = time.monotonic()
+        while not ids <= self.seen:
+            now = time.monotonic()
+            if now > deadline:
+                self.log.warning("%s not seen within %.0f s: joining anyway", _names(ids - self.seen), timeout_s)
+                return
+            if now - last_log > 5.0:
+                self.log.info("waiting for %s before joining", _names(ids - self.seen))
+                last_log = now
+            self.alive_sub.wait(0.1)
+            self._poll_alive()
+
     def status(self) -> AgentStatus:
         return agent_status(self.bus, self.mode, self.missed, max(self.last_step, 0))
 
@@ -151,10 +170,14 @@ class AgentShell:
             return False
         return any(rx.msg.mode == FormationMode.STOPPED for rx in self.world_status.drain())
 
-    def run(self, step: Callable[[int, bool], None], next_step: Callable[[float], int | None]) -> int:
+    def run(self, step: Callable[[int, bool], None], next_step: Callable[[float], int | None],
+            inputs_from: set[int] | None = None) -> int:
         """Loop over steps. `next_step(timeout)` waits until this robot's sensing of a step has
         arrived and returns that step (None on timeout); `step(k, gap)` computes and publishes
-        step k (gap: no fresh inputs, predict only)."""
+        step k (gap: no fresh inputs, predict only). `inputs_from`: robots whose frames this one
+        reads directly (see :meth:`await_peers`)."""
+        if inputs_from:
+            self.await_peers(set(inputs_from))
         self.declare_alive()
         self.log.info("robot %d ready (%s clock, %d steps); waiting for the world",
                       self.id, self.sc.clock.mode, self.sc.n_steps)
@@ -211,7 +234,8 @@ def run_agent(
                 die(problem)
             shell = AgentShell(sc, bus, args.id, log, args.world_timeout)
             step, next_step = make_node(sc, bus, shell)
-            return shell.run(step, next_step)
+            spec = sc.robot(args.id)
+            return shell.run(step, next_step, {spec.leader_id} if spec.role == "follower" else set())
     except StopRequested as e:
         log.warning("stopped by %s", e)
         return 130
