@@ -119,22 +119,46 @@ def windowed_observability_matrix(
     k = lm.shape[0]
     if k == 0 or wn == 0:
         return np.zeros((0, 3))
-    dth = u[:, 1] * dt_s
+    # The same operations, in the same order, as the plain expressions (chord, mid, cumulative sums
+    # a, b; hx = dy / r^2, hy = -dx / r^2, hx a + hy b - 1: bit for bit, the reference kept in
+    # tests/unit/test_leader_hot_path.py), written into preallocated arrays with fewer temporaries
+    # (this runs every 0.1 s in the leader's step).
+    u0, u1 = u[:, 0], u[:, 1]
+    dth = u1 * dt_s
     small = np.abs(dth) < 1e-9
-    chord = np.where(small, u[:, 0] * dt_s, 2.0 * u[:, 0] / np.where(small, 1.0, u[:, 1]) * np.sin(dth / 2.0))
-    mid = p[:, 2] + dth / 2.0
-    a = np.concatenate(([0.0], np.cumsum(-chord * np.sin(mid))[:-1]))  # Phi_j[0, 2]
-    b = np.concatenate(([0.0], np.cumsum(chord * np.cos(mid))[:-1]))  # Phi_j[1, 2]
+    half = dth / 2.0
+    if not small.any():
+        chord = 2.0 * u0 / u1 * np.sin(half)
+    elif small.all():
+        chord = u0 * dt_s
+    else:
+        chord = np.where(small, u0 * dt_s, 2.0 * u0 / np.where(small, 1.0, u1) * np.sin(half))
+    mid = p[:, 2] + half
+    # Phi_j[0:2, 2] = sum_{i<j} (-chord_i sin mid_i, chord_i cos mid_i): one cumsum over both rows
+    e = np.empty((2, wn))
+    np.sin(mid, out=e[0])
+    np.cos(mid, out=e[1])
+    e[0] *= -chord
+    e[1] *= chord
+    ab = np.zeros((2, wn))
+    np.cumsum(e[:, :-1], axis=1, out=ab[:, 1:])
     dx = lm[None, :, 0] - p[:, 0:1]
     dy = lm[None, :, 1] - p[:, 1:2]
     r2 = dx * dx + dy * dy
-    hx, hy = dy / r2, -dx / r2
-    O = np.stack((hx, hy, hx * a[:, None] + hy * b[:, None] - 1.0), axis=2)  # (W, K, 3)
+    O = np.empty((wn, k, 3))
+    hx, hy, hz = O[:, :, 0], O[:, :, 1], O[:, :, 2]
+    np.divide(dy, r2, out=hx)
+    np.negative(dx, out=dx)
+    np.divide(dx, r2, out=hy)
+    np.multiply(hx, ab[0][:, None], out=hz)  # (H Phi)[:, 2] = hx a + hy b - 1
+    np.multiply(hy, ab[1][:, None], out=dy)
+    hz += dy
+    hz -= 1.0
     if valid is not None:
         m = np.asarray(valid, dtype=bool)
         if m.shape != (wn, k):
             raise ValueError(f"valid must have shape ({wn}, {k}), got {m.shape}")
-        O = O * m[:, :, None]
+        O *= m[:, :, None]
     return O.reshape(-1, 3)
 
 

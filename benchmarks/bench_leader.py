@@ -1,9 +1,21 @@
-"""Leader estimation benchmarks: PF step, resampling (numpy vs filterpy), EKF/EIF step, Table 1.
+"""Leader estimation benchmarks: PF step, resampling (numpy vs filterpy), EKF/EIF step, LeaderCore.step
+(hot and cold), Table 1.
 
     .venv/bin/python benchmarks/bench_leader.py              # timings (medians of --reps repetitions)
     .venv/bin/python benchmarks/bench_leader.py --accuracy 150   # + PF/EKF vs the bound, 150 runs
-    .venv/bin/python benchmarks/bench_leader.py --baseline REV   # + the default PF as of git REV,
-                                                                 #   timed interleaved with today's
+    .venv/bin/python benchmarks/bench_leader.py --baseline REV   # + the default PF and LeaderCore as
+                                                                 #   of git REV, timed interleaved
+    .venv/bin/python benchmarks/bench_leader.py --core-only [--baseline REV] [--cold-steps 1000]
+                                                                 # only LeaderCore.step, hot and cold
+
+LeaderCore.step (paper_2lm, default PF: Gaussian-sum, 500 particles; bearings of both landmarks every
+step) is timed two ways. Hot: --reps repetitions of 400 consecutive steps of a fresh core (median of
+the per-repetition means). Cold, as deployed (5 processes on 2 cores, one step per tick, so the
+caches are cold at every step): before every single step the benchmark sleeps 1 ms and writes one
+byte in every 64-byte line of a 4 MB bytearray, then times that one step alone; the variants (today,
+and REV with --baseline) are interleaved step by step. Reported: median, 90th percentile and mean
+over the --cold-steps steps (every 10th step also evaluates the observability index, so the median
+is the ordinary step, the 90th percentile the step with the index).
 
 The machine is shared: every figure is the median over repetitions, and ratios are measured side by
 side in the same repetition loop.
@@ -51,6 +63,28 @@ def load_baseline(rev: str):
     sys.modules[spec.name] = mod
     exec(compile(src, f"{rev}:particle_filter.py", "exec"), mod.__dict__)
     return mod.BearingParticleFilter
+
+
+def load_baseline_core(rev: str):
+    """LeaderCore as of git `rev`: agents/leader/core.py, agents/estimation/particle_filter.py and
+    agents/observability.py from `git show` into temporary modules (the core wired to that
+    revision's PF and observability index; everything else is today's), for side-by-side timing."""
+    root = pathlib.Path(__file__).resolve().parents[1]
+
+    def module(path: str, name: str):
+        src = subprocess.run(["git", "show", f"{rev}:{path}"], cwd=root, check=True, capture_output=True,
+                             text=True).stdout
+        mod = importlib.util.module_from_spec(importlib.util.spec_from_loader(f"_{name}_baseline_{rev}", loader=None))
+        sys.modules[mod.__name__] = mod
+        exec(compile(src, f"{rev}:{path}", "exec"), mod.__dict__)
+        return mod
+
+    pf = module("agents/estimation/particle_filter.py", "pf")
+    obs = module("agents/observability.py", "obs")
+    core = module("agents/leader/core.py", "core")
+    core.BearingParticleFilter = pf.BearingParticleFilter
+    core.windowed_observability_sv = obs.windowed_observability_sv
+    return core.LeaderCore
 
 
 def _measurements(steps: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
@@ -132,17 +166,70 @@ def bench_kf(reps: int) -> dict:
     }
 
 
-def bench_core(reps: int) -> float:
-    sc = load("accuracy_2lm")
-    out = []
+_EVICT_BYTES = 4 * 1024 * 1024
+_LINE = 64
+
+
+def bench_core(reps: int, cold_steps: int, baseline: str | None = None) -> dict:
+    """LeaderCore.step on paper_2lm with both landmark bearings, hot and cold (module docstring);
+    with `baseline`, the core as of that revision in the same loops. Microseconds per step."""
+    sc = load("paper_2lm")
     b = [(1, 0.7, True), (2, -0.4, True)]
-    for r in range(reps):
-        core = LeaderCore(sc, 1, np.random.default_rng(r))
-        t0 = time.perf_counter()
+    variants = {"today": LeaderCore}
+    if baseline:
+        variants[f"@{baseline}"[:14]] = load_baseline_core(baseline)
+    clock = time.perf_counter_ns
+
+    def hot(cls, seed: int) -> float:
+        core = cls(sc, 1, np.random.default_rng(seed))
+        t0 = clock()
         for k in range(400):
             core.step(k, b)
-        out.append((time.perf_counter() - t0) / 400 * 1e6)
-    return statistics.median(out)
+        return (clock() - t0) / 400 / 1e3
+
+    for cls in variants.values():  # warm-up
+        hot(cls, 0)
+    res: dict = {"_names": list(variants)}
+    for name in variants:
+        res[(name, "hot")] = []
+    for r in range(reps):
+        for name, cls in variants.items():
+            res[(name, "hot")].append(hot(cls, r))
+    buf = bytearray(_EVICT_BYTES)
+    ones = bytes([1]) * (_EVICT_BYTES // _LINE)
+    zeros = bytes(_EVICT_BYTES // _LINE)
+    cores = {name: cls(sc, 1, np.random.default_rng(0)) for name, cls in variants.items()}
+    cold: dict = {name: [] for name in variants}
+    for i in range(cold_steps):
+        for name, core in cores.items():
+            time.sleep(0.001)
+            buf[::_LINE] = ones if i & 1 else zeros  # one write per cache line
+            t0 = clock()
+            core.step(i, b)
+            cold[name].append((clock() - t0) / 1e3)
+    for name in variants:
+        c = sorted(cold[name])
+        res[(name, "cold")] = cold[name]
+        res[name] = {"hot": statistics.median(res[(name, "hot")]), "cold": statistics.median(c),
+                     "cold_p90": c[min(len(c) - 1, int(0.9 * len(c)))], "cold_mean": statistics.mean(c)}
+    return res
+
+
+def _print_core(reps: int, cold_steps: int, baseline: str | None) -> None:
+    core = bench_core(reps, cold_steps, baseline)
+    print(f"LeaderCore.step (paper_2lm, PF gaussian_sum 500, 2 bearings; update + estimate + command + "
+          f"observability index), us: hot = median of {reps} x 400 steps, cold = {cold_steps} single steps")
+    print(f"  {'variant':<16}{'hot':>8}{'cold median':>13}{'cold p90':>10}{'cold mean':>11}")
+    for name in core["_names"]:
+        r = core[name]
+        print(f"  {name:<16}{r['hot']:>8.1f}{r['cold']:>13.1f}{r['cold_p90']:>10.1f}{r['cold_mean']:>11.1f}")
+    if baseline:
+        base = core["_names"][-1]
+        ratios = [x / y for x, y in zip(core[(base, "hot")], core[("today", "hot")])]
+        print(f"  {base} / today: hot {core[base]['hot'] / core['today']['hot']:.2f}x (median of per-rep ratios "
+              f"{statistics.median(ratios):.2f}), cold median {core[base]['cold'] / core['today']['cold']:.2f}x, "
+              f"cold p90 {core[base]['cold_p90'] / core['today']['cold_p90']:.2f}x, "
+              f"cold mean {core[base]['cold_mean'] / core['today']['cold_mean']:.2f}x")
 
 
 def bench_table(reps: int) -> dict:
@@ -167,9 +254,15 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--reps", type=int, default=7)
     ap.add_argument("--accuracy", type=int, default=0, help="Monte Carlo runs for the accuracy check (0 = skip)")
-    ap.add_argument("--baseline", default=None, help="git revision whose default PF is timed alongside")
+    ap.add_argument("--baseline", default=None,
+                    help="git revision whose default PF and LeaderCore are timed alongside today's")
     ap.add_argument("--pf-only", action="store_true", help="only the PF step timings (and --accuracy)")
+    ap.add_argument("--core-only", action="store_true", help="only LeaderCore.step, hot and cold")
+    ap.add_argument("--cold-steps", type=int, default=400, help="single cold LeaderCore steps per variant")
     a = ap.parse_args()
+    if a.core_only:
+        _print_core(a.reps, a.cold_steps, a.baseline)
+        return
     pf = bench_pf(a.reps, a.baseline)
     print("PF predict+update, median us/step over", a.reps, "reps (2 landmarks)")
     print(f"  {'proposal':<14}{'N=500':>10}{'N=50000':>12}   goals: <=100 us, <=6000 us")
@@ -192,7 +285,7 @@ def main() -> None:
         print(f"  N={n:<6} numpy {o:9.1f}   filterpy {t:9.1f}   speed-up x{t / o:.1f}")
     kf = bench_kf(a.reps)
     print(f"EKF step {kf['ekf']:.0f} us, EIF step {kf['eif']:.0f} us (predict + update, 2 landmarks)")
-    print(f"LeaderCore.step (PF 500, update + estimate + command + observability index) {bench_core(a.reps):.0f} us")
+    _print_core(a.reps, a.cold_steps, a.baseline)
     tb = bench_table(a.reps)
     print(f"Table 1 (Tc = 0.2 s, 14 s = 70 steps): total filter time per run, mean over {a.reps} runs")
     for k in (1, 2):

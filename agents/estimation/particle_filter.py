@@ -41,6 +41,26 @@ every per-component operation runs on contiguous memory), normalised weights w (
 the weighted covariance of residuals wrapped about it. Particle headings are kept unwrapped between
 resamples (only residuals and read-outs wrap). K = 0 landmarks (or no valid bearing): prediction
 only. Randomness comes only from the `rng` passed in; a seeded filter repeats bit for bit.
+
+How the per-step cost is kept low (LeaderCore.step runs this at 100 Hz on a shared 2-core machine,
+where every step starts with cold caches, so the number of distinct numpy calls is what counts):
+
+* One (7, N) store holds the particles (rows 0-2), cos/sin of their headings (3-4), the weights (5)
+  and ones (6). At the end of each update, one matrix-vector product with the unnormalised weights
+  gives sum w x, sum w y, sum w cos, sum w sin, sum w^2 and sum w: the mean, N_eff and the
+  normaliser at once, cached as floats. The weights need no shift by max(log w) (the
+  log-likelihoods are bounded above by -(K/2) log R); that reduction runs only if they come near
+  underflow.
+* ``predict`` (Gaussian sum) reuses those cos/sin rows and sums: cos/sin of the arc's mid-heading
+  are the stored ones turned by dth / 2 (angle addition: two multiplies instead of sin and cos
+  passes; straight steps use them as they are), and the new mean is the old one plus chord times
+  the turned sums.
+* The K = 2 Gaussian-sum update (``_kernel2``) runs the arithmetic of ``_kernel_block`` in the same
+  order, but every ufunc call sees same-shape contiguous rows or scalars (numpy's plain loop; the
+  broadcasting iterator costs several times more per call at N = 500), on work arrays and views
+  made once; the (3, 3) P diag(1, -1, 1) is filled by nine scalar stores.
+* The read-out works row by row on preallocated residual arrays; the 3 x 3 Choleskys and the
+  triangular L_pre L_post^-1 of the resampling are Python scalar code.
 """
 
 from __future__ import annotations
@@ -69,6 +89,50 @@ def _wrap_fast(a: FloatArray) -> FloatArray:
     """Wrap residuals to [-pi, pi] with one rint (cheaper than a float modulo); in place."""
     a -= _TWO_PI * np.rint(a * (1.0 / _TWO_PI))
     return a
+
+
+_INV_TWO_PI = 1.0 / _TWO_PI
+_add, _subtract, _multiply, _divide = np.add, np.subtract, np.multiply, np.divide
+_rint, _log, _arctan2, _matmul = np.rint, np.log, np.arctan2, np.matmul
+_exp, _cos, _sin = np.exp, np.cos, np.sin
+_max_reduce, _add_reduce = np.maximum.reduce, np.add.reduce
+
+
+def _cholesky3(a: FloatArray) -> tuple[float, ...] | None:
+    """Lower Cholesky factor (l00, l10, l11, l20, l21, l22) of a symmetric 3 x 3 matrix, in Python
+    floats (a LAPACK call costs more than these 15 flops); None unless positive definite, as
+    np.linalg.cholesky would raise."""
+    (a00, _, _), (a10, a11, _), (a20, a21, a22) = a.tolist()
+    if not a00 > 0.0:
+        return None
+    l00 = math.sqrt(a00)
+    l10, l20 = a10 / l00, a20 / l00
+    p = a11 - l10 * l10
+    if not p > 0.0:
+        return None
+    l11 = math.sqrt(p)
+    l21 = (a21 - l20 * l10) / l11
+    p = a22 - l20 * l20 - l21 * l21
+    if not p > 0.0:
+        return None
+    return l00, l10, l11, l20, l21, math.sqrt(p)
+
+
+def _times_inverse3(A: tuple[float, ...], B: tuple[float, ...]) -> tuple[float, ...]:
+    """A B^-1 for lower-triangular 3 x 3 A, B given as (l00, l10, l11, l20, l21, l22)."""
+    a00, a10, a11, a20, a21, a22 = A
+    b00, b10, b11, b20, b21, b22 = B
+    i00, i11, i22 = 1.0 / b00, 1.0 / b11, 1.0 / b22  # B^-1, lower triangular
+    i10 = -b10 * i00 * i11
+    i21 = -b21 * i11 * i22
+    i20 = -(b20 * i00 + b21 * i10) * i22
+    return (a00 * i00, a10 * i00 + a11 * i10, a11 * i11,
+            a20 * i00 + a21 * i10 + a22 * i20, a21 * i11 + a22 * i21, a22 * i22)
+
+
+def _lower3(L: tuple[float, ...]) -> FloatArray:
+    l00, l10, l11, l20, l21, l22 = L
+    return np.array(((l00, 0.0, 0.0), (l10, l11, 0.0), (l20, l21, l22)))
 
 
 class BearingParticleFilter:
@@ -111,9 +175,11 @@ class BearingParticleFilter:
         self.n = int(params.n_particles if n_particles is None else n_particles)
         if self.n < 1:
             raise ValueError(f"n_particles must be >= 1, got {self.n}")
+        n = self.n
         self.k = self.landmarks_xy.shape[0]
         self.rng = rng
         self.proposal: Proposal = proposal
+        self._gs = proposal == "gaussian_sum"
         self.jitter_bandwidth = float(jitter_bandwidth)
         self.preserve_moments = bool(preserve_moments)
         self.q_std = np.asarray(params.process_std, dtype=np.float64)
@@ -123,23 +189,66 @@ class BearingParticleFilter:
         self.r_std = float(params.bearing_std_rad)
         self.r_var = self.r_std**2
         self.ess_ratio = float(params.resample_ess_ratio)
+        self._ess_min = self.ess_ratio * n
         mean0 = np.asarray(params.init_mean, dtype=np.float64)
         std0 = np.asarray(params.init_std, dtype=np.float64)
         split = prior_split if proposal == "gaussian_sum" else 1.0
         self._P_arr: FloatArray | None = None
         self.P = np.diag((1.0 - split) * std0**2)  # shared kernel covariance (0 unless GS)
-        x0 = mean0 + math.sqrt(split) * std0 * rng.standard_normal((self.n, 3))
+        x0 = mean0 + math.sqrt(split) * std0 * rng.standard_normal((n, 3))
         x0[:, 2] = wrap(x0[:, 2])
-        self._X: FloatArray = np.ascontiguousarray(x0.T)  # (3, N)
-        self.weights: FloatArray = np.full(self.n, 1.0 / self.n)
-        self._logw: FloatArray = np.zeros(self.n)  # log weights up to a constant
+        # One (7, N) store: rows 0-2 the particles (3, N), rows 3-4 cos and sin of their headings,
+        # row 5 the weights, row 6 ones, so that after an update the weighted sums of x, y, cos, sin,
+        # w (for N_eff) and 1 (the normaliser) are one matrix-vector product. The particles live in
+        # this buffer for the filter's lifetime (every write goes into it), so views of it stay valid.
+        self._store: FloatArray = np.empty((7, n))
+        self._store[6] = 1.0
+        # per-step read-out work arrays: residuals d (3, N), weighted residuals, one (N,) scratch
+        self._d = np.empty((3, n))
+        self._dw = np.empty((3, n))
+        self._tn = np.empty(n)
+        self._make_views()
+        self._X[...] = x0.T
+        self._w.fill(1.0 / n)
+        self._logw: FloatArray = np.zeros(n)  # log weights up to a constant
         self._noise_pending = False
-        self._mean_cache: FloatArray | None = None
-        self.n_eff: float = float(self.n)
+        # (x, y, theta) of the weighted mean, then sum w cos theta_i, sum w sin theta_i, or None, None
+        # (the sums are there only while rows 3-4 hold cos/sin of the current headings); the whole
+        # cache is None once the particles or the weights change.
+        self._mean_cache: tuple | None = None
+        self._mean_vec: FloatArray | None = None  # a new array whose [:3] is the cached mean
+        self.n_eff: float = float(n)
         self.resample_count = 0
-        self._pred_buf: FloatArray | None = None  # work arrays, allocated once (see _work)
-        self._bufs: dict = {}
+        self._bufs: dict = {}  # work arrays of the general update (see _work)
         self._lmT = np.ascontiguousarray(self.landmarks_xy.T)[:, :, None]  # (2, K, 1)
+        self._lm_list = self.landmarks_xy.tolist()
+        self._PD = np.empty((3, 3))  # P diag(1, -1, 1) for the update
+        self._Pbuf = np.empty((3, 3))  # P for estimate()
+
+    # Views of the store and work arrays, made once (slicing costs more than using a view). A copy
+    # or pickle carries the base arrays only and makes its own views (see __getstate__).
+    _VIEWS = ("_X", "_w", "_rows", "_pred_views", "_upd_views", "_drows", "_dT", "_dwrows")
+
+    def _make_views(self) -> None:
+        st, d, dw = self._store, self._d, self._dw
+        self._X: FloatArray = st[:3]  # the particles (3, N)
+        self._w: FloatArray = st[5]  # the weights (the public `weights` is a copy)
+        self._rows = (st[0], st[1], st[2])
+        self._pred_views = (st[:2], st[2], st[3:5], st[3], st[4], d[:2], d[0], d[1])
+        self._upd_views = (st, st[5], st[2], st[3], st[4])
+        self._drows = (d[0], d[1], d[2])
+        self._dT = d.T
+        self._dwrows = (dw[0], dw[1], dw[2])
+        self._plan2_cache = None  # work arrays and views of the K = 2 update (_plan2)
+
+    def __getstate__(self) -> dict:
+        state = {k: v for k, v in self.__dict__.items() if k not in self._VIEWS}
+        state["_plan2_cache"] = None
+        return state
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state)
+        self._make_views()
 
     # ---- shared kernel covariance: six floats, a (3, 3) array on demand ----------------------------
     @property
@@ -147,7 +256,7 @@ class BearingParticleFilter:
         """(3, 3) shared kernel covariance ("gaussian_sum"; zeros otherwise)."""
         if self._P_arr is None:
             p00, p01, p02, p11, p12, p22 = self._p6
-            self._P_arr = np.array([[p00, p01, p02], [p01, p11, p12], [p02, p12, p22]])
+            self._P_arr = np.array((p00, p01, p02, p01, p11, p12, p02, p12, p22)).reshape(3, 3)
         return self._P_arr
 
     @P.setter
@@ -156,7 +265,7 @@ class BearingParticleFilter:
         self._p6 = (float(a[0, 0]), float(a[0, 1]), float(a[0, 2]), float(a[1, 1]), float(a[1, 2]), float(a[2, 2]))
         self._P_arr = a
 
-    # ---- particles as (N, 3) ----------------------------------------------------------------------
+    # ---- particles as (N, 3), weights --------------------------------------------------------------
     @property
     def particles(self) -> FloatArray:
         """(N, 3) view of the particle states [p_x, p_y, theta] (theta possibly unwrapped)."""
@@ -164,63 +273,91 @@ class BearingParticleFilter:
 
     @particles.setter
     def particles(self, value: FloatArray) -> None:
-        self._X = np.ascontiguousarray(check_shape("particles", value, (self.n, 3)).T)
+        self._X[...] = check_shape("particles", value, (self.n, 3)).T
         self._mean_cache = None
+        self._mean_vec = None
+
+    @property
+    def weights(self) -> FloatArray:
+        """(N,) normalised particle weights (a copy; assign to set them)."""
+        return self._w.copy()
+
+    @weights.setter
+    def weights(self, value: FloatArray) -> None:
+        self._w[...] = check_shape("weights", value, (self.n,))
+        self._mean_cache = None
+        self._mean_vec = None
 
     # ---- steps ------------------------------------------------------------------------------------
     def predict(self, v: float, w: float, dt_s: float) -> None:
         """Propagate every particle through f over dt with input (v m/s, w rad/s)."""
         if not (math.isfinite(v) and math.isfinite(w) and dt_s > 0):
             raise ValueError(f"predict needs finite v, w and dt_s > 0, got v={v}, w={w}, dt_s={dt_s}")
-        self._apply_pending_noise()
+        if self._noise_pending:
+            self._apply_pending_noise()
         dth = w * dt_s
         chord = v * dt_s if abs(dth) < 1e-9 else 2.0 * v / w * math.sin(dth / 2.0)
         X = self._X
-        if self.proposal != "gaussian_sum":
+        if not self._gs:
             x, y, th = X
             mid = th + dth / 2.0
             x += chord * np.cos(mid)
             y += chord * np.sin(mid)
             th += dth
             self._mean_cache = None
+            self._mean_vec = None
             self._noise_pending = True
             return
-        n = self.n
-        buf = self._pred_buf
-        if buf is None or buf.shape[1] != n:
-            buf = self._pred_buf = np.empty((3, n))
-        mid, cs = buf[0], buf[1:]
-        np.add(X[2], 0.5 * dth, out=mid)
-        np.cos(mid, out=cs[0])
-        np.sin(mid, out=cs[1])
-        # sum w cos(mid), sum w sin(mid): the circular mean of the headings turned by dth/2, i.e. the
-        # arc's mid-heading at the weighted mean (F's linearisation point), without a sin/cos pass.
-        cm, sm = (cs @ self.weights).tolist()
+        xy, th, cs, cos_t, sin_t, tmp, tmp0, tmp1 = self._pred_views
+        mc = self._mean_cache
+        if mc is not None and mc[3] is not None:
+            # Rows 3-4 hold cos/sin of the headings and mc their weighted sums (from the update):
+            # turn them by a = dth / 2 (cos(t + a) = cos t cos a - sin t sin a, ...) instead of new
+            # sin/cos passes: chord (cos, sin)(mid) = A (cos t, sin t) + B (-sin t, cos t).
+            half = 0.5 * dth
+            ca, sa = math.cos(half), math.sin(half)
+            c_sum, s_sum = mc[3], mc[4]
+            cm, sm = ca * c_sum - sa * s_sum, sa * c_sum + ca * s_sum
+            if sa == 0.0:  # straight: mid = theta, the step is chord (cos, sin)(theta)
+                _multiply(cs, chord, cs)
+                _add(xy, cs, xy)
+            else:
+                A, B = chord * ca, chord * sa
+                _multiply(sin_t, -B, tmp0)
+                _multiply(cos_t, B, tmp1)
+                _multiply(cs, A, cs)
+                _add(xy, cs, xy)
+                _add(xy, tmp, xy)
+        else:
+            np.add(th, 0.5 * dth, out=sin_t)  # mid
+            np.cos(sin_t, out=cos_t)
+            np.sin(sin_t, out=sin_t)
+            # sum w cos(mid), sum w sin(mid): the circular mean of the headings turned by dth/2, i.e.
+            # the arc's mid-heading at the weighted mean (F's linearisation point).
+            cm, sm = (cs @ self._w).tolist()
+            cs *= chord
+            xy += cs
         nrm = math.hypot(cm, sm)
         if nrm > 0.0:
             cmid, smid = cm / nrm, sm / nrm
         else:
             cmid, smid = 1.0, 0.0
-        cs *= chord
-        X[:2] += cs
-        X[2] += dth
+        _add(th, dth, th)
         # P <- F P F^T + Q, F = I + f e_2^T with f = (-chord sin mid0, chord cos mid0, 0): closed form.
         f0, f1 = -chord * smid, chord * cmid
         p00, p01, p02, p11, p12, p22 = self._p6
         q0, q1, q2 = self._q_list
         a0, a1 = p02 + f0 * p22, p12 + f1 * p22  # (F P)[0:2, 2]
-        b00 = p00 + f0 * p02
-        b01 = p01 + f0 * p12
-        b11 = p11 + f1 * p12
-        n00 = b00 + f0 * a0 + q0
-        n01 = b01 + f1 * (p02 + f0 * p22)
-        n11 = b11 + f1 * a1 + q1
-        n22 = p22 + q2
-        self._p6 = (n00, n01, a0, n11, a1, n22)
+        self._p6 = (p00 + f0 * p02 + f0 * a0 + q0, p01 + f0 * p12 + f1 * a0, a0,
+                    p11 + f1 * p12 + f1 * a1 + q1, a1, p22 + q2)
         self._P_arr = None
-        mx, my = (X[:2] @ self.weights).tolist()
-        self._mean_cache = np.array([mx, my, (math.atan2(sm, cm) + 0.5 * dth + math.pi) % _TWO_PI - math.pi])
-        self._noise_pending = False
+        # The weighted mean moves by chord * (sum w cos mid, sum w sin mid) from the last one.
+        if mc is None:
+            mx, my = (xy @ self._w).tolist()
+        else:
+            mx, my = mc[0] + chord * cm, mc[1] + chord * sm
+        self._mean_cache = (mx, my, (math.atan2(sm, cm) + 0.5 * dth + math.pi) % _TWO_PI - math.pi, None, None)
+        self._mean_vec = None
 
     def update(self, z_rad: FloatArray, valid: BoolArray | None = None) -> None:
         """Weight (and, for "linearized"/"gaussian_sum", move) particles with bearings z (K,) rad.
@@ -231,26 +368,40 @@ class BearingParticleFilter:
         z = np.asarray(z_rad, dtype=np.float64)
         if z.shape != (self.k,):
             raise ValueError(f"z_rad must have shape ({self.k},), got {z.shape}")
+        zl = z.tolist()
+        isfinite = math.isfinite
         if valid is None:
-            mask = np.isfinite(z)
+            used = [isfinite(b) for b in zl]
         else:
             mask = np.asarray(valid, dtype=bool)
             if mask.shape != (self.k,):
                 raise ValueError(f"valid must have shape ({self.k},), got {mask.shape}")
-            mask = mask & np.isfinite(z)  # a non-finite bearing is never used
-        used = mask.tolist()  # K is small: Python any/all beat ndarray.any/all
+            # K is small: Python lists beat ndarray & / any / all; a non-finite bearing is never used
+            used = [ok and isfinite(b) for ok, b in zip(mask.tolist(), zl)]
+        self._update(zl, used)
+
+    def _update(self, zl: list, used: list) -> None:
+        """update() on validated input: bearings zl (K floats), used (K bools; True only where the
+        bearing was seen and is finite). LeaderCore calls this directly with Python lists."""
         if not any(used):
             self._apply_pending_noise()
             return
         if all(used):
-            lm, zv = self.landmarks_xy, z
+            lm, zvl, lml = self.landmarks_xy, zl, self._lm_list
         else:
-            lm, zv = self.landmarks_xy[mask], z[mask]
-        if self.proposal == "gaussian_sum":
-            loglik = self._kernel_update(zv, lm)
+            lm = self.landmarks_xy[np.array(used)]
+            zvl = [b for b, ok in zip(zl, used) if ok]
+            lml = lm.tolist()
+        if self._gs:
+            if len(lml) == 2 and self.n <= self._BLOCK:
+                loglik = self._kernel2(zvl, lm, lml)
+            else:
+                loglik = self._kernel_update(zvl, lm, lml)
         elif self.proposal == "linearized" and self._noise_pending:
+            zv = np.array(zvl)
             loglik = self._linearized_move(zv, lm)
         else:
+            zv = np.array(zvl)
             self._apply_pending_noise()
             x, y, th = self._X
             loglik = np.zeros(self.n)
@@ -259,17 +410,35 @@ class BearingParticleFilter:
                 nu *= nu
                 loglik -= nu
             loglik *= 0.5 / self.r_var
-        self._mean_cache = None
+        # Weights: w_i = exp(logw_i) / sum_j exp(logw_j) with logw = log(previous w) + loglik. The
+        # log-likelihoods are at most -log det(S) / 2 <= -(K / 2) log R (S >= R I), so exp(logw)
+        # cannot overflow and needs no shift by max(logw) (a reduction) unless the weights come
+        # near underflow (an outlier for all particles; the bound keeps sum w^2 normal): then, and
+        # only then, shift by the max.
         logw = self._logw
-        logw += loglik
-        logw -= np.maximum.reduce(logw)
-        w = np.exp(logw)
-        total = float(np.add.reduce(w))
-        w /= total
-        logw -= math.log(total)
-        self.weights = w
-        self.n_eff = float(1.0 / np.dot(w, w))
-        if self.n_eff < self.ess_ratio * self.n:
+        _add(logw, loglik, logw)
+        store, w, th, cos_t, sin_t = self._upd_views
+        _exp(logw, w)
+        # the read-out: sums of x, y, (theta), cos, sin, w and 1 weighted by the unnormalised w in
+        # one product (the last is the normaliser), then the weights are normalised
+        _cos(th, cos_t)
+        _sin(th, sin_t)
+        r = _matmul(store, w)
+        sx, sy, _, sc, ss, sww, total = r.tolist()
+        if not 1e-100 < total < math.inf:
+            _subtract(logw, _max_reduce(logw), logw)
+            _exp(logw, w)
+            r = _matmul(store, w)
+            sx, sy, _, sc, ss, sww, total = r.tolist()
+        _divide(w, total, w)
+        _subtract(logw, math.log(total), logw)  # logw = log(w): its max <= 0
+        mx, my, c_sum, s_sum = sx / total, sy / total, sc / total, ss / total
+        mth = (math.atan2(s_sum, c_sum) + math.pi) % _TWO_PI - math.pi
+        self._mean_cache = (mx, my, mth, c_sum, s_sum)
+        r[0], r[1], r[2] = mx, my, mth
+        self._mean_vec = r
+        self.n_eff = n_eff = total * total / sww
+        if n_eff < self._ess_min:
             self._resample()
 
     def _apply_pending_noise(self) -> None:
@@ -277,6 +446,7 @@ class BearingParticleFilter:
             self._X += self.q_std[:, None] * self.rng.standard_normal((3, self.n))
             self._noise_pending = False
             self._mean_cache = None
+            self._mean_vec = None
 
     def _geometry(self, lm: FloatArray):
         """Per landmark j (lists of (N,) arrays): a_j = dy/r^2, b_j = -dx/r^2 (H row [a, b, -1]) and
@@ -354,37 +524,136 @@ class BearingParticleFilter:
             }
         return b
 
-    def _kernel_update(self, z: FloatArray, lm: FloatArray) -> FloatArray:
-        """Gaussian-sum update: EKF step of every kernel mean with the shared P.
+    def _plan2(self) -> tuple:
+        """Work arrays for the K = 2 Gaussian-sum update over all N particles at once, and every view
+        of them (and of the particle store, which never moves) that the update uses, made once.
+        Every array the update's ufuncs see is contiguous and of the same shape as the others (or a
+        scalar): numpy then runs its plain loop, not the general broadcasting iterator, which costs
+        several times more per call at this size."""
+        pl = self._plan2_cache
+        if pl is None:
+            n = self.n
+            X = self._X
+            D, T2, r2 = np.empty((2, 2, n)), np.empty((2, 2, n)), np.empty((2, n))  # D = [dx; dy] (2, K, N)
+            H = np.empty((3, 2, n))
+            H[2] = -1.0  # the heading column of every H_ij, never overwritten
+            G = np.empty((3, 2, n))
+            nu, t, Sd, c = np.empty((2, n)), np.empty((2, n)), np.empty((2, n)), np.empty((2, n))
+            s01, det, ll = np.empty(n), np.empty(n), np.empty(n)
+            (l0x, l0y), (l1x, l1y) = self.landmarks_xy.tolist() if self.k == 2 else ((0.0, 0.0), (0.0, 0.0))
+            c0d = [np.array(v) for v in (l0x, l0y, l1x, l1y, _TWO_PI, _INV_TWO_PI, self.r_var, -0.5)]
+            pl = self._plan2_cache = (
+                X[0], X[1], X[2], D, D[0], D[1], D[0, 0], D[0, 1], D[1, 0], D[1, 1], T2, T2[0], T2[1], r2,
+                H[0], H[1], H[0, 0], H[1, 0], H.reshape(3, 2 * n),
+                G.reshape(3, 2 * n), G[0], G[1], G[2], G[0, 0], G[0, 1], G[1, 0], G[1, 1], G[2, 0], G[2, 1],
+                nu, nu[0], nu[1], t, t[0], t[1], Sd, Sd[0], Sd[1], s01, det, c, c[0], c[1], ll,
+                self._PD, *c0d,
+            )
+        return pl
+
+    def _kernel_update(self, zl: list, lm: FloatArray, lml: list) -> FloatArray:
+        """Gaussian-sum update (the general case; K = 2 in one block goes to _kernel2): EKF step of
+        every kernel mean with the shared P.
 
         Per particle i and landmark j: H_ij = [a, b, -1] = [dy / r^2, -dx / r^2, -1], G_ij = P H_ij^T
         (one matmul for all i, j), S_i = [H_ij . G_il] + R, x_i += sum_j G_ij (S_i^-1 nu_i)_j.
         Returns log N(nu_i; 0, S_i) (N,) up to a constant. Work arrays are preallocated; large N
         runs in blocks of _BLOCK particles (every step is elementwise in i).
         """
-        kk = lm.shape[0]
-        mean_prior = self._mean()
+        kk = len(lml)
+        mc = self._mean_cache if self._mean_cache is not None else self._mean3()
+        mx, my = mc[0], mc[1]
         n = self.n
         m = n if n <= self._BLOCK else self._BLOCK
-        b = self._work(kk, m)
         p00, p01, p02, p11, p12, p22 = self._p6
         # H is stored as [dy, dx] / r^2 (one divide, no negation); PD = P diag(1, -1, 1) maps it to P H^T.
-        PD = np.array([[p00, -p01, p02], [p01, -p11, p12], [p02, -p12, p22]])
+        PD = np.array(((p00, -p01, p02), (p01, -p11, p12), (p02, -p12, p22)))
+        zc = np.array(zl)[:, None]
         lmT = self._lmT if lm is self.landmarks_xy else lm.T[:, :, None]
-        zc = z[:, None]
-        if m == n:
-            ll = self._kernel_block(self._X, zc, lmT, PD, b, b["ll"])
-            self._shared_update(mean_prior, lm)
-            return ll
+        b = self._work(kk, m)
         ll = b["ll"]
-        for i0 in range(0, n, m):
-            i1 = min(n, i0 + m)
-            if i1 - i0 == m:
-                self._kernel_block(self._X[:, i0:i1], zc, lmT, PD, b, ll[i0:i1])
-            else:  # the last, shorter block
-                bl = self._work(kk, i1 - i0)
+        if m == n:
+            self._kernel_block(self._X, zc, lmT, PD, b, ll)
+        else:
+            for i0 in range(0, n, m):
+                i1 = min(n, i0 + m)
+                bl = b if i1 - i0 == m else self._work(kk, i1 - i0)  # the last block may be shorter
                 self._kernel_block(self._X[:, i0:i1], zc, lmT, PD, bl, ll[i0:i1])
-        self._shared_update(mean_prior, lm)
+        self._shared_update(mx, my, lm, lml)
+        return ll
+
+    def _kernel2(self, zl: list, lm: FloatArray, lml: list) -> FloatArray:
+        """_kernel_update for K = 2 and one block: the same arithmetic in the same order as
+        _kernel_block, written as per-row ufunc calls on the contiguous views of _plan2 (no
+        broadcasting, no strides), constants as 0-d arrays (cheaper operands than Python floats)."""
+        (x, y, th, D, DX, DY, dx0, dx1, dy0, dy1, T2, T2x, T2y, r2, H0, H1, H00, H10, Hf,
+         Gf, G0, G1, G2, G00, G01, G10, G11, G20, G21,
+         nu, nu0, nu1, t, t0, t1, Sd, Sd0, Sd1, s01, det, c, c0, c1, ll,
+         PD, l0x, l0y, l1x, l1y, two_pi, inv_two_pi, r_var, m_half) = self._plan2()
+        if lml is not self._lm_list:
+            (l0x, l0y), (l1x, l1y) = lml
+        z0, z1 = zl
+        mc = self._mean_cache if self._mean_cache is not None else self._mean3()
+        p00, p01, p02, p11, p12, p22 = self._p6
+        # PD = P diag(1, -1, 1) maps H, stored as [dy, dx] / r^2 (no negation), to P H^T. Nine scalar
+        # stores: cheaper than any sequence-to-array path, cold or hot.
+        PD[0, 0], PD[0, 1], PD[0, 2] = p00, -p01, p02
+        PD[1, 0], PD[1, 1], PD[1, 2] = p01, -p11, p12
+        PD[2, 0], PD[2, 1], PD[2, 2] = p02, -p12, p22
+        # ufuncs with a positional out (kwargs cost more per call); in-place a -= b as sub(a, b, a)
+        _subtract(l0x, x, dx0)  # (dx, dy) = landmark - particle
+        _subtract(l1x, x, dx1)
+        _subtract(l0y, y, dy0)
+        _subtract(l1y, y, dy1)
+        _multiply(D, D, T2)
+        _add(T2x, T2y, r2)
+        _divide(DY, r2, H0)  # H is stored as (dy, dx) / r^2
+        _divide(DX, r2, H1)
+        _arctan2(DY, DX, nu)
+        _subtract(z0, nu0, nu0)
+        _subtract(z1, nu1, nu1)
+        _add(nu0, th, nu0)
+        _add(nu1, th, nu1)
+        _multiply(nu, inv_two_pi, t)  # wrap with one rint
+        _rint(t, t)
+        _multiply(t, two_pi, t)
+        _subtract(nu, t, nu)
+        _matmul(PD, Hf, Gf)  # G = P H^T
+        _multiply(H0, G0, Sd)  # S_jj = a G_0 + b G_1 - G_2 + R  (H[1] holds -b)
+        _multiply(H1, G1, t)
+        _subtract(Sd, t, Sd)
+        _subtract(Sd, G2, Sd)
+        _add(Sd, r_var, Sd)
+        _multiply(H00, G01, s01)  # S_01
+        _multiply(H10, G11, t0)
+        _subtract(s01, t0, s01)
+        _subtract(s01, G21, s01)
+        _multiply(Sd0, Sd1, det)
+        _multiply(s01, s01, t0)
+        _subtract(det, t0, det)
+        _multiply(Sd1, nu0, c0)  # c = S^-1 nu = (s11 nu0 - s01 nu1, s00 nu1 - s01 nu0) / det
+        _multiply(s01, nu1, t0)
+        _subtract(c0, t0, c0)
+        _multiply(Sd0, nu1, c1)
+        _multiply(s01, nu0, t1)
+        _subtract(c1, t1, c1)
+        _divide(c0, det, c0)
+        _divide(c1, det, c1)
+        _log(det, det)
+        _multiply(G0, c, G0)  # x_i += sum_j G_ij c_ij
+        _multiply(G1, c, G1)
+        _multiply(G2, c, G2)
+        _add(x, G00, x)
+        _add(x, G01, x)
+        _add(y, G10, y)
+        _add(y, G11, y)
+        _add(th, G20, th)
+        _add(th, G21, th)
+        _multiply(nu, c, t)  # log-likelihood -0.5 (nu^T S^-1 nu + log det S)
+        _add(t0, t1, ll)
+        _add(ll, det, ll)
+        _multiply(ll, m_half, ll)
+        self._shared_update(mc[0], mc[1], lm, lml)
         return ll
 
     def _kernel_block(self, X: FloatArray, zc: FloatArray, lmT: FloatArray, PD: FloatArray, b: dict,
@@ -400,7 +669,7 @@ class BearingParticleFilter:
         np.arctan2(D[1], D[0], out=nu)
         np.subtract(zc, nu, out=nu)
         nu += X[2]
-        np.multiply(nu, 1.0 / _TWO_PI, out=t)  # wrap with one rint
+        np.multiply(nu, _INV_TWO_PI, out=t)  # wrap with one rint
         np.rint(t, out=t)
         t *= _TWO_PI
         nu -= t
@@ -410,7 +679,7 @@ class BearingParticleFilter:
         Sd -= t
         Sd -= G[2]
         Sd += self.r_var
-        if kk == 2:  # the common case: closed-form 2 x 2 inverse, both rows at once
+        if kk == 2:  # closed-form 2 x 2 inverse, both rows at once
             s01 = b["s01"]
             np.multiply(H[:2, 0], G[:2, 1], out=T2[:, 0])
             np.subtract(T2[0, 0], T2[1, 0], out=s01)
@@ -443,13 +712,12 @@ class BearingParticleFilter:
         ll *= -0.5
         return ll
 
-    def _shared_update(self, mean_prior: FloatArray, lm: FloatArray) -> None:
+    def _shared_update(self, mx: float, my: float, lm: FloatArray, lml: list) -> None:
         """Shared kernel covariance: EKF update at the weighted mean, P <- P - P H^T S^-1 H P."""
-        kk = lm.shape[0]
-        mx, my = mean_prior[0], mean_prior[1]
+        kk = len(lml)
         if kk == 2:  # closed form in scalars: g_j = P h_j, S = [h_j . g_l] + R, P -= g S^-1 g^T
             p00, p01, p02, p11, p12, p22 = self._p6
-            (l0x, l0y), (l1x, l1y) = lm.tolist()
+            (l0x, l0y), (l1x, l1y) = lml
             dx, dy = l0x - mx, l0y - my
             r2 = dx * dx + dy * dy
             a0, b0 = dy / r2, -dx / r2
@@ -467,16 +735,11 @@ class BearingParticleFilter:
             # K^T rows: k_c = S^-1 [g0c, g1c];  P -= sum_jl g_j S^-1_jl g_l^T
             u0, u1, u2 = i00 * g00 + i01 * g10, i00 * g01 + i01 * g11, i00 * g02 + i01 * g12
             v0, v1, v2 = i01 * g00 + i11 * g10, i01 * g01 + i11 * g11, i01 * g02 + i11 * g12
-            n00 = p00 - (g00 * u0 + g10 * v0)
-            n01 = p01 - (g00 * u1 + g10 * v1)
-            n02 = p02 - (g00 * u2 + g10 * v2)
-            n11 = p11 - (g01 * u1 + g11 * v1)
-            n12 = p12 - (g01 * u2 + g11 * v2)
-            n22 = p22 - (g02 * u2 + g12 * v2)
-            self._p6 = (n00, n01, n02, n11, n12, n22)
+            self._p6 = (p00 - (g00 * u0 + g10 * v0), p01 - (g00 * u1 + g10 * v1), p02 - (g00 * u2 + g10 * v2),
+                        p11 - (g01 * u1 + g11 * v1), p12 - (g01 * u2 + g11 * v2), p22 - (g02 * u2 + g12 * v2))
             self._P_arr = None
             return
-        d = lm - mean_prior[:2]
+        d = lm - np.array([mx, my])
         r2 = d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1]
         Hm = np.empty((kk, 3))
         Hm[:, 0] = d[:, 1] / r2
@@ -495,58 +758,96 @@ class BearingParticleFilter:
         restore = self.preserve_moments or self.jitter_bandwidth > 0.0
         if restore:
             mean_pre, cov_pre = self._moments()
-        idx = systematic_resample(self.weights, self.rng)
-        self._X = self._X[:, idx]
-        self.weights = np.full(self.n, 1.0 / self.n)
-        self._logw = np.zeros(self.n)
+        idx = systematic_resample(self._w, self.rng)
+        X = self._X
+        X[...] = X[:, idx]  # in place: the particle store (and the views of it) stays
+        self._w.fill(1.0 / self.n)
+        self._logw.fill(0.0)
         self.resample_count += 1
         self._mean_cache = None
-        X = self._X
-        X[2] = wrap(X[2])
+        self._mean_vec = None
+        _wrap_fast(X[2])
         if not restore:
             return
-        try:
-            L_pre = np.linalg.cholesky(cov_pre)
-        except np.linalg.LinAlgError:
+        L_pre = _cholesky3(cov_pre)
+        if L_pre is None:
             return
+        Xn = X
         if self.preserve_moments:
             # Undo the resampling's loss of spread ("genetic drift"): map the resampled cloud's sample
             # mean/cov onto the weighted mean/cov it was drawn from: x <- mu + L_pre L_post^-1 (x - m).
-            mean_post, cov_post = self._moments()
-            try:
-                L_post = np.linalg.cholesky(cov_post)
-            except np.linalg.LinAlgError:
-                L_post = None
+            mean_post, cov_post = self._moments()  # leaves d = x - m (theta wrapped) in self._d
+            L_post = _cholesky3(cov_post)
             if L_post is not None:
-                d = X - mean_post[:, None]
-                d[2] = wrap(d[2])
-                X = mean_pre[:, None] + (L_pre @ np.linalg.inv(L_post)) @ d
+                Xn = mean_pre[:, None] + _lower3(_times_inverse3(L_pre, L_post)) @ self._d
         h = self.jitter_bandwidth
         if h > 0.0:
-            d = X - mean_pre[:, None]
-            d[2] = wrap(d[2])
-            X = mean_pre[:, None] + math.sqrt(1.0 - h * h) * d + h * (L_pre @ self.rng.standard_normal((3, self.n)))
-        X[2] = wrap(X[2])
-        self._X = np.ascontiguousarray(X)
+            d = Xn - mean_pre[:, None]
+            _wrap_fast(d[2])
+            eps = self.rng.standard_normal((3, self.n))
+            Xn = mean_pre[:, None] + math.sqrt(1.0 - h * h) * d + h * (_lower3(L_pre) @ eps)
+        if Xn is not X:
+            X[...] = Xn
+            _wrap_fast(X[2])
         self._mean_cache = None
+        self._mean_vec = None
 
     # ---- read-out ---------------------------------------------------------------------------------
-    def _mean(self) -> FloatArray:
+    def _mean_array(self) -> FloatArray:
+        """Weighted mean [x, y, circular mean of theta] as a new (3,) array; caches the floats."""
+        r = self._mean_vec
+        if r is not None:  # made by the update, handed out once
+            self._mean_vec = None
+            return r[:3]
+        mc = self._mean_cache
+        if mc is not None:
+            return np.array(mc[:3])
+        store = self._store
+        th = self._X[2]
+        np.cos(th, out=store[3])
+        np.sin(th, out=store[4])
+        r = store[:5] @ self._w  # weighted sums of x, y, (theta), cos, sin
+        mx, my, _, c_sum, s_sum = r.tolist()
+        mth = (math.atan2(s_sum, c_sum) + math.pi) % _TWO_PI - math.pi
+        self._mean_cache = (mx, my, mth, c_sum, s_sum)
+        mean = r[:3]
+        mean[2] = mth
+        return mean
+
+    def _mean3(self) -> tuple:
+        """Weighted mean (x, y, circular mean of theta, ...) as floats, cached until the cloud changes."""
         if self._mean_cache is None:
-            w, X = self.weights, self._X
-            self._mean_cache = np.array([w @ X[0], w @ X[1], wrap(math.atan2(w @ np.sin(X[2]), w @ np.cos(X[2])))])
+            self._mean_array()
         return self._mean_cache
 
     def _moments(self) -> tuple[FloatArray, FloatArray]:
-        mean = self._mean().copy()
-        d = self._X - mean[:, None]
-        d[2] = wrap(d[2])
-        cov = (d * self.weights) @ d.T
-        return mean, cov
+        """(weighted mean (3,), weighted covariance (3, 3) of the residuals, theta's wrapped)."""
+        mean = self._mean_array()
+        mc = self._mean_cache
+        (x, y, th), (d0, d1, d2), (e0, e1, e2), t, w = self._rows, self._drows, self._dwrows, self._tn, self._w
+        # row by row with scalars: plain contiguous loops (no broadcasting)
+        _subtract(x, mc[0], d0)
+        _subtract(y, mc[1], d1)
+        _subtract(th, mc[2], d2)
+        _multiply(d2, _INV_TWO_PI, t)  # wrap theta's residuals with one rint
+        _rint(t, t)
+        _multiply(t, _TWO_PI, t)
+        _subtract(d2, t, d2)
+        _multiply(d0, w, e0)
+        _multiply(d1, w, e1)
+        _multiply(d2, w, e2)
+        return mean, _matmul(self._dw, self._dT)
 
     def estimate(self) -> tuple[FloatArray, FloatArray]:
         """(mean (3,), cov (3, 3)): weighted mean with circular mean of theta; wrapped residuals;
         for "gaussian_sum" the kernel covariance P is added to the spread of the kernel means."""
-        self._apply_pending_noise()
+        if self._noise_pending:
+            self._apply_pending_noise()
         mean, cov = self._moments()
-        return mean, cov + self.P
+        p00, p01, p02, p11, p12, p22 = self._p6
+        P = self._Pbuf
+        P[0, 0], P[0, 1], P[0, 2] = p00, p01, p02
+        P[1, 0], P[1, 1], P[1, 2] = p01, p11, p12
+        P[2, 0], P[2, 1], P[2, 2] = p02, p12, p22
+        _add(cov, P, cov)
+        return mean, cov

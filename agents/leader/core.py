@@ -103,6 +103,7 @@ class LeaderCore:
         lms = sorted(scenario.landmarks, key=lambda l: l.id)
         self.landmark_ids = tuple(lm.id for lm in lms)
         self._lm_index = {lid: j for j, lid in enumerate(self.landmark_ids)}
+        self._k = len(self.landmark_ids)
         self.landmarks_xy = np.array([[lm.x_m, lm.y_m] for lm in lms], dtype=np.float64).reshape(-1, 2)
         self.filter_kind = filter_kind
         if filter_kind == "pf":
@@ -116,6 +117,7 @@ class LeaderCore:
             raise ValueError(f"filter_kind must be 'pf', 'ekf' or 'eif', got {filter_kind!r}")
         self._last_command: tuple[float, float] = (0.0, 0.0)
         self._last_step: int | None = None
+        self._next_step = 0
         self._wp_index = 0
         win = obs_window if obs_window is not None else max(3, int(round(0.5 / self.dt_s)))
         # Ring buffers of the last `win` estimates, commands and masks (oldest first when read).
@@ -126,62 +128,71 @@ class LeaderCore:
         self._hist_n = 0
         self._obs_every = max(1, int(round(0.1 / self.dt_s)))
         self._obs_sv: float | None = None
+        # ring read-out order (oldest first) once the ring is full, per write position
+        self._ring_order = [np.roll(np.arange(win), -(s + 1)) for s in range(win)]
+        self._lists_update = filter_kind == "pf"  # the PF takes validated lists (its _update)
 
     @property
     def waypoint_index(self) -> int:
         return self._wp_index
 
-    def _bearing_arrays(self, bearings: Sequence[tuple[int, float, bool]]) -> tuple[FloatArray, FloatArray]:
-        k = len(self.landmark_ids)
-        z = np.zeros(k)
-        valid = np.zeros(k, dtype=bool)
+    def step(self, step: int, bearings: Sequence[tuple[int, float, bool]]) -> LeaderOutput:
+        """Run step k: predict (k > 0) with the previous own command, update, command, index."""
+        if step != self._next_step:
+            raise ValueError(f"steps must run 0, 1, 2, ...: expected step {self._next_step}, got {step}")
+        # bearings -> z (K floats) and valid (K bools) in landmark-id order; unseen or non-finite: 0, False
+        k = self._k
+        z = [0.0] * k
+        valid = [False] * k
+        index = self._lm_index
         for item in bearings:
             if len(item) != 3:
                 raise ValueError(f"each bearing must be (landmark_id, bearing_rad, valid), got {item!r}")
             lid, b, ok = item
-            if lid not in self._lm_index:
+            j = index.get(lid)
+            if j is None:
                 raise ValueError(f"bearing for unknown landmark id {lid} (known: {list(self.landmark_ids)})")
-            j = self._lm_index[lid]
             ok = bool(ok) and math.isfinite(b)
-            z[j] = b if ok else 0.0
+            z[j] = float(b) if ok else 0.0
             valid[j] = ok
-        return z, valid
-
-    def step(self, step: int, bearings: Sequence[tuple[int, float, bool]]) -> LeaderOutput:
-        """Run step k: predict (k > 0) with the previous own command, update, command, index."""
-        if step < 0 or (self._last_step is not None and step != self._last_step + 1) or (
-            self._last_step is None and step != 0
-        ):
-            expected = 0 if self._last_step is None else self._last_step + 1
-            raise ValueError(f"steps must run 0, 1, 2, ...: expected step {expected}, got {step}")
-        z, valid = self._bearing_arrays(bearings)
+        filt = self.filter
         if step > 0:
             v, w = self._last_command
-            self.filter.predict(v, w, self.dt_s)
-        if z.size:
-            self.filter.update(z, valid)
-        mean, cov = self.filter.estimate()
+            filt.predict(v, w, self.dt_s)
+        if z:
+            if self._lists_update:
+                filt._update(z, valid)  # the PF's update on already validated lists
+            else:
+                filt.update(np.array(z, dtype=np.float64), np.array(valid, dtype=bool))
+        mean, cov = filt.estimate()
         lead = self.scenario.leader
         if lead.mode == "profile":
-            cmd = tuple(float(c) for c in self.scenario.leader_input(step * self.dt_s))
+            c0, c1 = self.scenario.leader_input(step * self.dt_s)
+            cmd = (float(c0), float(c1))
         else:
             cmd, self._wp_index = waypoint_command(
                 mean, lead.waypoints, self._wp_index, lead.waypoint_speed_mps, lead.waypoint_radius_m,
                 lead.waypoint_gain, self.scenario.control.w_max_radps,
             )
-        slot = self._hist_n % self._win
-        self._hist_pose[slot], self._hist_u[slot], self._hist_valid[slot] = mean, cmd, valid
+        win = self._win
+        slot = self._hist_n % win
+        self._hist_pose[slot] = mean
+        hu, hv = self._hist_u, self._hist_valid
+        hu[slot, 0], hu[slot, 1] = cmd
+        for j in range(k):
+            hv[slot, j] = valid[j]
         self._hist_n += 1
         # The index is a 0.5 s window; re-evaluating it every 0.1 s (not every step) keeps the
         # leader's step cheap at 100 Hz. Between evaluations the last value is held.
         if self._obs_sv is None or step % self._obs_every == 0:
-            n = min(self._hist_n, self._win)
-            order = (np.arange(n) + (self._hist_n - n)) % self._win  # oldest first
+            if self._hist_n >= win:
+                order = self._ring_order[slot]  # oldest first
+            else:
+                order = slice(0, self._hist_n)
             self._obs_sv = windowed_observability_sv(
                 self._hist_pose[order], self._hist_u[order], self.dt_s, self.landmarks_xy, self._hist_valid[order]
             )
-        obs_sv = self._obs_sv
-        self._last_command = (float(cmd[0]), float(cmd[1]))
+        self._last_command = cmd
         self._last_step = step
-        n_eff = float(getattr(self.filter, "n_eff", 1.0))
-        return LeaderOutput(command=self._last_command, mean=mean, cov=cov, n_eff=n_eff, obs_sv=obs_sv)
+        self._next_step = step + 1
+        return LeaderOutput(cmd, mean, cov, float(getattr(filt, "n_eff", 1.0)), self._obs_sv)
