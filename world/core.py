@@ -8,6 +8,12 @@ The world is the only holder of true poses. Each step k:
 Random streams come from the scenario (`world.process`, `world.sensor`), drawn in a fixed order
 (robots by id, landmarks by id) whether or not a reading is in view, so that one process or several
 give bit-identical trajectories for the same seed.
+
+Hot path: a step works on plain Python floats (`poses.tolist()`, the noise draws `.tolist()`), with
+everything that depends only on the scenario (roles, leader indices, landmark coordinates, sensor
+parameters) resolved once in __init__; numpy is kept for the random draws and for `poses`, the (N, 3)
+array others read. On a formation's 3-element poses and 2-element readings numpy's per-call overhead
+is most of the cost (benchmarks/bench_world.py).
 """
 
 from __future__ import annotations
@@ -19,8 +25,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from protocol.scenario import Scenario
-from world.kinematics import step_exact_many, wrap
-from world.sensing import bearings_to_landmarks, in_view, relative_observation
+from world.kinematics import step_exact_rows, wrap, wrap_f
+from world.sensing import bearing_range, relative_xyt
 
 FloatArray = NDArray[np.float64]
 
@@ -72,6 +78,25 @@ class WorldCore:
         self._rng_sensor = scenario.rng("world.sensor")
         self.step = 0
         self._leader_id = scenario.leader_robot.id if scenario.robots else 0
+        # -- per-scenario constants of the hot path ------------------------------------------------
+        sens = scenario.sensors
+        self._lm_list: tuple[tuple[int, float, float], ...] = tuple(
+            (lm_id, float(x), float(y)) for lm_id, (x, y) in zip(self._lm_ids, self._lm_xy.tolist())
+        )
+        self._n_lm = len(self._lm_ids)
+        self._bearing_std = sens.bearing_std_rad
+        self._phi_std = sens.phi_std_rad
+        self._alpha_std = sens.alpha_std_rad
+        self._half_fov: float | None = None if sens.fov_rad is None else sens.fov_rad / 2.0
+        self._max_range: float | None = sens.range_m
+        # In id order (the order of the sensor draws): (id, row, leader's row or -1 for the leader, leader id).
+        self._plan: tuple[tuple[int, int, int, int], ...] = tuple(
+            (rid, i, -1, 0) if scenario.robot(rid).role == "leader"
+            else (rid, i, self._index[scenario.robot(rid).leader_id], scenario.robot(rid).leader_id)
+            for i, rid in enumerate(self.ids)
+        )
+        self._zeros = [0.0] * len(self.ids)
+        self._proc_std_f: tuple[float, float, float] = tuple(self._proc_std.tolist())  # type: ignore[assignment]
 
     @property
     def time_s(self) -> float:
@@ -82,53 +107,59 @@ class WorldCore:
 
     def observe(self) -> Observations:
         """Noisy measurements of the current state (step k)."""
-        sc, sens = self.scenario, self.scenario.sensors
+        rows = self.poses.tolist()
+        normal = self._rng_sensor.normal
+        half_fov, max_range = self._half_fov, self._max_range
+        lms, n_lm, b_std = self._lm_list, self._n_lm, self._bearing_std
+        phi_std, alpha_std = self._phi_std, self._alpha_std
         bearings: dict[int, tuple[BearingReading, ...]] = {}
         relative: dict[int, RelativeReading] = {}
-        for rid in self.ids:
-            spec = sc.robot(rid)
-            pose = self.poses[self._index[rid]]
-            if spec.role == "leader":
-                if not self._lm_ids:
+        for rid, i, li, leader_id in self._plan:
+            x, y, th = rows[i]
+            if li < 0:
+                if not n_lm:
                     bearings[rid] = ()
                     continue
-                true_b = bearings_to_landmarks(pose, self._lm_xy)
-                noise = self._rng_sensor.normal(0.0, sens.bearing_std_rad, size=len(self._lm_ids))
-                ranges = np.hypot(self._lm_xy[:, 0] - pose[0], self._lm_xy[:, 1] - pose[1])
-                bearings[rid] = tuple(
-                    BearingReading(
-                        landmark_id=lm_id,
-                        bearing_rad=float(wrap(true_b[j] + noise[j])),
-                        valid=in_view(float(true_b[j]), float(ranges[j]), sens.fov_rad, sens.range_m),
-                    )
-                    for j, lm_id in enumerate(self._lm_ids)
-                )
+                noise = normal(0.0, b_std, size=n_lm).tolist()
+                readings = []
+                for (lm_id, lx, ly), n in zip(lms, noise):
+                    b, r = bearing_range(x, y, th, lx, ly)
+                    readings.append(BearingReading(  # (landmark_id, bearing_rad, valid)
+                        lm_id,
+                        wrap_f(b + n),
+                        # in_view(b, r, fov, range), with the half field of view precomputed
+                        not ((half_fov is not None and abs(b) > half_fov)
+                                   or (max_range is not None and r > max_range)),
+                    ))
+                bearings[rid] = tuple(readings)
             else:
-                leader_pose = self.poses[self._index[spec.leader_id]]
-                rho, phi, alpha = relative_observation(pose, leader_pose)
-                n_phi, n_alpha = self._rng_sensor.normal(0.0, 1.0, size=2)
-                relative[rid] = RelativeReading(
-                    leader_id=spec.leader_id,
-                    phi_rad=float(wrap(phi + sens.phi_std_rad * n_phi)),
-                    alpha_rad=float(wrap(alpha + sens.alpha_std_rad * n_alpha)),
-                    valid=in_view(phi, rho, sens.fov_rad, sens.range_m),
+                lx, ly, lth = rows[li]
+                rho, phi, alpha = relative_xyt(x, y, th, lx, ly, lth)
+                n_phi, n_alpha = normal(0.0, 1.0, size=2).tolist()
+                relative[rid] = RelativeReading(  # (leader_id, phi_rad, alpha_rad, valid)
+                    leader_id,
+                    wrap_f(phi + phi_std * n_phi),
+                    wrap_f(alpha + alpha_std * n_alpha),
+                    not ((half_fov is not None and abs(phi) > half_fov)
+                               or (max_range is not None and rho > max_range)),
                 )
-        return Observations(step=self.step, time_s=self.time_s, bearings=bearings, relative=relative)
+        return Observations(step=self.step, time_s=self.step * self.dt_s, bearings=bearings, relative=relative)
 
     def advance(self, commands: dict[int, tuple[float, float]]) -> None:
         """Integrate every robot over one step. A robot with no command entry stands still."""
-        v = np.zeros(len(self.ids))
-        w = np.zeros(len(self.ids))
+        v = self._zeros.copy()
+        w = self._zeros.copy()
+        index = self._index
         for rid, (vi, wi) in commands.items():
-            if rid not in self._index:
+            i = index.get(rid)
+            if i is None:
                 raise KeyError(f"command for unknown robot id {rid} (known: {list(self.ids)})")
             if not (math.isfinite(vi) and math.isfinite(wi)):
                 raise ValueError(f"non-finite command for robot {rid}: v={vi}, w={wi}")
-            v[self._index[rid]] = vi
-            w[self._index[rid]] = wi
-        nxt = step_exact_many(self.poses, v, w, self.dt_s)
-        noise = self._rng_process.normal(0.0, 1.0, size=self.poses.shape) * self._proc_std
-        nxt += noise
-        nxt[:, 2] = wrap(nxt[:, 2])
-        self.poses = nxt
+            v[i] = float(vi)
+            w[i] = float(wi)
+        poses = self.poses
+        noise = self._rng_process.normal(0.0, 1.0, size=poses.shape).tolist()
+        nxt = step_exact_rows(poses.tolist(), v, w, noise, self._proc_std_f, self.dt_s)
+        self.poses = np.array(nxt, dtype=np.float64).reshape(-1, 3)
         self.step += 1

@@ -6,12 +6,17 @@ tests/unit/test_geometry.py checks that the two agree.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from numpy.typing import NDArray
 
 FloatArray = NDArray[np.float64]
 
-__all__ = ["wrap", "step_exact", "step_exact_many"]
+__all__ = ["wrap", "wrap_f", "step_exact", "step_exact_many", "step_exact_rows"]
+
+_PI = math.pi
+_TWO_PI = 2.0 * math.pi
 
 
 def wrap(a: FloatArray | float) -> FloatArray | float:
@@ -19,6 +24,11 @@ def wrap(a: FloatArray | float) -> FloatArray | float:
     if isinstance(a, np.ndarray):
         return (a + np.pi) % (2.0 * np.pi) - np.pi
     return float((a + np.pi) % (2.0 * np.pi) - np.pi)
+
+
+def wrap_f(a: float) -> float:
+    """`wrap` for one Python float (same formula, no type dispatch): the world's hot path."""
+    return (a + _PI) % _TWO_PI - _PI
 
 
 def step_exact_many(poses: FloatArray, v: FloatArray, w: FloatArray, dt_s: float) -> FloatArray:
@@ -49,3 +59,30 @@ def step_exact_many(poses: FloatArray, v: FloatArray, w: FloatArray, dt_s: float
 def step_exact(pose: FloatArray, v: float, w: float, dt_s: float) -> FloatArray:
     """One unicycle: pose (3,) -> pose (3,)."""
     return step_exact_many(np.asarray(pose, dtype=np.float64)[None, :], np.array([v]), np.array([w]), dt_s)[0]
+
+
+def step_exact_rows(
+    rows: list[list[float]], v: list[float], w: list[float], noise: list[list[float]],
+    noise_std: tuple[float, float, float], dt_s: float,
+) -> list[float]:
+    """`step_exact_many` on plain floats, then additive noise `noise * noise_std`, theta wrapped again.
+
+    rows, noise: N x [x_m, y_m, theta_rad]; v, w: N. Returns the N x 3 result flat (row-major). Per
+    robot the same operations in the same order as `step_exact_many(rows, v, w, dt_s) + noise *
+    noise_std` with theta re-wrapped, one float at a time: for the few robots of a formation numpy's
+    per-call overhead costs far more than the arithmetic.
+    """
+    sin, cos = math.sin, math.cos
+    pi, two_pi = _PI, _TWO_PI
+    sx, sy, st = noise_std
+    out: list[float] = []
+    for (x, y, th), vi, wi, (nx, ny, nt) in zip(rows, v, w, noise):
+        dth = wi * dt_s
+        if abs(dth) < 1e-9:
+            chord = vi * dt_s
+        else:
+            chord = 2.0 * vi / wi * sin(dth / 2.0)
+        mid = th + dth / 2.0
+        t = (th + dth + pi) % two_pi - pi
+        out += (x + chord * cos(mid) + nx * sx, y + chord * sin(mid) + ny * sy, (t + nt * st + pi) % two_pi - pi)
+    return out

@@ -13,11 +13,11 @@ import math
 import numpy as np
 from numpy.typing import NDArray
 
-from world.kinematics import wrap
+from world.kinematics import wrap, wrap_f
 
 FloatArray = NDArray[np.float64]
 
-__all__ = ["bearings_to_landmarks", "relative_observation", "in_view"]
+__all__ = ["bearings_to_landmarks", "relative_observation", "relative_xyt", "bearing_range", "in_view"]
 
 
 def bearings_to_landmarks(pose: FloatArray, landmarks_xy: FloatArray) -> FloatArray:
@@ -28,11 +28,20 @@ def bearings_to_landmarks(pose: FloatArray, landmarks_xy: FloatArray) -> FloatAr
 
 def relative_observation(follower: FloatArray, leader: FloatArray) -> tuple[float, float, float]:
     """Noise-free (rho, phi, alpha) of `leader` seen from `follower`."""
-    dx, dy = leader[0] - follower[0], leader[1] - follower[1]
-    rho = math.hypot(dx, dy)
-    phi = float(wrap(math.atan2(dy, dx) - follower[2]))
-    alpha = float(wrap(leader[2] - follower[2]))
-    return rho, phi, alpha
+    return relative_xyt(float(follower[0]), float(follower[1]), float(follower[2]),
+                        float(leader[0]), float(leader[1]), float(leader[2]))
+
+
+def relative_xyt(fx: float, fy: float, fth: float, lx: float, ly: float, lth: float) -> tuple[float, float, float]:
+    """`relative_observation` on plain floats: (rho, phi, alpha) of leader (lx, ly, lth) from (fx, fy, fth)."""
+    dx, dy = lx - fx, ly - fy
+    return math.hypot(dx, dy), wrap_f(math.atan2(dy, dx) - fth), wrap_f(lth - fth)
+
+
+def bearing_range(x: float, y: float, th: float, lx: float, ly: float) -> tuple[float, float]:
+    """Noise-free (bearing, range) of one landmark (lx, ly) from pose (x, y, th), plain floats (Eq. 2)."""
+    dx, dy = lx - x, ly - y
+    return wrap_f(math.atan2(dy, dx) - th), math.hypot(dx, dy)
 
 
 def in_view(bearing_rad: float, range_m: float, fov_rad: float | None, max_range_m: float | None) -> bool:
