@@ -1,0 +1,66 @@
+"""Side-by-side A/B of two trees of this repository: the deployed paper scenario, direct peers.
+
+    git worktree add /tmp/old <rev>                      # the tree to compare against
+    .venv/bin/python benchmarks/ab_processes.py /tmp/old . [--pairs 3] [--duration 8] [--clock lockstep]
+
+Runs ``run_direct`` of benchmarks/bench_processes.py imported from each tree (world + 4 robots
+as Zenoh peers, every process started from that tree's code), alternating old, new, old, new...
+so that the load of a shared machine weighs on both alike, and prints each run (speed, tick->command
+latency from the world's summary, CPU per step of every process) and the medians. Each tree must
+have benchmarks/bench_processes.py (any revision since the per-thread CPU figures, 2026-12-13).
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import statistics
+import tempfile
+from pathlib import Path
+
+
+def _load(tree: Path, tag: str):
+    spec = importlib.util.spec_from_file_location(f"bench_processes_{tag}", tree / "benchmarks" / "bench_processes.py")
+    if spec is None or spec.loader is None:
+        raise SystemExit(f"error: no benchmarks/bench_processes.py in {tree}")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    mod.ROOT = tree  # its processes start from that tree
+    return mod
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("old", type=Path, help="tree A (e.g. a git worktree of an older revision)")
+    ap.add_argument("new", type=Path, help="tree B")
+    ap.add_argument("--pairs", type=int, default=3)
+    ap.add_argument("--duration", type=float, default=8.0, help="simulated seconds per run")
+    ap.add_argument("--clock", choices=("lockstep", "realtime"), default="lockstep")
+    args = ap.parse_args()
+    trees = {"old": args.old.resolve(), "new": args.new.resolve()}
+    for name, t in trees.items():
+        if not (t / "world").is_dir():
+            raise SystemExit(f"error: {name} tree {t} is not a checkout of this repository")
+    mods = {name: _load(t, name) for name, t in trees.items()}
+    res: dict[str, list[dict]] = {"old": [], "new": []}
+    with tempfile.TemporaryDirectory() as d:
+        for i in range(args.pairs):
+            for name in ("old", "new"):
+                out = mods[name].run_direct(Path(d), args.duration, args.clock)
+                res[name].append(out)
+                cpu = {p: round(sum(v.values())) for p, v in out.get("cpu_us_per_step", {}).items()}
+                lat = out["latency_tick_to_cmd_us"]
+                print(f"pair {i + 1} {name}: {out['speed_x_realtime']:.2f}x, tick->cmd p50 {lat['p50']:.0f} us "
+                      f"p99 {lat['p99']:.0f} us, missed {out['missed_deadlines']}, late "
+                      f"{100 * out['late_tick_fraction']:.2f} %, CPU per step {cpu}", flush=True)
+    med = statistics.median
+    m = {name: (med(r["speed_x_realtime"] for r in rs), med(r["latency_tick_to_cmd_us"]["p99"] for r in rs))
+         for name, rs in res.items()}
+    for name in ("old", "new"):
+        print(f"{name} ({trees[name]}): median {m[name][0]:.2f}x, median p99 {m[name][1]:.0f} us")
+    print(f"new / old: speed x{m['new'][0] / m['old'][0]:.2f}, p99 x{m['new'][1] / m['old'][1]:.2f}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
