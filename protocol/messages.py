@@ -53,7 +53,7 @@ class FormationMode(IntEnum):
 
 @dataclass(frozen=True, slots=True)
 class Tick:
-    """FORMATION_TICK (59000): world clock; measurements of step ``step`` follow."""
+    """FORMATION_TICK (59000): world clock, sent after the measurements of step ``step``."""
 
     MSG_ID: ClassVar[int] = 59000
     step: int
