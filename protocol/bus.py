@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import collections
 import json
+import os
 import logging
 import queue
 import threading
@@ -424,6 +425,9 @@ class Subscription(Channel[T]):
 
 
 
+_WAKE_LEN = 8  # shorter than any MAVLink 2 frame (12 bytes at least)
+
+
 def _wake_key(key: str) -> str:
     """A concrete key matched by ``key`` (its wildcard chunks replaced): where an Inbox's alarm
     puts the session-local empty sample that ends a blocking receive."""
@@ -436,8 +440,11 @@ class Inbox:
     Zenoh keeps the samples in a ``RingChannel`` (``maxlen``; when full the oldest are dropped,
     which the receiver's sequence counters report as lost); :meth:`get`/:meth:`wait` block in
     Zenoh's ``recv()`` (the GIL released, signals still handled). zenoh-python has no receive
-    with a timeout, so a timeout is an alarm: the Bus's alarm thread puts an empty sample on this
-    key with ``Locality.SESSION_LOCAL`` (it never leaves the process) when the deadline passes.
+    with a timeout, so a timeout is an alarm: the Bus's alarm thread puts a wake-up sample on
+    this key with ``Locality.SESSION_LOCAL`` (it never leaves the process) when the deadline
+    passes. The wake-up's payload is an 8-byte random token of this Inbox (no MAVLink frame is
+    that short): anything else, empty samples from elsewhere included, is decoded and, if bad,
+    rejected and counted like any frame.
     The same interface as :class:`Channel` (``get``, ``wait``, ``ready``, ``drain``, ``latest``).
     """
 
@@ -454,6 +461,7 @@ class Inbox:
         self._deadline: float | None = None
         self._closed = False
         self._alarm = alarm
+        self._token = os.urandom(_WAKE_LEN)
         self._h = bus.session.declare_subscriber(key, zenoh.handlers.RingChannel(maxlen))
         self._wake_pub = bus.session.declare_publisher(
             _wake_key(key), allowed_destination=zenoh.Locality.SESSION_LOCAL,
@@ -462,7 +470,8 @@ class Inbox:
 
     # ---- receiving ---------------------------------------------------------------------------
     def _take(self, sample: Any) -> None:
-        if len(sample.payload) == 0:  # the alarm's wake-up (or an empty sample: nothing to decode)
+        p = sample.payload
+        if len(p) == _WAKE_LEN and p.to_bytes() == self._token:  # the alarm's wake-up
             return
         item = self._decode(sample)
         if item is not None:
@@ -546,7 +555,7 @@ class Inbox:
     # ---- alarm and lifecycle -----------------------------------------------------------------
     def _wake(self) -> None:
         try:
-            self._wake_pub.put(b"")
+            self._wake_pub.put(self._token)
         except Exception:  # closing
             pass
 

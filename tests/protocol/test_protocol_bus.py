@@ -362,10 +362,12 @@ def test_inbox_rejects_are_counted_and_skipped(pair) -> None:
     pub = b.publisher(keys.cmd(S, 3))
     _settle(lambda: pub.put(m.UnicycleCommand(0, 3, 0.0, 0.0)), ib)
     b.put_raw(keys.cmd(S, 3), b"\xfdgarbage")
+    b.put_raw(keys.cmd(S, 3), b"")  # empty, and 8 bytes like a wake-up that is not ours
+    b.put_raw(keys.cmd(S, 3), b"12345678")
     pub.put(m.UnicycleCommand(1, 3, 0.1, 0.0))
     rx = ib.get(timeout=5.0)
     assert rx is not None and rx.msg.step == 1
-    assert a.counters()["links"][keys.cmd(S, 3)]["rejected"] == 1
+    assert a.counters()["links"][keys.cmd(S, 3)]["rejected"] == 3
 
 
 def test_inbox_closed_returns_none(pair) -> None:
