@@ -430,7 +430,7 @@ _WAKE_LEN = 8  # shorter than any MAVLink 2 frame (12 bytes at least)
 
 def _wake_key(key: str) -> str:
     """A concrete key matched by ``key`` (its wildcard chunks replaced): where an Inbox's alarm
-    puts the session-local empty sample that ends a blocking receive."""
+    puts the session-local wake-up sample that ends a blocking receive."""
     return "/".join("_wake_" if ("*" in c or "$" in c) else c for c in key.split("/"))
 
 
