@@ -378,10 +378,10 @@ class BearingParticleFilter:
                 raise ValueError(f"valid must have shape ({self.k},), got {mask.shape}")
             # K is small: Python lists beat ndarray & / any / all; a non-finite bearing is never used
             used = [ok and isfinite(b) for ok, b in zip(mask.tolist(), zl)]
-        self._update(zl, used)
+        self.update_lists(zl, used)
 
-    def _update(self, zl: list, used: list) -> None:
-        """update() on validated input: bearings zl (K floats), used (K bools; True only where the
+    def update_lists(self, zl: list, used: list) -> None:
+        """update() on already validated input: bearings zl (K floats), used (K bools; True only where the
         bearing was seen and is finite). LeaderCore calls this directly with Python lists."""
         if not any(used):
             self._apply_pending_noise()

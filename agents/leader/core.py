@@ -161,7 +161,7 @@ class LeaderCore:
             filt.predict(v, w, self.dt_s)
         if z:
             if self._lists_update:
-                filt._update(z, valid)  # the PF's update on already validated lists
+                filt.update_lists(z, valid)  # the PF's update on already validated lists
             else:
                 filt.update(np.array(z, dtype=np.float64), np.array(valid, dtype=bool))
         mean, cov = filt.estimate()

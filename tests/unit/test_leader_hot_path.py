@@ -147,7 +147,7 @@ def test_lists_from_the_core_equal_the_public_update():
             z[1] = np.nan
         a.update(z, valid)
         used = [bool(v) and math.isfinite(x) for v, x in zip(valid, z)]
-        b._update([float(x) if u else 0.0 for x, u in zip(z, used)], used)
+        b.update_lists([float(x) if u else 0.0 for x, u in zip(z, used)], used)
         ma, ca = a.estimate()
         mb, cb = b.estimate()
         assert np.array_equal(ma, mb) and np.array_equal(ca, cb)
