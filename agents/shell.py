@@ -22,7 +22,6 @@ import argparse
 import logging
 import time
 from collections.abc import Callable
-from typing import Any
 
 from protocol import keys
 from protocol.bus import Bus

@@ -9,7 +9,6 @@ import time
 from typing import Callable
 
 import pytest
-import zenoh
 
 from protocol import keys
 from protocol import messages as m
