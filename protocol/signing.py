@@ -140,10 +140,17 @@ class ReplayGuard:
 
     def check(self, stream: tuple[int, int, int], ts: int) -> str | None:
         """Return None and record ``ts`` if acceptable, else the reason (``replay``/``stale_timestamp``)."""
+        recent = self._streams.get(stream)
+        if recent is not None and ts > recent[-1]:
+            # the usual case, a stream's next frame: newer than all it remembers, so neither a
+            # replay nor stale (the receiver's clock only matters for new or out-of-order ones)
+            recent.append(ts)
+            if len(recent) > self.window:
+                del recent[0]
+            return None
         now = self._clock()
         if now > self._local:
             self._local = now
-        recent = self._streams.get(stream)
         if recent is None:
             if ts + STALE_LIMIT_10US < self._local:
                 return "stale_timestamp"
