@@ -349,10 +349,15 @@ class Publisher:
     ``only_if_heard``: while no subscriber matches the key (Zenoh's matching status, kept by a
     listener), ``put`` does nothing and returns None: no encoding, signing or sequence number is
     spent on a frame nobody receives (the world's TRUE_POSE and the robots' estimates in a run
-    without a recorder). Counted in :attr:`unheard`.
+    without a recorder). Counted in :attr:`unheard`. For the first ``heard_grace_s`` seconds after
+    the first ``put``/``wanted`` everything is sent anyway: a subscriber that exists when a run
+    starts may not be in the matching status yet (a client learns of remote subscribers from its
+    router asynchronously; without the grace the first estimates of a launcher run went unlogged).
+    Callers that want to skip building the message ask :meth:`wanted` first.
     """
 
-    def __init__(self, bus: "Bus", key: str, zpub: Any, stats: _LinkStats, only_if_heard: bool = False) -> None:
+    def __init__(self, bus: "Bus", key: str, zpub: Any, stats: _LinkStats, only_if_heard: bool = False,
+                 heard_grace_s: float = 2.0) -> None:
         self._bus = bus
         self.key = key
         self._pub = zpub
@@ -360,6 +365,8 @@ class Publisher:
         self.heard = True
         self.unheard = 0
         self._listener = None
+        self._grace_s = heard_grace_s
+        self._grace_until: float | None = None
         if only_if_heard:
             def on_match(status: Any) -> None:
                 self.heard = bool(status.matching)
@@ -367,10 +374,19 @@ class Publisher:
             self._listener = zpub.declare_matching_listener(zenoh.handlers.Callback(on_match, indirect=False))
             self.heard = bool(zpub.matching_status.matching)
 
+    def wanted(self) -> bool:
+        """True if a put now would be sent (always, unless ``only_if_heard`` and nobody listens)."""
+        if self.heard:
+            return True
+        now = _monotonic()
+        if self._grace_until is None:
+            self._grace_until = now + self._grace_s
+        return now < self._grace_until
+
     def put(self, msg: Message) -> bytes | None:
         """Encode and send ``msg``; returns the frame sent (None if not heard, see above).
         EncodeError on a bad message."""
-        if not self.heard:
+        if not self.heard and not self.wanted():
             self.unheard += 1
             return None
         with self._bus._tx_lock:
@@ -741,6 +757,7 @@ class Bus:
         express: bool = True,
         priority: zenoh.Priority | None = None,
         only_if_heard: bool = False,
+        heard_grace_s: float = 2.0,
     ) -> Publisher:
         """Typed publisher. ``block``: congestion control BLOCK (lockstep loops must not lose
         frames) rather than DROP (realtime). ``express``: send at once, no batching.
@@ -751,7 +768,7 @@ class Bus:
             express=express,
             priority=priority,
         )
-        pub = Publisher(self, key, zpub, self._link(key), only_if_heard)
+        pub = Publisher(self, key, zpub, self._link(key), only_if_heard, heard_grace_s)
         self._closeables.append(pub)
         return pub
 

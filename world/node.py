@@ -223,7 +223,7 @@ class WorldNode:
     def _publish_truth(self, k: int) -> None:
         for rid in self.robot_ids:
             pub = self.pub_truth[rid]
-            if pub.heard:  # else not even the message is built
+            if pub.wanted():  # else not even the message is built
                 p = self.core.pose(rid)
                 pub.put(TruePose(k, rid, float(p[0]), float(p[1]), float(p[2])))
 
@@ -239,7 +239,7 @@ class WorldNode:
                                                          sens.phi_std_rad ** 2, sens.alpha_std_rad ** 2, r.valid))
         self._tick_ns[k] = time.time_ns()
         self._tick_ns.pop(k - 64, None)
-        if self.pub_tick.heard:
+        if self.pub_tick.wanted():
             self.pub_tick.put(Tick(k, obs.time_s, self.sc.clock.dt_s))
         self._publish_truth(k)  # after the robots' inputs: off the step's critical path
 

@@ -87,7 +87,7 @@ def make_node(sc: Scenario, bus: Bus, shell: AgentShell):
             del lead[old]
         v, w = out.command
         shell.pub_cmd.put(UnicycleCommand(k, rid, float(v), float(w)))
-        if shell.pub_est.heard:  # else not even the message is built
+        if shell.pub_est.wanted():  # else not even the message is built
             x = out.s.tolist()
             shell.pub_est.put(RelativeStateEstimate(k, lid, x[0], x[1], x[2], upper6(out.P)))
 

@@ -71,7 +71,7 @@ def make_node(sc: Scenario, bus: Bus, shell: AgentShell):
         out = core.step(k, readings)
         v, w = out.command
         shell.pub_cmd.put(UnicycleCommand(k, rid, float(v), float(w)))
-        if shell.pub_est.heard:  # else not even the message is built
+        if shell.pub_est.wanted():  # else not even the message is built
             m = out.mean.tolist()
             shell.pub_est.put(PoseEstimate(k, m[0], m[1], m[2], upper6(out.cov),
                                            float(out.n_eff), float(max(out.obs_sv, 0.0))))
