@@ -349,15 +349,16 @@ class Publisher:
     ``only_if_heard``: while no subscriber matches the key (Zenoh's matching status, kept by a
     listener), ``put`` does nothing and returns None: no encoding, signing or sequence number is
     spent on a frame nobody receives (the world's TRUE_POSE and the robots' estimates in a run
-    without a recorder). Counted in :attr:`unheard`. For the first ``heard_grace_s`` seconds after
-    the first ``put``/``wanted`` everything is sent anyway: a subscriber that exists when a run
-    starts may not be in the matching status yet (a client learns of remote subscribers from its
-    router asynchronously; without the grace the first estimates of a launcher run went unlogged).
-    Callers that want to skip building the message ask :meth:`wanted` first.
+    without a recorder). Counted in :attr:`unheard`. A listener keeps :attr:`heard`; when it says
+    nobody, :meth:`wanted` asks Zenoh's current matching status (the routing state Zenoh itself
+    delivers by) before skipping: trusting the listener's flag alone lost the leader's first
+    estimate from a launcher log in 1 run of 4 (test_report), with the check in 0 of 16.
+    ``heard_grace_s`` > 0 also sends everything for that long after the first use. Callers that
+    want to skip building the message ask :meth:`wanted` first.
     """
 
     def __init__(self, bus: "Bus", key: str, zpub: Any, stats: _LinkStats, only_if_heard: bool = False,
-                 heard_grace_s: float = 2.0) -> None:
+                 heard_grace_s: float = 0.0) -> None:
         self._bus = bus
         self.key = key
         self._pub = zpub
@@ -378,6 +379,13 @@ class Publisher:
         """True if a put now would be sent (always, unless ``only_if_heard`` and nobody listens)."""
         if self.heard:
             return True
+        # the listener's flag says nobody: ask Zenoh's current state (1 us), which a late or
+        # out-of-order listener event cannot leave stale
+        if self._pub.matching_status.matching:
+            self.heard = True
+            return True
+        if self._grace_s <= 0.0:
+            return False
         now = _monotonic()
         if self._grace_until is None:
             self._grace_until = now + self._grace_s
@@ -757,7 +765,7 @@ class Bus:
         express: bool = True,
         priority: zenoh.Priority | None = None,
         only_if_heard: bool = False,
-        heard_grace_s: float = 2.0,
+        heard_grace_s: float = 0.0,
     ) -> Publisher:
         """Typed publisher. ``block``: congestion control BLOCK (lockstep loops must not lose
         frames) rather than DROP (realtime). ``express``: send at once, no batching.

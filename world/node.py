@@ -75,6 +75,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="how long to wait for every robot to come alive before failing (default 120 s)")
     p.add_argument("--wait-for", type=int, action="append", default=[], metavar="SYSID",
                    help="also wait for this process to be alive before starting (e.g. 251, the recorder)")
+    p.add_argument("--settle", type=float, metavar="S",
+                   help="after everyone is alive, wait this long before step 0 (default 0.5 s as a Zenoh peer, "
+                        "whose peers link to each other by gossip after they are seen; 0 as a client of a router)")
     p.add_argument("--summary", metavar="FILE", help="write the run's clock and link figures to FILE as JSON")
     p.add_argument("--linger", type=float, default=0.5, metavar="S",
                    help="keep serving after the last step so everyone sees STOPPED (default 0.5 s)")
@@ -103,7 +106,8 @@ def effective_scenario(args: argparse.Namespace) -> Scenario:
 
 
 class WorldNode:
-    def __init__(self, sc: Scenario, bus, wait_for: list[int], start_timeout_s: float) -> None:
+    def __init__(self, sc: Scenario, bus, wait_for: list[int], start_timeout_s: float, settle_s: float = 0.0) -> None:
+        self.settle_s = settle_s
         self.sc = sc
         self.bus = bus
         self.core = WorldCore(sc)
@@ -117,9 +121,11 @@ class WorldNode:
         self.cmd_sub = bus.inbox(keys.all_of_topic(s, keys.TOPIC_CMD), maxlen=4096, types=(UnicycleCommand,))
         self.alive_sub = bus.watch_alive(keys.all_alive(s))
         # tick and truth only when someone listens (a recorder, a leader without landmarks, a test):
-        # the robots' clock is their own sensing
-        self.pub_tick = bus.publisher(keys.tick(s), only_if_heard=True)
-        self.pub_truth = {r: bus.publisher(keys.truth(s, r), express=False, only_if_heard=True)
+        # the robots' clock is their own sensing. Always when a recorder is expected (--wait-for
+        # 251, as the launcher says): Zenoh's matching status can lag its first frames.
+        lean = keys.RECORDER_ID not in wait_for
+        self.pub_tick = bus.publisher(keys.tick(s), only_if_heard=lean)
+        self.pub_truth = {r: bus.publisher(keys.truth(s, r), express=False, only_if_heard=lean)
                           for r in self.robot_ids}
         self.pub_bearing = {r.id: bus.publisher(keys.bearing(s, r.id), express=False) for r in sc.robots if r.role == "leader"}
         self.pub_relobs = {r.id: bus.publisher(keys.relobs(s, r.id), express=False) for r in sc.followers}
@@ -252,6 +258,12 @@ class WorldNode:
         log.info("scenario %s: %d robots, %d landmarks, %d steps of %.3f s, clock %s, seed %d",
                  sc.name, len(self.robot_ids), len(sc.landmarks), n, sc.clock.dt_s, sc.clock.mode, sc.seed)
         self.wait_for_everyone()
+        if self.settle_s > 0:
+            # Peers do not route for each other: a robot's frames reach the recorder (or its
+            # follower) only once those two have linked, which gossip does after the world sees
+            # them. Without this, the leader's first command could miss the log (test_report).
+            time.sleep(self.settle_s)
+            self._poll_alive()
         self.mode = FormationMode.OK
         log.info("everyone is alive: starting")
         t_start = time.monotonic()
@@ -317,7 +329,10 @@ def main(argv: list[str] | None = None) -> int:
     key = signing_key(args, sc)
     try:
         with open_bus(args, keys.WORLD_ID, key) as bus:
-            node = WorldNode(sc, bus, args.wait_for, args.start_timeout)
+            settle = args.settle if args.settle is not None else (0.5 if args.mode == "peer" else 0.0)
+            if not settle >= 0:
+                die(f"--settle must be >= 0 s, got {args.settle}")
+            node = WorldNode(sc, bus, args.wait_for, args.start_timeout, settle)
             rc = node.run()
             if args.summary:
                 Path(args.summary).write_text(json.dumps(node.summary, indent=1, default=str))
