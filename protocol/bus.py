@@ -351,8 +351,8 @@ class Publisher:
     spent on a frame nobody receives (the world's TRUE_POSE and the robots' estimates in a run
     without a recorder). Counted in :attr:`unheard`. A listener keeps :attr:`heard`; when it says
     nobody, :meth:`wanted` asks Zenoh's current matching status (the routing state Zenoh itself
-    delivers by) before skipping: trusting the listener's flag alone lost the leader's first
-    estimate from a launcher log in 1 run of 4 (test_report), with the check in 0 of 16.
+    delivers by; at most every 0.1 s) before skipping. (Frames missing at the start of a logged run
+    were Zenoh peers not yet linked to the recorder, which the world's ``--settle`` waits for.)
     ``heard_grace_s`` > 0 also sends everything for that long after the first use. Callers that
     want to skip building the message ask :meth:`wanted` first.
     """
@@ -368,6 +368,7 @@ class Publisher:
         self._listener = None
         self._grace_s = heard_grace_s
         self._grace_until: float | None = None
+        self._checked = -1e18  # when wanted() last asked Zenoh's matching status
         if only_if_heard:
             def on_match(status: Any) -> None:
                 self.heard = bool(status.matching)
@@ -379,14 +380,16 @@ class Publisher:
         """True if a put now would be sent (always, unless ``only_if_heard`` and nobody listens)."""
         if self.heard:
             return True
-        # the listener's flag says nobody: ask Zenoh's current state (1 us), which a late or
-        # out-of-order listener event cannot leave stale
-        if self._pub.matching_status.matching:
-            self.heard = True
-            return True
+        # the listener's flag says nobody: ask Zenoh's current state (a late or out-of-order
+        # listener event cannot leave it stale) at most every 0.1 s, it costs as much as a put
+        now = _monotonic()
+        if now - self._checked >= 0.1:
+            self._checked = now
+            if self._pub.matching_status.matching:
+                self.heard = True
+                return True
         if self._grace_s <= 0.0:
             return False
-        now = _monotonic()
         if self._grace_until is None:
             self._grace_until = now + self._grace_s
         return now < self._grace_until
