@@ -32,6 +32,7 @@ import subprocess
 import sys
 import threading
 import time
+from typing import Callable
 
 import zenoh
 
@@ -199,25 +200,22 @@ def bench_pingpong(rounds: int, warmup: int = 500) -> dict[str, dict[str, float]
                 raw_out.put(payload)
                 return raw_in.get(timeout=2.0) is not None
 
-            fr_in = bus.subscribe(_k("framed-loop/pong"), expected_sender=4)
-            fr_out = bus.publisher(_k("framed-loop/ping"))
-            step = [0]
+            def framed(rx, tx) -> Callable[[], bool]:
+                """One round: send a numbered command, wait for the echo's answer of that number."""
+                step = [0]
 
-            def framed_round() -> bool:
-                step[0] += 1
-                fr_out.put(m.UnicycleCommand(step[0] & 0xFFFFFFFF, 3, 0.1, 0.2))
-                r = fr_in.get(timeout=2.0)
-                return r is not None and r.msg.step == step[0]
+                def round_() -> bool:
+                    step[0] += 1
+                    tx.put(m.UnicycleCommand(step[0] & 0xFFFFFFFF, 3, 0.1, 0.2))
+                    r = rx.get(timeout=2.0)
+                    return r is not None and r.msg.step == step[0]
 
-            fi_in = bus.inbox(_k("framed-inbox/pong"), expected_sender=4)
-            fi_out = bus.publisher(_k("framed-inbox/ping"))
-            istep = [0]
+                return round_
 
-            def inbox_round() -> bool:
-                istep[0] += 1
-                fi_out.put(m.UnicycleCommand(istep[0] & 0xFFFFFFFF, 3, 0.1, 0.2))
-                r = fi_in.get(timeout=2.0)
-                return r is not None and r.msg.step == istep[0]
+            framed_round = framed(bus.subscribe(_k("framed-loop/pong"), expected_sender=4),
+                                  bus.publisher(_k("framed-loop/ping")))
+            inbox_round = framed(bus.inbox(_k("framed-inbox/pong"), expected_sender=4),
+                                 bus.publisher(_k("framed-inbox/ping")))
 
             time.sleep(0.5)
             modes = [("raw-cb", raw_cb_round), ("framed-cb", framed_cb_round), ("raw-loop", raw_loop_round),

@@ -353,12 +353,10 @@ class Publisher:
     nobody, :meth:`wanted` asks Zenoh's current matching status (the routing state Zenoh itself
     delivers by; at most every 0.1 s) before skipping. (Frames missing at the start of a logged run
     were Zenoh peers not yet linked to the recorder, which the world's ``--settle`` waits for.)
-    ``heard_grace_s`` > 0 also sends everything for that long after the first use. Callers that
-    want to skip building the message ask :meth:`wanted` first.
+    Callers that want to skip building the message ask :meth:`wanted` first.
     """
 
-    def __init__(self, bus: "Bus", key: str, zpub: Any, stats: _LinkStats, only_if_heard: bool = False,
-                 heard_grace_s: float = 0.0) -> None:
+    def __init__(self, bus: "Bus", key: str, zpub: Any, stats: _LinkStats, only_if_heard: bool = False) -> None:
         self._bus = bus
         self.key = key
         self._pub = zpub
@@ -366,8 +364,6 @@ class Publisher:
         self.heard = True
         self.unheard = 0
         self._listener = None
-        self._grace_s = heard_grace_s
-        self._grace_until: float | None = None
         self._checked = -1e18  # when wanted() last asked Zenoh's matching status
         if only_if_heard:
             def on_match(status: Any) -> None:
@@ -388,11 +384,7 @@ class Publisher:
             if self._pub.matching_status.matching:
                 self.heard = True
                 return True
-        if self._grace_s <= 0.0:
-            return False
-        if self._grace_until is None:
-            self._grace_until = now + self._grace_s
-        return now < self._grace_until
+        return False
 
     def put(self, msg: Message) -> bytes | None:
         """Encode and send ``msg``; returns the frame sent (None if not heard, see above).
@@ -768,7 +760,6 @@ class Bus:
         express: bool = True,
         priority: zenoh.Priority | None = None,
         only_if_heard: bool = False,
-        heard_grace_s: float = 0.0,
     ) -> Publisher:
         """Typed publisher. ``block``: congestion control BLOCK (lockstep loops must not lose
         frames) rather than DROP (realtime). ``express``: send at once, no batching.
@@ -779,7 +770,7 @@ class Bus:
             express=express,
             priority=priority,
         )
-        pub = Publisher(self, key, zpub, self._link(key), only_if_heard, heard_grace_s)
+        pub = Publisher(self, key, zpub, self._link(key), only_if_heard)
         self._closeables.append(pub)
         return pub
 

@@ -378,8 +378,7 @@ def test_inbox_closed_returns_none(pair) -> None:
 
 def test_publisher_only_if_heard_sends_nothing_unheard(pair) -> None:
     a, b, _ = pair
-    # a is the world: truth is its to send; no grace, to see the skipping at once
-    pub = a.publisher(keys.truth(S, 3), only_if_heard=True, heard_grace_s=0.0)
+    pub = a.publisher(keys.truth(S, 3), only_if_heard=True)  # a is the world: truth is its to send
     time.sleep(0.1)
     assert pub.put(m.TruePose(0, 3, 0.0, 0.0, 0.0)) is None and pub.unheard == 1
     sub = b.subscribe(keys.all_truth(S), maxlen=100)
@@ -391,15 +390,3 @@ def test_publisher_only_if_heard_sends_nothing_unheard(pair) -> None:
     sub.close()
     assert _until(lambda: not pub.heard)
 
-
-def test_publisher_only_if_heard_sends_everything_during_its_grace(pair) -> None:
-    """A subscriber present at the start may not be in the matching status yet: the first
-    heard_grace_s seconds of puts are sent whatever the status says."""
-    a, b, _ = pair
-    pub = a.publisher(keys.truth(S, 4), only_if_heard=True, heard_grace_s=0.3)
-    time.sleep(0.1)
-    assert not pub.heard
-    assert pub.wanted() and pub.put(m.TruePose(0, 4, 0.0, 0.0, 0.0)) is not None  # grace starts here
-    assert pub.put(m.TruePose(1, 4, 0.0, 0.0, 0.0)) is not None and pub.unheard == 0
-    time.sleep(0.35)
-    assert not pub.wanted() and pub.put(m.TruePose(2, 4, 0.0, 0.0, 0.0)) is None and pub.unheard == 1
