@@ -89,7 +89,7 @@ class Recorder:
         self.count: dict[str, int] = {}
         self.rejected: dict[str, dict[str, int]] = {}
         self.alive_events = 0
-        self.sub = bus.subscribe_raw(keys.everything(swarm), maxlen=ring)
+        self.sub = bus.inbox_raw(keys.everything(swarm), maxlen=ring)
         self.alive_sub = bus.watch_alive(keys.all_alive(swarm), maxlen=4096, history=True)
         self._rej_ch = writer.rejected_channel()
         self._stats_ch = writer.stats_channel()

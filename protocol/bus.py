@@ -920,6 +920,24 @@ class Bus:
         self._closeables.append(sub)
         return sub
 
+    def inbox_raw(self, key: str, maxlen: int = 1 << 17) -> "Inbox":
+        """Every sample on ``key`` as a :class:`RawSample`, undecoded, waiting in Zenoh's own ring
+        until the consumer takes it (the recorder: no Python callback thread and no hand-over per
+        sample; ``recv_ns`` is the time the consumer took the sample). A full ring drops the
+        oldest samples, which the consumer's sequence counters show as lost."""
+        if self._alarm is None:
+            self._alarm = _Alarm()
+        stats = self._link(key)
+        time_ns = time.time_ns
+
+        def take(sample: zenoh.Sample) -> RawSample:
+            stats.rx += 1  # only the consumer's thread writes it
+            return RawSample(str(sample.key_expr), sample.payload.to_bytes(), time_ns())
+
+        ib = Inbox(self, key, maxlen, take, self._alarm)  # type: ignore[arg-type]
+        self._closeables.append(ib)
+        return ib
+
     # ----------------------------------------------------------------- liveliness
     def alive(self, key: str) -> AliveToken:
         """Declare a liveliness token (``keys.alive(swarm, sysid)``); withdraw with ``undeclare``."""
