@@ -13,6 +13,7 @@ have benchmarks/bench_processes.py (any revision since the per-thread CPU figure
 from __future__ import annotations
 
 import argparse
+import os
 import importlib.util
 import statistics
 import tempfile
@@ -41,7 +42,14 @@ def main() -> int:
     for name, t in trees.items():
         if not (t / "world").is_dir():
             raise SystemExit(f"error: {name} tree {t} is not a checkout of this repository")
+    user_runtime = os.environ.get("ZENOH_RUNTIME")
     mods = {name: _load(t, name) for name, t in trees.items()}
+    # Importing a tree's protocol.bus sets ZENOH_RUNTIME in this process (since 2026-12-14), which
+    # every child would inherit: let each tree's processes choose their own, as they would alone.
+    import protocol.bus  # noqa: F401  (run_direct imports it; then here, once, before the pop)
+
+    if user_runtime is None:
+        os.environ.pop("ZENOH_RUNTIME", None)
     res: dict[str, list[dict]] = {"old": [], "new": []}
     with tempfile.TemporaryDirectory() as d:
         for i in range(args.pairs):

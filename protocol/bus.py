@@ -17,6 +17,9 @@
 
 Open it with ``with Bus.open(codec, ...) as bus:`` — an unclosed Zenoh session can hang
 the interpreter at exit.
+
+Importing this module sets ``ZENOH_RUNTIME`` (unless the environment already has it) to
+:data:`ZENOH_RUNTIME_DEFAULT`, before Zenoh starts its runtimes: see there why.
 """
 
 from __future__ import annotations
@@ -30,7 +33,19 @@ import threading
 import time
 from typing import Any, Callable, Generic, NamedTuple, Sequence, TypeVar
 
-import zenoh
+ZENOH_RUNTIME_DEFAULT = "(rx: (handover: net), acc: (handover: net), net: (worker_threads: 1))"
+"""Zenoh's runtime layout for this project's processes (RON, read by Zenoh when its runtimes
+start; an explicit ``ZENOH_RUNTIME`` in the environment wins). Zenoh's default reads a link's
+socket on one runtime (``net`` for links this process opened, ``acc`` for links it accepted)
+and hands each batch to another (``rx``, two workers), so every received message wakes two or
+three Rust threads; on this project's 2-core VM a thread wake-up costs 10-30 us. With ``rx``
+and ``acc`` handed over to a single ``net`` worker the thread that is woken by the socket
+also delivers the sample: a received message costs 40 instead of 67 us of CPU, and the
+paper scenario in lockstep runs ~10 % faster (docs/processes.md). ``tx`` stays separate
+(handing it over too was slower: the publisher's thread then waits for the reader)."""
+os.environ.setdefault("ZENOH_RUNTIME", ZENOH_RUNTIME_DEFAULT)
+
+import zenoh  # noqa: E402  (after ZENOH_RUNTIME is set)
 
 from protocol import keys as _keys
 from protocol.errors import DecodeError, ProtocolError
