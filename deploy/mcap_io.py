@@ -35,7 +35,7 @@ import json
 import threading
 import time
 from dataclasses import dataclass, field, fields
-from enum import Enum
+from operator import attrgetter
 from pathlib import Path
 from typing import Any, Iterator
 
@@ -150,22 +150,41 @@ _REJECTED_SCHEMA = json.dumps({
 _STATS_SCHEMA = json.dumps({"title": "formation.recorder_stats", "type": "object"}).encode()
 
 
+def _json_plan(cls: type) -> tuple[Any, tuple[str, ...], tuple[int, ...], tuple[int, ...]]:
+    names = tuple(f.name for f in fields(cls))
+    lay = _mav.LAYOUTS.get(cls)
+    by_name = {f.name: f for f in lay.fields} if lay is not None else {}
+    lists = tuple(i for i, n in enumerate(names) if n in by_name and by_name[n].count)
+    enums = tuple(i for i, n in enumerate(names) if n in by_name and by_name[n].rule == "enum")
+    getter = attrgetter(*names) if len(names) > 1 else (lambda m, _g=attrgetter(names[0]): (_g(m),))
+    return getter, names, lists, enums
+
+
+_JSON_PLANS: dict[type, tuple[Any, tuple[str, ...], tuple[int, ...], tuple[int, ...]]] = {}
+
+
 def message_to_json(msg: Any) -> dict[str, Any]:
-    """Plain dict of a protocol dataclass (enums as ints, tuples as lists)."""
-    out: dict[str, Any] = {}
-    for f in fields(msg):
-        v = getattr(msg, f.name)
-        if isinstance(v, Enum):
-            v = int(v.value)
-        elif isinstance(v, tuple):
-            v = list(v)
-        out[f.name] = v
-    return out
+    """Plain dict of a protocol dataclass (enums as ints, tuples as lists), fields in their order.
+
+    The recorder calls it for every frame, so the field names and which of them are arrays or
+    enums are worked out once per message type (the generated layout says which)."""
+    plan = _JSON_PLANS.get(type(msg))
+    if plan is None:
+        plan = _JSON_PLANS[type(msg)] = _json_plan(type(msg))
+    getter, names, lists, enums = plan
+    values = getter(msg)
+    if not lists and not enums:
+        return dict(zip(names, values))
+    values = list(values)
+    for i in lists:
+        values[i] = list(values[i])
+    for i in enums:
+        values[i] = int(values[i])
+    return dict(zip(names, values))
 
 
 def header_to_json(h: _mav.FrameHeader) -> dict[str, Any]:
-    return {"sysid": h.sysid, "compid": h.compid, "seq": h.seq, "msgid": h.msgid, "signed": h.signed,
-            "link_id": h.link_id, "timestamp_10us": h.timestamp_10us, "length": h.length}
+    return h._asdict()
 
 
 def is_raw_channel(ch: Channel) -> bool:

@@ -46,6 +46,7 @@ from protocol.errors import DecodeError
 from protocol.mavlink import Codec, peek_header
 from protocol.messages import AgentStatus, FormationMode, Heartbeat
 from protocol.scenario import ScenarioError, from_msgpack, load, to_dict
+from protocol.signing import unix_ns_from_10us
 
 log = logging.getLogger("recorder")
 
@@ -80,13 +81,15 @@ class Recorder:
     """
 
     def __init__(self, bus: Bus, writer: mcap_io.LogWriter, swarm: str, *, json_view: bool = True,
-                 ring: int = 1 << 17) -> None:
+                 ring: int = 1 << 17, batch_s: float = 0.002) -> None:
         self.bus = bus
         self.w = writer
         self.swarm = swarm
         self.json_view = json_view
+        self.batch_s = batch_s
         self.codec = Codec(keys.RECORDER_ID, 1, bus.codec.key, accept_unsigned=bus.codec.accept_unsigned)
         self.count: dict[str, int] = {}
+        self._per_key: dict[str, list[Any]] = {}  # key -> [raw channel id, expected sender, view channel id]
         self.rejected: dict[str, dict[str, int]] = {}
         self.alive_events = 0
         self.sub = bus.inbox_raw(keys.everything(swarm), maxlen=ring)
@@ -104,34 +107,47 @@ class Recorder:
         return sum(self.count.values())
 
     def write_sample(self, key: str, payload: bytes, recv_ns: int) -> None:
+        """Log one sample: the raw frame, then its JSON view; a rejected frame also gets a record on
+        ``_recorder/rejected``. The per-key facts (channel ids, legitimate sender) are looked up once."""
+        per = self._per_key.get(key)
+        if per is None:
+            per = self._per_key[key] = [self.w.raw_channel(key), _expected(key), None]
         idx = self.count.get(key, 0)
         self.count[key] = idx + 1
+        try:
+            d = self.codec.decode(payload, per[1], key)
+        except DecodeError as e:
+            self._write_rejected(key, payload, recv_ns, idx, per[0], e)
+            return
+        h = d.header
+        ts = h.timestamp_10us
+        pub_ns = recv_ns if ts is None else unix_ns_from_10us(ts)
+        self.w.add(per[0], payload, recv_ns, pub_ns, idx)
+        if self.json_view:
+            obj = mcap_io.message_to_json(d.msg)
+            obj["_msg"] = mcap_io.MESSAGE_NAME.get(h.msgid, str(h.msgid))
+            obj["_mavlink"] = h._asdict()
+            view = per[2]
+            if view is None:
+                view = per[2] = self.w.view_channel(key, h.msgid if h.msgid in mcap_io.MESSAGE_NAME else None)
+            self.w.add_json(view, obj, recv_ns, pub_ns, idx)
+
+    def _write_rejected(self, key: str, payload: bytes, recv_ns: int, idx: int, raw_cid: int, e: DecodeError) -> None:
         hdr = peek_header(payload)
         pub_ns = recv_ns
         if hdr is not None and hdr.timestamp_10us is not None:
-            pub_ns = mcap_io.signing_ts_to_unix_ns(hdr.timestamp_10us)
-        self.w.add(self.w.raw_channel(key), payload, recv_ns, pub_ns, idx)
-        err: DecodeError | None = None
-        obj: dict[str, Any] | None = None
-        try:
-            d = self.codec.decode(payload, _expected(key), key)
-            if self.json_view:
-                obj = mcap_io.message_to_json(d.msg)
-                obj["_msg"] = mcap_io.MESSAGE_NAME.get(d.header.msgid, str(d.header.msgid))
-                obj["_mavlink"] = mcap_io.header_to_json(d.header)
-        except DecodeError as e:
-            err = e
-            per = self.rejected.setdefault(key, {})
-            per[e.reason] = per.get(e.reason, 0) + 1
-            sysid = hdr.sysid if hdr is not None else None
-            self.w.add_json(self._rej_ch, {"key": key, "index": idx, "reason": e.reason, "detail": e.detail,
-                                           "sysid": sysid}, recv_ns, pub_ns, idx)
-            if self.json_view:
-                obj = {"_msg": mcap_io.MESSAGE_NAME.get(hdr.msgid, "?") if hdr else "?",
-                       "_error": {"reason": e.reason, "detail": e.detail}}
-                if hdr is not None:
-                    obj["_mavlink"] = mcap_io.header_to_json(hdr)
-        if obj is not None:
+            pub_ns = unix_ns_from_10us(hdr.timestamp_10us)
+        self.w.add(raw_cid, payload, recv_ns, pub_ns, idx)
+        per = self.rejected.setdefault(key, {})
+        per[e.reason] = per.get(e.reason, 0) + 1
+        sysid = hdr.sysid if hdr is not None else None
+        self.w.add_json(self._rej_ch, {"key": key, "index": idx, "reason": e.reason, "detail": e.detail,
+                                       "sysid": sysid}, recv_ns, pub_ns, idx)
+        if self.json_view:
+            obj: dict[str, Any] = {"_msg": mcap_io.MESSAGE_NAME.get(hdr.msgid, "?") if hdr else "?",
+                                   "_error": {"reason": e.reason, "detail": e.detail}}
+            if hdr is not None:
+                obj["_mavlink"] = hdr._asdict()
             msgid = hdr.msgid if hdr is not None and hdr.msgid in mcap_io.MESSAGE_NAME else None
             self.w.add_json(self.w.view_channel(key, msgid), obj, recv_ns, pub_ns, idx)
 
@@ -166,6 +182,8 @@ class Recorder:
         if first is not None:
             self.write_sample(first.key, first.payload, first.recv_ns)
             n += 1
+            if self.batch_s > 0:
+                time.sleep(self.batch_s)  # let the rest of the burst queue up: one wake-up for all
         for s in self.sub.drain():
             self.write_sample(s.key, s.payload, s.recv_ns)
             n += 1
@@ -229,6 +247,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="finish the chunk and flush the file this often (default 0.25 s: what a kill can lose)")
     p.add_argument("--chunk-size", type=int, default=mcap_io.DEFAULT_CHUNK_SIZE, metavar="BYTES",
                    help="maximum uncompressed chunk size (default 256 KiB)")
+    p.add_argument("--batch-period", type=float, default=0.002, metavar="S",
+                   help="after a frame wakes the recorder, let this long's frames queue up and take them "
+                        "in one go (default 0.002 s: one wake-up per burst instead of per frame; a frame's "
+                        "log time is when the recorder took it, at most about this much after it arrived)")
     p.add_argument("--no-json", action="store_true", help="do not write the decoded JSON view (raw frames only)")
     p.add_argument("--duration", type=float, metavar="S", help="stop after this many seconds")
     p.add_argument("--stop-when-world-stops", action="store_true",
@@ -272,7 +294,7 @@ def _run(args: argparse.Namespace) -> int:
         if local_sc is not None:
             writer.add_metadata("scenario", scenario_metadata(local_sc, f"file:{args.scenario}"))
         with open_bus(args, keys.RECORDER_ID, key) as bus:
-            rec = Recorder(bus, writer, swarm, json_view=not args.no_json)
+            rec = Recorder(bus, writer, swarm, json_view=not args.no_json, batch_s=args.batch_period)
             world_status = bus.subscribe(keys.status(swarm, keys.WORLD_ID), maxlen=16)
             fetched: list[bytes] = []
             stop_fetch = threading.Event()
