@@ -3,7 +3,8 @@
     python -m deploy.launch [--scenario NAME|FILE] [--out DIR] [--duration S] [--seed N] [--clock MODE]
 
 On one machine nothing else is needed: the launcher starts a Zenoh router (a Python process), the
-recorder, the world and every robot as separate processes (clients of the router), shows the
+recorder, the world and every robot as separate processes (Zenoh peers that the router introduces
+and that then link directly; ``--zenoh-mode client`` for a star through the router), shows the
 world's progress, and at the end writes to DIR:
 
     bus.mcap        every frame the bus carried (plus decoded JSON views, liveliness, status)
@@ -103,8 +104,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--duration", type=float, metavar="S", help="override the scenario's duration (s)")
     p.add_argument("--seed", type=int, help="override the scenario's seed")
     p.add_argument("--clock", choices=("lockstep", "realtime"), help="override the scenario's clock mode")
-    p.add_argument("--zenoh-mode", choices=("client", "peer"), default="client",
-                   help="robots as clients of the router (star, default) or peers (direct links)")
+    p.add_argument("--zenoh-mode", choices=("client", "peer"), default="peer",
+                   help="world, robots and recorder as Zenoh peers that link to each other directly (default; "
+                        "the router only introduces them), or as clients of the router (a star: every frame "
+                        "crosses the router, as between hosts that only reach each other through routers; "
+                        "lockstep ~15%% slower here)")
     p.add_argument("--recorder-nice", type=int, default=None, metavar="N",
                    help="run the recorder N nice levels lower. Default: 10 with the realtime clock (the machine "
                         "idles between ticks, so the recorder still keeps up within a few ms, and the robots get "
@@ -182,7 +186,7 @@ class Launcher:
                                               "--exit-with-parent", "--log-level", self.args.log_level],
                                    L / "router.log"))
         self.children.append(Child("recorder", [self.py, "-m", "deploy.record", "--out", str(self.out / "bus.mcap"),
-                                                "--swarm", self.sc.bus.swarm] + self._bus_args("client"),
+                                                "--swarm", self.sc.bus.swarm] + self._bus_args(mode),
                                    L / "recorder.log", nice=self._recorder_nice()))
         self.children.append(Child("world", self._world_argv(), L / "world.log"))
         for r in self.sc.robots:
