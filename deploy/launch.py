@@ -110,12 +110,13 @@ def build_parser() -> argparse.ArgumentParser:
                         "crosses the router, as between hosts that only reach each other through routers; "
                         "lockstep ~15%% slower here)")
     p.add_argument("--recorder-nice", type=int, default=None, metavar="N",
-                   help="run the recorder N nice levels lower. Default: 10 with the realtime clock (the machine "
-                        "idles between ticks, so the recorder still keeps up within a few ms, and the robots get "
-                        "the cores right after each tick: tick->command p99 2.4 -> 1.8-2.1 ms on 2 cores), 0 in "
-                        "lockstep, where a lower priority makes it ~8%% faster but lets the recorder fall behind, "
-                        "so that one killed mid-run loses its backlog, not only the last flush period, and a backlog "
-                        "past its 131,072-frame ring is dropped (counted)")
+                   help="run the recorder N nice levels lower, so that a robot or the world that wakes always "
+                        "gets a core first; the recorder's frames wait in Zenoh's ring (131,072 frames; an "
+                        "overflow shows as lost frames) until a core is idle. Default: 19 in lockstep "
+                        "(paper scenario 5.6-5.8 -> 7.1x; the recorder then lags the run by 50 ms median, "
+                        "0.3 s at p99, which a killed recorder loses on top of its last flush period; an 80 s "
+                        "run lost nothing), 10 with the realtime clock (the machine idles between ticks: "
+                        "tick->command p99 2.4 -> 1.8-2.1 ms on 2 cores)")
     p.add_argument("--no-signing", action="store_true", help="unsigned frames (debugging only)")
     p.add_argument("--no-report", action="store_true", help="skip the report at the end")
     p.add_argument("--timeout", type=float, metavar="S", help="wall-clock limit for the run (default: generous)")
@@ -177,7 +178,7 @@ class Launcher:
     def _recorder_nice(self) -> int:
         if self.args.recorder_nice is not None:
             return max(0, self.args.recorder_nice)
-        return 10 if self.sc.clock.mode == "realtime" else 0
+        return 10 if self.sc.clock.mode == "realtime" else 19
 
     def plan(self) -> None:
         mode = self.args.zenoh_mode
