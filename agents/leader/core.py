@@ -136,6 +136,16 @@ class LeaderCore:
     def waypoint_index(self) -> int:
         return self._wp_index
 
+    def planned_command(self, step: int) -> tuple[float, float] | None:
+        """The command of step k if it is known before the step's bearings: in profile mode the
+        velocity profile at k dt (exactly what :meth:`step` returns for k), in waypoints mode None
+        (the command then depends on the step's estimate). A process publishes it first, so its
+        world and its followers need not wait for the particle filter."""
+        if self.scenario.leader.mode != "profile":
+            return None
+        c0, c1 = self.scenario.leader_input(step * self.dt_s)
+        return (float(c0), float(c1))
+
     def step(self, step: int, bearings: Sequence[tuple[int, float, bool]]) -> LeaderOutput:
         """Run step k: predict (k > 0) with the previous own command, update, command, index."""
         if step != self._next_step:
@@ -167,8 +177,7 @@ class LeaderCore:
         mean, cov = filt.estimate()
         lead = self.scenario.leader
         if lead.mode == "profile":
-            c0, c1 = self.scenario.leader_input(step * self.dt_s)
-            cmd = (float(c0), float(c1))
+            cmd = self.planned_command(step)
         else:
             cmd, self._wp_index = waypoint_command(
                 mean, lead.waypoints, self._wp_index, lead.waypoint_speed_mps, lead.waypoint_radius_m,

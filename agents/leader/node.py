@@ -7,7 +7,9 @@ LANDMARK_BEARINGs of step k have arrived (the world sends one per landmark every
 invalid when the landmark is not seen); a leader in a scenario without landmarks starts step k on
 FORMATION_TICK k instead. It runs LeaderCore (PF predict with its own last command, update, then
 the scenario's velocity profile or waypoint tracking on the estimate) and publishes
-UNICYCLE_COMMAND k (read by the world and by its followers) and POSE_ESTIMATE k. A step whose
+UNICYCLE_COMMAND k (read by the world and by its followers) and POSE_ESTIMATE k. With the velocity
+profile the command of step k is known before the filter runs, so it goes out first: the world,
+waiting for every robot's command, need not wait for the particle filter as well. A step whose
 bearings are incomplete (a frame lost in realtime) when a later one is complete is stepped
 through without measurements.
 """
@@ -68,9 +70,13 @@ def make_node(sc: Scenario, bus: Bus, shell: AgentShell):
         for old in [j for j in pending if j <= k]:
             del pending[old]
         complete[:] = [j for j in complete if j > k]
+        planned = core.planned_command(k)  # profile mode: known before the filter runs
+        if planned is not None:
+            shell.pub_cmd.put(UnicycleCommand(k, rid, planned[0], planned[1]))
         out = core.step(k, readings)
-        v, w = out.command
-        shell.pub_cmd.put(UnicycleCommand(k, rid, float(v), float(w)))
+        if planned is None:
+            v, w = out.command
+            shell.pub_cmd.put(UnicycleCommand(k, rid, float(v), float(w)))
         if shell.pub_est.wanted():  # else not even the message is built
             m = out.mean.tolist()
             shell.pub_est.put(PoseEstimate(k, m[0], m[1], m[2], upper6(out.cov),

@@ -44,6 +44,27 @@ def test_profile_mode_outputs_and_commands():
     assert np.hypot(*(outs[-1].mean[:2] - truth[-1, :2])) < 0.5
 
 
+def test_planned_command_is_the_steps_command_in_profile_mode_only():
+    # The process publishes planned_command(k) before the filter runs: it must be step(k)'s command
+    # exactly (bit for bit), and absent in waypoints mode, where the command needs the estimate.
+    sc = load("paper_2lm")
+    lid = sc.leader_robot.id
+    world = WorldCore(sc)
+    core = LeaderCore(sc, lid, sc.rng("agent", lid))
+    for k in range(400):  # the first 4 s in closed loop; the segment edges below
+        planned = core.planned_command(k)
+        out = core.step(k, _bearings(world, lid))
+        assert planned == out.command and all(type(c) is float for c in planned)
+        world.advance({lid: out.command})
+    for t_s in (8.995, 9.0, 11.995, 12.0, 15.99):  # segment edges of Eq. 37
+        k = round(t_s / sc.clock.dt_s)
+        assert LeaderCore(sc, lid, sc.rng("agent", lid)).planned_command(k) == tuple(
+            float(c) for c in sc.leader_input(k * sc.clock.dt_s))
+    wsc = sc.replace(leader=LeaderSpec(mode="waypoints", waypoints=((1.0, 0.0),), waypoint_speed_mps=0.4,
+                                       waypoint_radius_m=0.2, waypoint_gain=1.5))
+    assert LeaderCore(wsc, lid, wsc.rng("agent", lid)).planned_command(0) is None
+
+
 def test_step_semantics_predict_with_own_previous_command():
     # With K = 0 the filter only predicts; after step 1 it has moved by exactly u_0 dt (noise aside).
     sc = load("paper_0lm").replace(pf=dataclasses.replace(load("paper_0lm").pf, process_std=(0.0, 0.0, 0.0)))
