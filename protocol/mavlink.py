@@ -94,6 +94,7 @@ _NONNEG = "nonneg"
 _POS = "pos"
 _BOOL = "bool"
 _ENUM = "enum"
+_COUNT = "count"  # number of used entries of the message's arrays: <= their length
 
 # extra value constraints on top of "float fields are finite, ints fit their wire type"
 _CONSTRAINTS: dict[type, dict[str, str]] = {
@@ -102,6 +103,7 @@ _CONSTRAINTS: dict[type, dict[str, str]] = {
     m.RelativeObservation: {"variance_phi_rad2": _NONNEG, "variance_alpha_rad2": _NONNEG, "valid": _BOOL},
     m.PoseEstimate: {"n_eff": _NONNEG, "observability_sv": _NONNEG},
     m.AgentStatus: {"mode": _ENUM},
+    m.TruePoses: {"count": _COUNT},
 }
 _COV_DIAG = (0, 3, 5)  # xx, yy, tt in the upper-triangle layout
 
@@ -150,11 +152,15 @@ class _Layout:
         types = dict(zip(gen.fieldnames, gen.fieldtypes))
         rules = _CONSTRAINTS.get(cls, {})
         out = []
+        arrays = [n for n in gen.array_lengths if n]
         for i, name in enumerate(gen.ordered_fieldnames):
             t = types[name]
             kind = "f64" if t == "double" else "f32" if t == "float" else "int"
             lo, hi = _INT_RANGES.get(t, (0, 0))
-            out.append(_Field(name, kind, gen.array_lengths[i], lo, hi, rules.get(name)))
+            rule = rules.get(name)
+            if rule == _COUNT:
+                hi = min(hi, *arrays)
+            out.append(_Field(name, kind, gen.array_lengths[i], lo, hi, rule))
         self.fields = tuple(out)
         self.nflat = sum(max(1, f.count) for f in out)
         # dataclass positional order -> index into self.fields
@@ -185,6 +191,7 @@ _GEN_CLASSES = {
     m.RelativeStateEstimate: _Gen(_GEN_LAYOUTS["RELATIVE_STATE_ESTIMATE"]),
     m.AgentStatus: _Gen(_GEN_LAYOUTS["AGENT_STATUS"]),
     m.TruePose: _Gen(_GEN_LAYOUTS["TRUE_POSE"]),
+    m.TruePoses: _Gen(_GEN_LAYOUTS["TRUE_POSES"]),
     m.Heartbeat: _Gen(_GEN_LAYOUTS["HEARTBEAT"]),
 }
 LAYOUTS: dict[type, _Layout] = {cls: _Layout(cls, gen) for cls, gen in _GEN_CLASSES.items()}
@@ -220,6 +227,14 @@ def _flatten(lay: _Layout, msg: Any) -> list:
                 raise EncodeError(f"{name}.{f.name}: expected a sequence of {f.count} numbers, got {type(v).__name__}") from None
             if len(seq) != f.count:
                 raise EncodeError(f"{name}.{f.name}: expected {f.count} values, got {len(seq)}")
+            if f.kind == "int":
+                for j, x in enumerate(seq):
+                    if isinstance(x, bool) or not isinstance(x, int):
+                        raise EncodeError(f"{name}.{f.name}[{j}] must be an int (got {type(x).__name__} {x!r})")
+                    if not f.lo <= x <= f.hi:
+                        raise EncodeError(f"{name}.{f.name}[{j}]={x} out of range {f.lo}..{f.hi}")
+                    vals.append(int(x))
+                continue
             for j, x in enumerate(seq):
                 try:
                     x = float(x)
@@ -240,6 +255,8 @@ def _flatten(lay: _Layout, msg: Any) -> list:
             elif isinstance(v, bool) or not isinstance(v, int):
                 raise EncodeError(f"{name}.{f.name} must be an int (got {type(v).__name__} {v!r})")
             if not f.lo <= v <= f.hi:
+                if f.rule == _COUNT:
+                    raise EncodeError(f"{name}.{f.name}={v} out of range {f.lo}..{f.hi} (the arrays hold {f.hi} entries)")
                 raise EncodeError(f"{name}.{f.name}={v} out of range {f.lo}..{f.hi}")
             if f.rule == _ENUM:
                 try:
@@ -272,6 +289,9 @@ def _unflatten(lay: _Layout, flat: tuple) -> Any:
         if f.count:
             arr = flat[i : i + f.count]
             i += f.count
+            if f.kind == "int":  # in range by its wire type
+                wire.append(tuple(arr))
+                continue
             for j, x in enumerate(arr):
                 bad = _bad_float(x, f.kind)
                 if bad:
@@ -292,6 +312,8 @@ def _unflatten(lay: _Layout, flat: tuple) -> Any:
                     v = m.FormationMode(v)
                 except ValueError:
                     raise DecodeError("bad_value", f"{name}.{f.name}={v} is not a FORMATION_MODE") from None
+            elif f.rule == _COUNT and v > f.hi:
+                raise DecodeError("bad_value", f"{name}.{f.name}={v} out of range {f.lo}..{f.hi} (the arrays hold {f.hi} entries)")
         else:
             bad = _bad_float(v, f.kind)
             if bad:
@@ -330,7 +352,13 @@ def _gen_fast(lay: _Layout) -> None:
             get_lines.append("        return _pack(*_flatten(lay, msg))")
             get_lines.append(f"    {', '.join(names)}, = f_{f.name}")
             for j, n in enumerate(names):
-                enc_conds.append(f"_type({n}) is float and -_F32_MAX <= {n} <= _F32_MAX")
+                if f.kind == "int":  # in range by its wire type on decode
+                    enc_conds.append(f"_type({n}) is int and {f.lo} <= {n} <= {f.hi}")
+                    continue
+                if f.kind == "f32":
+                    enc_conds.append(f"_type({n}) is float and -_F32_MAX <= {n} <= _F32_MAX")
+                else:
+                    enc_conds.append(f"_type({n}) is float and -_INF < {n} < _INF")
                 dec_conds.append(f"isfinite({n})")
                 if f.name == "covariance" and j in _COV_DIAG:
                     enc_conds.append(f"{n} >= 0.0")
@@ -351,6 +379,8 @@ def _gen_fast(lay: _Layout) -> None:
                 ctor_expr[f.name] = f"_MODES[{n}]"
             else:
                 enc_conds.append(f"_type({n}) is int and {f.lo} <= {n} <= {f.hi}")
+                if f.rule == _COUNT:
+                    dec_conds.append(f"{n} <= {f.hi}")
                 ctor_expr[f.name] = n
         else:
             if f.kind == "f32":

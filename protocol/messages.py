@@ -18,7 +18,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from enum import IntEnum
-from typing import ClassVar, Union
+from typing import ClassVar, Iterable, Union
 
 # MAVLink constants used here (values from common.xml/minimal.xml; a test checks them
 # against the generated dialect so this module needs no pymavlink import).
@@ -39,6 +39,12 @@ MAV_MODE_FLAG_CUSTOM_MODE_ENABLED = 1
 MAVLINK_VERSION = 3
 
 Covariance6 = tuple[float, float, float, float, float, float]
+TRUE_POSES_MAX = 10
+"""Entries of one TRUE_POSES frame (the arrays' length; 255 bytes of payload, the MAVLink 2 maximum)."""
+Ids10 = tuple[int, int, int, int, int, int, int, int, int, int]
+Floats10 = tuple[float, float, float, float, float, float, float, float, float, float]
+PoseEntry = tuple[int, float, float, float]
+"""(robot_id, x_m, y_m, theta_rad) of one robot."""
 
 
 class FormationMode(IntEnum):
@@ -157,7 +163,10 @@ class AgentStatus:
 
 @dataclass(frozen=True, slots=True)
 class TruePose:
-    """TRUE_POSE (59007): ground truth from the world, for logging/evaluation only."""
+    """TRUE_POSE (59007): ground truth of one robot, for logging/evaluation only.
+
+    The world now sends :class:`TruePoses` (up to 10 robots a frame); kept so older logs still read.
+    """
 
     MSG_ID: ClassVar[int] = 59007
     step: int
@@ -165,6 +174,48 @@ class TruePose:
     x_m: float
     y_m: float
     theta_rad: float
+
+
+@dataclass(frozen=True, slots=True)
+class TruePoses:
+    """TRUE_POSES (59008): ground truth of up to 10 robots in one frame, for logging/evaluation only.
+
+    Entries ``0..count-1`` of the arrays are used (robot ``robot_id[i]`` at ``x_m[i]``,
+    ``y_m[i]``, ``theta_rad[i]``); the others are 0. The world sends one per group of up to 10
+    robots per step, on the truth key of the group's first robot. Build with :meth:`of`, read
+    with :meth:`entries`.
+    """
+
+    MSG_ID: ClassVar[int] = 59008
+    MAX_ENTRIES: ClassVar[int] = TRUE_POSES_MAX
+    step: int
+    count: int
+    robot_id: Ids10
+    x_m: Floats10
+    y_m: Floats10
+    theta_rad: Floats10
+
+    @classmethod
+    def of(cls, step: int, entries: Iterable[PoseEntry]) -> "TruePoses":
+        """The message of ``entries`` = (robot_id, x_m, y_m, theta_rad) rows, at most 10, padded with zeros."""
+        rows = list(entries)
+        n = len(rows)
+        if n > TRUE_POSES_MAX:
+            raise ValueError(f"TRUE_POSES.count: at most {TRUE_POSES_MAX} entries (got {n})")
+        pad = TRUE_POSES_MAX - n
+        return cls(
+            step,
+            n,
+            tuple([r[0] for r in rows] + [0] * pad),  # type: ignore[arg-type]
+            tuple([r[1] for r in rows] + [0.0] * pad),  # type: ignore[arg-type]
+            tuple([r[2] for r in rows] + [0.0] * pad),  # type: ignore[arg-type]
+            tuple([r[3] for r in rows] + [0.0] * pad),  # type: ignore[arg-type]
+        )
+
+    def entries(self) -> list[PoseEntry]:
+        """The used entries as (robot_id, x_m, y_m, theta_rad) rows."""
+        n = self.count
+        return list(zip(self.robot_id[:n], self.x_m[:n], self.y_m[:n], self.theta_rad[:n]))
 
 
 @dataclass(frozen=True, slots=True)
@@ -202,6 +253,7 @@ Message = Union[
     RelativeStateEstimate,
     AgentStatus,
     TruePose,
+    TruePoses,
     Heartbeat,
 ]
 
@@ -214,6 +266,7 @@ ALL_MESSAGES: tuple[type, ...] = (
     RelativeStateEstimate,
     AgentStatus,
     TruePose,
+    TruePoses,
     Heartbeat,
 )
 
@@ -247,8 +300,10 @@ def json_schema(cls: type) -> dict:
             props[f.name] = {"type": "integer"}
         elif t is float:
             props[f.name] = {"type": "number"}
-        else:  # Covariance6
-            props[f.name] = {"type": "array", "items": {"type": "number"}, "minItems": 6, "maxItems": 6}
+        else:  # fixed-length tuple: Covariance6, Ids10, Floats10
+            args = typing.get_args(t)
+            item = {"type": "integer"} if args[0] is int else {"type": "number"}
+            props[f.name] = {"type": "array", "items": item, "minItems": len(args), "maxItems": len(args)}
     return {
         "$schema": "https://json-schema.org/draft/2020-12/schema",
         "title": cls.__name__,

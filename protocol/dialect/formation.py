@@ -6340,6 +6340,7 @@ MAVLINK_MSG_ID_POSE_ESTIMATE = 59004
 MAVLINK_MSG_ID_RELATIVE_STATE_ESTIMATE = 59005
 MAVLINK_MSG_ID_AGENT_STATUS = 59006
 MAVLINK_MSG_ID_TRUE_POSE = 59007
+MAVLINK_MSG_ID_TRUE_POSES = 59008
 MAVLINK_MSG_ID_SYS_STATUS = 1
 MAVLINK_MSG_ID_SYSTEM_TIME = 2
 MAVLINK_MSG_ID_PING = 4
@@ -6901,6 +6902,53 @@ class MAVLink_true_pose_message(MAVLink_message):
 # Define name on the class for backwards compatibility (it is now msgname).
 # Done with setattr to hide the class variable from mypy.
 setattr(MAVLink_true_pose_message, "name", mavlink_msg_deprecated_name_property())
+
+
+class MAVLink_true_poses_message(MAVLink_message):
+    """
+    Ground-truth poses of up to 10 robots from the world in one frame
+    (one frame per group of 10 robots per step, on the truth key of
+    the group's first robot). Replaces one TRUE_POSE per robot;
+    entries 0..count-1 are used, the others are 0. For logging and
+    evaluation only; never read by an agent.
+    """
+
+    id = MAVLINK_MSG_ID_TRUE_POSES
+    msgname = "TRUE_POSES"
+    fieldnames = ["step", "count", "robot_id", "x_m", "y_m", "theta_rad"]
+    ordered_fieldnames = ["x_m", "y_m", "theta_rad", "step", "count", "robot_id"]
+    fieldtypes = ["uint32_t", "uint8_t", "uint8_t", "double", "double", "double"]
+    fielddisplays_by_name: Dict[str, str] = {}
+    fieldenums_by_name: Dict[str, str] = {}
+    fieldunits_by_name: Dict[str, str] = {"x_m": "m", "y_m": "m", "theta_rad": "rad"}
+    native_format = bytearray(b"<dddIBB")
+    orders = [3, 4, 5, 0, 1, 2]
+    lengths = [10, 10, 10, 1, 1, 10]
+    array_lengths = [10, 10, 10, 0, 0, 10]
+    crc_extra = 21
+    unpacker = struct.Struct("<10d10d10dIB10B")
+    instance_field = None
+    instance_offset = -1
+
+    def __init__(self, step: int, count: int, robot_id: Sequence[int], x_m: Sequence[float], y_m: Sequence[float], theta_rad: Sequence[float]):
+        MAVLink_message.__init__(self, MAVLink_true_poses_message.id, MAVLink_true_poses_message.msgname)
+        self._fieldnames = MAVLink_true_poses_message.fieldnames
+        self._instance_field = MAVLink_true_poses_message.instance_field
+        self._instance_offset = MAVLink_true_poses_message.instance_offset
+        self.step = step
+        self.count = count
+        self.robot_id = robot_id
+        self.x_m = x_m
+        self.y_m = y_m
+        self.theta_rad = theta_rad
+
+    def pack(self, mav: "MAVLink", force_mavlink1: bool = False) -> bytes:
+        return self._pack(mav, self.crc_extra, self.unpacker.pack(self.x_m[0], self.x_m[1], self.x_m[2], self.x_m[3], self.x_m[4], self.x_m[5], self.x_m[6], self.x_m[7], self.x_m[8], self.x_m[9], self.y_m[0], self.y_m[1], self.y_m[2], self.y_m[3], self.y_m[4], self.y_m[5], self.y_m[6], self.y_m[7], self.y_m[8], self.y_m[9], self.theta_rad[0], self.theta_rad[1], self.theta_rad[2], self.theta_rad[3], self.theta_rad[4], self.theta_rad[5], self.theta_rad[6], self.theta_rad[7], self.theta_rad[8], self.theta_rad[9], self.step, self.count, self.robot_id[0], self.robot_id[1], self.robot_id[2], self.robot_id[3], self.robot_id[4], self.robot_id[5], self.robot_id[6], self.robot_id[7], self.robot_id[8], self.robot_id[9]), force_mavlink1=force_mavlink1)
+
+
+# Define name on the class for backwards compatibility (it is now msgname).
+# Done with setattr to hide the class variable from mypy.
+setattr(MAVLink_true_poses_message, "name", mavlink_msg_deprecated_name_property())
 
 
 class MAVLink_sys_status_message(MAVLink_message):
@@ -16984,6 +17032,7 @@ mavlink_map: Dict[int, Type[MAVLink_message]] = {
     MAVLINK_MSG_ID_RELATIVE_STATE_ESTIMATE: MAVLink_relative_state_estimate_message,
     MAVLINK_MSG_ID_AGENT_STATUS: MAVLink_agent_status_message,
     MAVLINK_MSG_ID_TRUE_POSE: MAVLink_true_pose_message,
+    MAVLINK_MSG_ID_TRUE_POSES: MAVLink_true_poses_message,
     MAVLINK_MSG_ID_SYS_STATUS: MAVLink_sys_status_message,
     MAVLINK_MSG_ID_SYSTEM_TIME: MAVLink_system_time_message,
     MAVLINK_MSG_ID_PING: MAVLink_ping_message,
@@ -17829,6 +17878,42 @@ class MAVLink(object):
 
         """
         self.send(self.true_pose_encode(step, robot_id, x_m, y_m, theta_rad), force_mavlink1=force_mavlink1)
+
+    def true_poses_encode(self, step: int, count: int, robot_id: Sequence[int], x_m: Sequence[float], y_m: Sequence[float], theta_rad: Sequence[float]) -> MAVLink_true_poses_message:
+        """
+        Ground-truth poses of up to 10 robots from the world in one frame (one
+        frame per group of 10 robots per step, on the truth key of the
+        group's first robot). Replaces one TRUE_POSE per robot;
+        entries 0..count-1 are used, the others are 0. For logging and
+        evaluation only; never read by an agent.
+
+        step                      : Simulation step index k. (type:uint32_t)
+        count                     : Number of used entries (0..10). (type:uint8_t)
+        robot_id                  : System id of the robot of each entry. (type:uint8_t)
+        x_m                       : True x of each entry, metres. [m] (type:double)
+        y_m                       : True y of each entry, metres. [m] (type:double)
+        theta_rad                 : True heading of each entry, radians. [rad] (type:double)
+
+        """
+        return MAVLink_true_poses_message(step, count, robot_id, x_m, y_m, theta_rad)
+
+    def true_poses_send(self, step: int, count: int, robot_id: Sequence[int], x_m: Sequence[float], y_m: Sequence[float], theta_rad: Sequence[float], force_mavlink1: bool = False) -> None:
+        """
+        Ground-truth poses of up to 10 robots from the world in one frame (one
+        frame per group of 10 robots per step, on the truth key of the
+        group's first robot). Replaces one TRUE_POSE per robot;
+        entries 0..count-1 are used, the others are 0. For logging and
+        evaluation only; never read by an agent.
+
+        step                      : Simulation step index k. (type:uint32_t)
+        count                     : Number of used entries (0..10). (type:uint8_t)
+        robot_id                  : System id of the robot of each entry. (type:uint8_t)
+        x_m                       : True x of each entry, metres. [m] (type:double)
+        y_m                       : True y of each entry, metres. [m] (type:double)
+        theta_rad                 : True heading of each entry, radians. [rad] (type:double)
+
+        """
+        self.send(self.true_poses_encode(step, count, robot_id, x_m, y_m, theta_rad), force_mavlink1=force_mavlink1)
 
     def sys_status_encode(self, onboard_control_sensors_present: int, onboard_control_sensors_enabled: int, onboard_control_sensors_health: int, load: int, voltage_battery: int, current_battery: int, battery_remaining: int, drop_rate_comm: int, errors_comm: int, errors_count1: int, errors_count2: int, errors_count3: int, errors_count4: int, onboard_control_sensors_present_extended: int = 0, onboard_control_sensors_enabled_extended: int = 0, onboard_control_sensors_health_extended: int = 0) -> MAVLink_sys_status_message:
         """

@@ -101,5 +101,14 @@
       <field type="double" name="y_m" units="m">True y, metres.</field>
       <field type="double" name="theta_rad" units="rad">True heading, radians.</field>
     </message>
+    <message id="59008" name="TRUE_POSES">
+      <description>Ground-truth poses of up to 10 robots from the world in one frame (one frame per group of 10 robots per step, on the truth key of the group's first robot). Replaces one TRUE_POSE per robot; entries 0..count-1 are used, the others are 0. For logging and evaluation only; never read by an agent.</description>
+      <field type="uint32_t" name="step">Simulation step index k.</field>
+      <field type="uint8_t" name="count">Number of used entries (0..10).</field>
+      <field type="uint8_t[10]" name="robot_id">System id of the robot of each entry.</field>
+      <field type="double[10]" name="x_m" units="m">True x of each entry, metres.</field>
+      <field type="double[10]" name="y_m" units="m">True y of each entry, metres.</field>
+      <field type="double[10]" name="theta_rad" units="rad">True heading of each entry, radians.</field>
+    </message>
   </messages>
 </mavlink>

@@ -30,7 +30,7 @@ LAYOUTS = HERE / "layouts.py"
 # The messages the codec handles, by MAVLink name (protocol/messages.py has the typed classes).
 CODEC_MESSAGES = (
     "FORMATION_TICK", "LANDMARK_BEARING", "RELATIVE_OBSERVATION", "UNICYCLE_COMMAND", "POSE_ESTIMATE",
-    "RELATIVE_STATE_ESTIMATE", "AGENT_STATUS", "TRUE_POSE", "HEARTBEAT",
+    "RELATIVE_STATE_ESTIMATE", "AGENT_STATUS", "TRUE_POSE", "TRUE_POSES", "HEARTBEAT",
 )
 
 

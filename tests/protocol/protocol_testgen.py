@@ -49,6 +49,9 @@ def random_message(rng: np.random.Generator, cls: type | None = None) -> m.Messa
         return m.AgentStatus(m.FormationMode(int(rng.integers(0, 5))), _u32(rng), _u32(rng), _u32(rng), _u32(rng), _u32(rng), _u32(rng))
     if cls is m.TruePose:
         return m.TruePose(_u32(rng), _u8(rng), _f(rng), _f(rng), _f(rng, 3))
+    if cls is m.TruePoses:
+        n = int(rng.integers(0, m.TRUE_POSES_MAX + 1))
+        return m.TruePoses.of(_u32(rng), [(_u8(rng), _f(rng), _f(rng), _f(rng, 3)) for _ in range(n)])
     if cls is m.Heartbeat:
         return m.Heartbeat(_u8(rng), _u8(rng), _u8(rng), _u32(rng), _u8(rng), _u8(rng))
     raise TypeError(cls)

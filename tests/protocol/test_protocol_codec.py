@@ -56,6 +56,48 @@ def test_doubles_are_bit_identical() -> None:
         assert struct.pack("<d", out.w_radps) == struct.pack("<d", -float(v))
 
 
+@pytest.mark.parametrize("n", [1, 4, 10])
+def test_true_poses_round_trip_bit_identical(n: int) -> None:
+    rng = np.random.default_rng(100 + n)
+    special = [0.0, -0.0, 5e-324, -1.7976931348623157e308, math.pi, 1 / 3]
+    tx, rx = _pair()
+    for _ in range(20):
+        vals = [float(v) for v in rng.normal(0.0, 1e3, 3 * n)]
+        vals[: len(special)] = special[: 3 * n]
+        rows = [(int(rng.integers(1, 250)), vals[3 * i], vals[3 * i + 1], vals[3 * i + 2]) for i in range(n)]
+        msg = m.TruePoses.of(int(rng.integers(0, 2**32)), rows)
+        frame = tx.encode(msg, "truth")
+        assert len(frame) <= 10 + 255 + 2 + 13
+        out = rx.decode(frame, expected_sender=3, channel="truth").msg
+        assert out == msg and type(out) is m.TruePoses and out.count == n
+        got = out.entries()
+        assert [r[0] for r in got] == [r[0] for r in rows]
+        for a, b in zip(got, rows):  # bit for bit, -0.0 and denormals included
+            assert struct.pack("<3d", *a[1:]) == struct.pack("<3d", *b[1:])
+
+
+def test_true_poses_payload_is_the_mavlink2_maximum() -> None:
+    from protocol.mavlink import LAYOUTS
+
+    lay = LAYOUTS[m.TruePoses]
+    assert lay.wire_len == 255 and lay.struct.format == "<10d10d10dIB10B"
+    full = m.TruePoses.of(1, [(i + 1, 1.0, 2.0, 3.0) for i in range(10)])
+    assert Codec(3, 1, None).encode(full)[1] == 255  # nothing to trim: payload length byte at its max
+
+
+def test_true_poses_count_above_10_is_rejected_on_decode() -> None:
+    """A frame claiming 11 entries (packed by pymavlink, so our encoder's check is bypassed)."""
+    _, rx = _pair()
+    ok = _pymav_frame(lambda mav: mav.true_poses_encode(1, 10, list(range(1, 11)), [0.5] * 10, [0.0] * 10, [0.0] * 10))
+    assert rx.decode(ok).msg.count == 10
+    forged = _pymav_frame(lambda mav: mav.true_poses_encode(2, 11, list(range(1, 11)), [0.5] * 10, [0.0] * 10,
+                                                              [0.0] * 10))
+    with pytest.raises(DecodeError) as e:
+        rx.decode(forged)
+    assert e.value.reason == "bad_value" and "TRUE_POSES.count=11" in str(e.value)
+    assert rx.rejected["bad_value"] == 1
+
+
 def test_all_zero_message_is_trimmed_and_restored() -> None:
     tx, rx = _pair()
     msg = m.UnicycleCommand(0, 0, 0.0, 0.0)
@@ -83,6 +125,13 @@ def test_all_zero_message_is_trimmed_and_restored() -> None:
         (m.PoseEstimate(1, 0, 0, 0, (1, 0, 0, -1, 0, 1), 1, 1), "POSE_ESTIMATE.covariance[3] is a variance"),
         (m.PoseEstimate(1, 0, 0, 0, (1, 0, float("nan"), 1, 0, 1), 1, 1), "POSE_ESTIMATE.covariance[2] is NaN"),
         (m.AgentStatus(9, 0, 0, 0, 0, 0, 0), "AGENT_STATUS.mode=9 is not a FORMATION_MODE"),
+        (m.TruePoses(1, 11, (1,) * 10, (0.0,) * 10, (0.0,) * 10, (0.0,) * 10), "TRUE_POSES.count=11 out of range 0..10"),
+        (m.TruePoses(1, 2, (1, 256) + (0,) * 8, (0.0,) * 10, (0.0,) * 10, (0.0,) * 10),
+         "TRUE_POSES.robot_id[1]=256 out of range"),
+        (m.TruePoses(1, 1, (1.0,) + (0,) * 9, (0.0,) * 10, (0.0,) * 10, (0.0,) * 10), "TRUE_POSES.robot_id[0] must be an int"),
+        (m.TruePoses(1, 1, (1,) * 10, (0.0,) * 9, (0.0,) * 10, (0.0,) * 10), "TRUE_POSES.x_m: expected 10 values, got 9"),
+        (m.TruePoses(1, 1, (1,) * 10, (0.0,) * 10, (0.0, math.inf) + (0.0,) * 8, (0.0,) * 10),
+         "TRUE_POSES.y_m[1] is infinite"),
     ],
 )
 def test_encode_validates_and_names_the_field(msg, field) -> None:

@@ -20,14 +20,14 @@ def test_generation_is_wire_protocol_2() -> None:
 
 def test_project_ids_in_reserved_range_and_match_dataclasses() -> None:
     ours = {k: v for k, v in d.mavlink_map.items() if 59000 <= k <= 59099}
-    assert sorted(ours) == list(range(59000, 59008))
+    assert sorted(ours) == list(range(59000, 59009))
     for cls in m.ALL_MESSAGES:
         assert cls.MSG_ID in d.mavlink_map, cls
     # no project message outside the range
     names = {v.msgname for v in ours.values()}
     assert names == {
         "FORMATION_TICK", "LANDMARK_BEARING", "RELATIVE_OBSERVATION", "UNICYCLE_COMMAND",
-        "POSE_ESTIMATE", "RELATIVE_STATE_ESTIMATE", "AGENT_STATUS", "TRUE_POSE",
+        "POSE_ESTIMATE", "RELATIVE_STATE_ESTIMATE", "AGENT_STATUS", "TRUE_POSE", "TRUE_POSES",
     }
 
 

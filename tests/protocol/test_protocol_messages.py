@@ -29,7 +29,10 @@ def test_frozen_slots_and_json(cls) -> None:
         elif t == "integer":
             assert isinstance(v, int) and not isinstance(v, bool)
         elif t == "array":
-            assert len(v) == 6
+            p = schema["properties"][k]
+            assert len(v) == p["minItems"] == p["maxItems"]
+            want = int if p["items"]["type"] == "integer" else float
+            assert all(type(x) is want for x in v), (k, v)
 
 
 def test_heartbeat_conventions() -> None:
@@ -38,3 +41,20 @@ def test_heartbeat_conventions() -> None:
     g = m.Heartbeat.ground()
     assert g.type == m.MAV_TYPE_GCS
     assert m.Heartbeat.ground(onboard=True).type == m.MAV_TYPE_ONBOARD_CONTROLLER
+
+
+def test_true_poses_helpers_round_trip() -> None:
+    rng = np.random.default_rng(21)
+    for n in (0, 1, 4, 10):
+        rows = [(int(rng.integers(1, 250)), float(rng.normal()), float(rng.normal()), float(rng.normal()))
+                for _ in range(n)]
+        msg = m.TruePoses.of(17, rows)
+        assert msg.step == 17 and msg.count == n
+        assert msg.entries() == rows
+        for arr in (msg.robot_id, msg.x_m, msg.y_m, msg.theta_rad):
+            assert type(arr) is tuple and len(arr) == m.TRUE_POSES_MAX == m.TruePoses.MAX_ENTRIES
+            assert all(x == 0 for x in arr[n:])  # unused entries are 0
+        assert all(type(x) is int for x in msg.robot_id)
+        assert all(type(x) is float for arr in (msg.x_m, msg.y_m, msg.theta_rad) for x in arr)
+    with pytest.raises(ValueError, match="TRUE_POSES.count"):
+        m.TruePoses.of(0, [(i, 0.0, 0.0, 0.0) for i in range(1, 12)])
