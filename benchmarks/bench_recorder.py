@@ -5,9 +5,11 @@
 
 Traffic: the generator of tests/integration/_busproc.py (a separate process, signed frames, each
 signed by the system that would send it) publishes what a 16-robot run at 100 steps/s carries:
-per step 16 TRUE_POSE + 2 LANDMARK_BEARING + 15 RELATIVE_OBSERVATION + 1 FORMATION_TICK
-+ 16 UNICYCLE_COMMAND + 16 estimates = 66 frames, i.e. 6600 frames/s. The recorder (a separate
-process, peer, listening on 127.0.0.1) verifies, decodes and writes each (raw + JSON view).
+per step 2 TRUE_POSES (robots 1-10 and 11-16) + 2 LANDMARK_BEARING + 15 RELATIVE_OBSERVATION
++ 1 FORMATION_TICK + 16 UNICYCLE_COMMAND + 16 estimates = 52 frames, i.e. 5200 frames/s. (With
+one TRUE_POSE per robot, before TRUE_POSES, it was 66 frames per step, 6600 frames/s: figures
+measured before that change are of that traffic.) The recorder (a separate process, peer,
+listening on 127.0.0.1) verifies, decodes and writes each (raw + JSON view).
 
 Reported per configuration (medians over the repetitions):
 - drops: frames sent minus frames in the log (per key counts compared), and the recorder's own

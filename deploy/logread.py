@@ -8,7 +8,9 @@ bus's health (counts, losses, rejects, latency, liveliness) from the recorder's 
 
 Sources (only frames the recorder accepted; rejected ones are listed on ``_recorder/rejected``):
 
-- poses[k]            TRUE_POSE (step k, robot_id) on ``truth/<id>``; k = n is the final state
+- poses[k]            TRUE_POSES step k (every used entry) on the ``truth/<id>`` keys (one frame
+                      per group of up to 10 robots); TRUE_POSE (step k, robot_id) on
+                      ``truth/<robot_id>`` in logs written before TRUE_POSES; k = n is the final state
 - commands[k]         UNICYCLE_COMMAND step k on ``<id>/cmd`` (sent by robot id)
 - leader_mean/cov/..  POSE_ESTIMATE step k on the leader's ``estimate`` (covariance, n_eff and
                       observability_sv are float32 on the wire, so they match the in-process
@@ -157,12 +159,20 @@ def run_from_log(log: LogData, scenario: Scenario | None = None) -> RunResult:
     ids = tuple(sorted(r.id for r in sc.robots))
     col = {rid: i for i, rid in enumerate(ids)}
     truth: dict[tuple[int, int], tuple[float, float, float]] = {}
-    for rid in ids:
-        for f in log.frames.get(keys.truth(s, rid), ()):
-            if isinstance(f.msg, m.TruePose) and f.msg.robot_id == rid:
-                truth[(f.msg.step, rid)] = (f.msg.x_m, f.msg.y_m, f.msg.theta_rad)
+    for key, frames in log.of_kind(keys.SEG_TRUTH).items():
+        kp = keys.parse(key)
+        if kp.swarm != s:
+            continue
+        for f in frames:
+            t = f.msg
+            if isinstance(t, m.TruePoses):
+                for rid, x, y, th in t.entries():
+                    if rid in col:
+                        truth[(t.step, rid)] = (x, y, th)
+            elif isinstance(t, m.TruePose) and t.robot_id == kp.sysid and t.robot_id in col:  # an older log
+                truth[(t.step, t.robot_id)] = (t.x_m, t.y_m, t.theta_rad)
     if not truth:
-        raise LogError(f"{log.path}: no TRUE_POSE frames for swarm {s!r}")
+        raise LogError(f"{log.path}: no TRUE_POSES (or TRUE_POSE) frames for swarm {s!r}")
     n_full = sc.n_steps
     last = max(k for k, _ in truth)
     n = n_full if last >= n_full else last  # a cut log: the last step with a truth is the final state

@@ -14,12 +14,14 @@ key                                    payload             published by (sender)
 ``swarm/<s>/<id>/estimate``            POSE_/REL_STATE_E.  robot <id>                recorder
 ``swarm/<s>/<id>/status``              AGENT_STATUS        robot <id>                launcher, rec.
 ``swarm/<s>/<id>/heartbeat``           HEARTBEAT           every process <id>        everyone
-``swarm/<s>/truth/<id>``               TRUE_POSE           world (250)               recorder/report
+``swarm/<s>/truth/<id>``               TRUE_POSES (**)     world (250)               recorder/report
 ``swarm/<s>/alive/<id>``               liveliness token    process <id>              launcher, world
 ``swarm/<s>/scenario``                 queryable (msgpack) world / launcher          agents at start
 =====================================  ==================  ========================  ===============
 
 (*) a leader without landmarks; every other robot starts a step on its own sensing.
+(**) one frame per step per group of up to 10 robots (scenario order), on the key of the
+group's first robot; logs written before TRUE_POSES have one TRUE_POSE per robot on its own key.
 
 Wildcards: :func:`everything` (``swarm/<s>/**``, the recorder), :func:`all_alive`,
 :func:`all_truth`, :func:`all_of_topic` (e.g. every robot's ``cmd``).
@@ -120,7 +122,8 @@ def heartbeat(swarm: str, sysid: int) -> str:
 
 
 def truth(swarm: str, robot_id: int) -> str:
-    """TRUE_POSE of robot ``robot_id``: ``swarm/<s>/truth/<id>`` (recorder/report only)."""
+    """Truth key ``swarm/<s>/truth/<id>`` (recorder/report only): TRUE_POSES of the group of up to
+    10 robots whose first robot is ``robot_id`` (TRUE_POSE of that one robot in older logs)."""
     return f"{prefix(swarm)}/{SEG_TRUTH}/{_robot(robot_id)}"
 
 
@@ -145,7 +148,7 @@ def all_alive(swarm: str) -> str:
 
 
 def all_truth(swarm: str) -> str:
-    """Every TRUE_POSE key: ``swarm/<s>/truth/*``."""
+    """Every truth key (TRUE_POSES, or TRUE_POSE in older logs): ``swarm/<s>/truth/*``."""
     return f"{prefix(swarm)}/{SEG_TRUTH}/*"
 
 

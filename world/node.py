@@ -4,8 +4,9 @@
 
 Each step k it publishes, in this order: LANDMARK_BEARING per landmark to the leader (every
 landmark, flagged invalid when unseen), RELATIVE_OBSERVATION to each follower (every step, flagged
-invalid when the leader is unseen), FORMATION_TICK k, then TRUE_POSE per robot (truth keys, read only
-by the recorder and the report). A robot's step starts when its own sensing of the step has arrived;
+invalid when the leader is unseen), FORMATION_TICK k, then the truth: one TRUE_POSES per group of up
+to 10 robots (scenario order) on the truth key of the group's first robot, read only by the recorder
+and the report. A robot's step starts when its own sensing of the step has arrived;
 tick and truth are sent only while someone subscribes to them. Then it collects every live robot's
 UNICYCLE_COMMAND for step k:
 
@@ -47,7 +48,8 @@ from protocol.messages import (
     LandmarkBearing,
     RelativeObservation,
     Tick,
-    TruePose,
+    TRUE_POSES_MAX,
+    TruePoses,
     UnicycleCommand,
 )
 from protocol.scenario import Scenario, to_msgpack
@@ -125,8 +127,11 @@ class WorldNode:
         # 251, as the launcher says): Zenoh's matching status can lag its first frames.
         lean = keys.RECORDER_ID not in wait_for
         self.pub_tick = bus.publisher(keys.tick(s), only_if_heard=lean)
-        self.pub_truth = {r: bus.publisher(keys.truth(s, r), express=False, only_if_heard=lean)
-                          for r in self.robot_ids}
+        # truth: one TRUE_POSES frame per group of up to 10 robots (scenario order), on the key of
+        # the group's first robot
+        order = [r.id for r in sc.robots]
+        groups = [tuple(order[i:i + TRUE_POSES_MAX]) for i in range(0, len(order), TRUE_POSES_MAX)]
+        self.pub_truth = [(g, bus.publisher(keys.truth(s, g[0]), express=False, only_if_heard=lean)) for g in groups]
         self.pub_bearing = {r.id: bus.publisher(keys.bearing(s, r.id), express=False) for r in sc.robots if r.role == "leader"}
         self.pub_relobs = {r.id: bus.publisher(keys.relobs(s, r.id), express=False) for r in sc.followers}
         self.pub_status = bus.publisher(keys.status(s, keys.WORLD_ID))
@@ -227,11 +232,14 @@ class WorldNode:
 
     # ---- publishing ----------------------------------------------------------------------------
     def _publish_truth(self, k: int) -> None:
-        for rid in self.robot_ids:
-            pub = self.pub_truth[rid]
+        pose = self.core.pose
+        for group, pub in self.pub_truth:
             if pub.wanted():  # else not even the message is built
-                p = self.core.pose(rid)
-                pub.put(TruePose(k, rid, float(p[0]), float(p[1]), float(p[2])))
+                rows = []
+                for rid in group:
+                    p = pose(rid)
+                    rows.append((rid, float(p[0]), float(p[1]), float(p[2])))
+                pub.put(TruePoses.of(k, rows))
 
     def _publish_step(self, k: int) -> None:
         obs = self.core.observe()

@@ -35,7 +35,8 @@ from protocol.messages import (  # noqa: E402
     RelativeObservation,
     RelativeStateEstimate,
     Tick,
-    TruePose,
+    TRUE_POSES_MAX,
+    TruePoses,
     UnicycleCommand,
 )
 from protocol.signing import generate_key, load_key, save_key  # noqa: E402
@@ -118,8 +119,10 @@ def step_messages(k: int, robots: int, landmarks: int) -> list[tuple[int, str, o
     s = _SWARM
     out: list[tuple[int, str, object]] = []
     ids = list(range(1, robots + 1))
-    for r in ids:
-        out.append((keys.WORLD_ID, keys.truth(s, r), TruePose(k, r, 0.01 * k + r, -0.5 * r, 0.001 * k)))
+    for g in range(0, robots, TRUE_POSES_MAX):  # one TRUE_POSES per group of up to 10 robots, as the world
+        group = ids[g : g + TRUE_POSES_MAX]
+        out.append((keys.WORLD_ID, keys.truth(s, group[0]),
+                    TruePoses.of(k, [(r, 0.01 * k + r, -0.5 * r, 0.001 * k) for r in group])))
     for j in range(landmarks):
         out.append((keys.WORLD_ID, keys.bearing(s, 1), LandmarkBearing(k, 1, j + 1, 0.1 * j + 1e-4 * k, 0.0025, True)))
     for r in ids[1:]:

@@ -13,7 +13,7 @@ import numpy as np
 from protocol import keys
 from protocol.bus import Bus, make_config
 from protocol.mavlink import Codec
-from protocol.messages import TruePose
+from protocol.messages import TruePose, TruePoses
 from _busproc import Procs as _BaseProcs  # noqa: E402  (same folder, on sys.path under pytest)
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -41,7 +41,7 @@ class Procs(_BaseProcs):
 
 
 class TruthTap:
-    """A test's own Zenoh session that collects the world's TRUE_POSE frames."""
+    """A test's own Zenoh session that collects the world's truth frames (TRUE_POSES; TRUE_POSE too)."""
 
     def __init__(self, procs: Procs, swarm: str = "formation", listen: bool = False) -> None:
         from protocol.signing import load_key
@@ -50,13 +50,17 @@ class TruthTap:
         cfg = make_config(mode="peer", listen=[procs.endpoint] if listen else None,
                           connect=[] if listen else [procs.endpoint])
         self.bus = Bus.open(codec, cfg)
-        self.sub = self.bus.subscribe(keys.all_truth(swarm), maxlen=1_000_000, types=(TruePose,))
+        self.sub = self.bus.subscribe(keys.all_truth(swarm), maxlen=1_000_000, types=(TruePoses, TruePose))
         self.poses: dict[tuple[int, int], tuple[float, float, float]] = {}
 
     def collect(self) -> None:
         for rx in self.sub.drain():
             m = rx.msg
-            self.poses[(m.step, m.robot_id)] = (m.x_m, m.y_m, m.theta_rad)
+            if isinstance(m, TruePoses):
+                for rid, x, y, th in m.entries():
+                    self.poses[(m.step, rid)] = (x, y, th)
+            else:
+                self.poses[(m.step, m.robot_id)] = (m.x_m, m.y_m, m.theta_rad)
 
     def array(self, ids: tuple[int, ...], n_steps: int) -> np.ndarray:
         self.collect()

@@ -58,7 +58,7 @@ def test_lockstep_processes_match_in_process_bit_for_bit(tmp_path, world_first, 
     """no-landmarks: the leader has no bearings to start its steps on and uses the world's tick."""
     sc, procs, codes, truth = _run_processes(tmp_path, world_first, name=name)
     assert all(c == 0 for c in codes.values()), f"exit codes {codes}\n{procs.logs()}"
-    assert not np.isnan(truth).any(), "some TRUE_POSE frames never arrived"
+    assert not np.isnan(truth).any(), "some TRUE_POSES frames never arrived"
     ref = run_in_process(sc)
     assert np.array_equal(truth, ref.poses), (
         f"max difference {np.nanmax(np.abs(truth - ref.poses))}: multi-process lockstep is not bit-identical"

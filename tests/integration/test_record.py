@@ -72,7 +72,9 @@ def test_log_holds_every_frame_the_bus_carried(procs: Procs, tmp_path: Path) -> 
     assert log.complete
     generated = {k: v for k, v in log.raw_counts.items() if not k.endswith(("/heartbeat", "/status"))}
     assert generated == sent["counts"], "per-key frame counts in the log differ from what was sent"
-    assert sum(sent["counts"].values()) == 300 * (4 + 2 + 3 + 1 + 4 + 4) + 7 + 4 - 3
+    # per step: 1 TRUE_POSES (4 robots), 2 bearings, 3 relobs, 1 tick, 4 cmd, 4 estimates
+    assert sum(sent["counts"].values()) == 300 * (1 + 2 + 3 + 1 + 4 + 4) + 7 + 4 - 3
+    assert sent["counts"][keys.truth(SWARM, 1)] == 300 and keys.truth(SWARM, 2) not in sent["counts"]
     # the recorder's own heartbeat/status are on the bus too, hence in the log
     assert log.raw_counts.get(keys.heartbeat(SWARM, keys.RECORDER_ID), 0) >= 1
 

@@ -19,7 +19,7 @@ from deploy.logread import load_log
 from deploy.replay import resign_frame
 from protocol import keys
 from protocol.mavlink import Codec
-from protocol.messages import Tick, TruePose, UnicycleCommand
+from protocol.messages import Tick, TruePoses, UnicycleCommand
 from protocol.signing import now_10us
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -49,8 +49,7 @@ def _synthetic_log(path: Path, key: bytes, n_steps: int = 150, age_s: float = 0.
     frames: list[tuple[int, str, bytes]] = []
     for k in range(n_steps):
         t_ns += int(rng.uniform(2e6, 18e6))  # 2..18 ms between steps
-        step = [(world, keys.truth(SWARM, 1), TruePose(k, 1, 0.1 * k, 0.0, 0.0)),
-                (world, keys.truth(SWARM, 2), TruePose(k, 2, 0.1 * k, -0.4, 0.0)),
+        step = [(world, keys.truth(SWARM, 1), TruePoses.of(k, [(1, 0.1 * k, 0.0, 0.0), (2, 0.1 * k, -0.4, 0.0)])),
                 (world, keys.tick(SWARM), Tick(k, 0.01 * k, 0.01)),
                 (r1, keys.cmd(SWARM, 1), UnicycleCommand(k, 1, 0.4, 0.0)),
                 (r2, keys.cmd(SWARM, 2), UnicycleCommand(k, 2, 0.41, 0.01))]

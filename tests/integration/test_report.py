@@ -37,7 +37,9 @@ from protocol.messages import (
     RelativeObservation,
     RelativeStateEstimate,
     Tick,
+    TRUE_POSES_MAX,
     TruePose,
+    TruePoses,
     UnicycleCommand,
 )
 from protocol.scenario import load
@@ -71,8 +73,11 @@ def _upper6(c: np.ndarray) -> tuple[float, ...]:
     return tuple(float(c[i, j]) for i, j in ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2)))
 
 
-def _log_from_run(run: RunResult, path: Path, key: bytes) -> None:
-    """Write `run` as the recorder would have recorded the world's and robots' frames."""
+def _log_from_run(run: RunResult, path: Path, key: bytes, truth_per_robot: bool = False) -> None:
+    """Write `run` as the recorder would have recorded the world's and robots' frames.
+
+    ``truth_per_robot``: the truth as logs written before TRUE_POSES hold it (one TRUE_POSE per
+    robot on its own key) instead of one TRUE_POSES per group of up to 10 robots, as the world sends."""
     sc = run.scenario
     s = sc.bus.swarm
     world = Codec(keys.WORLD_ID, 1, key)
@@ -89,10 +94,17 @@ def _log_from_run(run: RunResult, path: Path, key: bytes) -> None:
             w.add(w.raw_channel(k), codec.encode(msg, k), t, t)
 
         n = len(run.t_s)
+        order = [r.id for r in sc.robots]
+        groups = [order[i:i + TRUE_POSES_MAX] for i in range(0, len(order), TRUE_POSES_MAX)]
         for k in range(n + 1):
-            for i, rid in enumerate(run.ids):
-                p = run.poses[k, i]
-                put(world, keys.truth(s, rid), TruePose(k, rid, float(p[0]), float(p[1]), float(p[2])))
+            if truth_per_robot:
+                for i, rid in enumerate(run.ids):
+                    p = run.poses[k, i]
+                    put(world, keys.truth(s, rid), TruePose(k, rid, float(p[0]), float(p[1]), float(p[2])))
+            else:
+                for g in groups:
+                    rows = [(rid, *map(float, run.poses[k, run.ids.index(rid)])) for rid in g]
+                    put(world, keys.truth(s, g[0]), TruePoses.of(k, rows))
             if k == n:
                 break
             if k % 10 == 0:
@@ -147,6 +159,26 @@ def test_log_reader_rebuilds_an_in_process_run_exactly(tmp_path: Path) -> None:
     np.testing.assert_array_equal(run.poses[: n - 5], ref.poses[: n - 5])
     mc = make_report(cut, tmp_path / "rep_cut")
     assert mc["log"]["complete"] is False and mc["bus"]["ticks"] < sc.n_steps
+
+
+@pytest.mark.parametrize("scenario,truth_per_robot", [("paper_2lm", True), ("echelon_16", False)])
+def test_log_reader_reads_old_true_pose_logs_and_groups_of_ten(tmp_path: Path, scenario: str,
+                                                               truth_per_robot: bool) -> None:
+    """Logs written before TRUE_POSES (one TRUE_POSE per robot) still read; with 16 robots the truth
+    is two TRUE_POSES frames per step (robots 1-10 on truth/1, 11-16 on truth/11)."""
+    sc = load(scenario)
+    sc = sc.replace(clock=dataclasses.replace(sc.clock, duration_s=0.3))
+    ref = run_in_process(sc)
+    path = tmp_path / "synthetic.mcap"
+    _log_from_run(ref, path, bytes(range(32)), truth_per_robot=truth_per_robot)
+    log = load_log(path)
+    truth_keys = sorted(log.of_kind(keys.SEG_TRUTH))
+    if truth_per_robot:
+        assert truth_keys == sorted(keys.truth(sc.bus.swarm, r.id) for r in sc.robots)
+    else:
+        assert truth_keys == sorted(keys.truth(sc.bus.swarm, r) for r in (1, 11))
+    assert all(len(v) == sc.n_steps + 1 for v in log.of_kind(keys.SEG_TRUTH).values())
+    _same(load_run(path), ref)
 
 
 @pytest.mark.slow
