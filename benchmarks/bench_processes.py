@@ -5,14 +5,18 @@
 Prints, as medians over --reps runs (each configuration run in turn, interleaved, in one session):
 - lockstep speed of the paper scenario (simulated seconds per wall second), for
     a) world + 4 robots as Zenoh peers (direct links), no recorder;
-    b) the full launcher: router, recorder, world, 4 robots as clients of the router (a star);
-    c) the full launcher with peers;
-- realtime (Tc = 10 ms, 4 robots), direct peers and the launcher: tick-to-command latency p50/p99
-  (send time of the command minus that of the tick) and the fraction of late ticks;
+    b) the full launcher with --zenoh-mode client: router, recorder, world, 4 robots as clients of
+       the router (a star: every frame crosses the router);
+    c) the full launcher as it runs by default: the same processes as Zenoh peers (the router
+       only introduces them), the recorder 19 nice levels lower;
+  and, for the launcher, the wall time of the whole command (start-up, stepping, the recorder
+  catching up and finishing the log, shut-down; --no-report);
+- realtime (Tc = 10 ms, 4 robots), direct peers and the launcher (default, peers): tick-to-command
+  latency p50/p99 (send time of the command minus that of the tick) and the fraction of late ticks;
 - CPU per simulation step of every process, split by thread (main thread, other Python threads,
   Zenoh's runtime threads), for the direct-peer and realtime runs;
 - resident memory per process (max RSS sampled every 0.5 s).
-Figures come from the world's own --summary JSON; the launcher's wall time includes start-up.
+Speed and latency come from the world's own --summary JSON (its stepping only).
 """
 
 from __future__ import annotations
@@ -120,10 +124,26 @@ def run_direct(tmp: Path, duration: float, clock: str) -> dict:
 
 def run_launcher(tmp: Path, duration: float, mode: str, rep: int, clock: str = "lockstep") -> dict:
     out = tmp / f"launch-{mode}-{clock}-{rep}"
+    t0 = time.monotonic()
     subprocess.run([PY, "-m", "deploy.launch", "--duration", str(duration), "--out", str(out), "--quiet",
                     "--no-report", "--zenoh-mode", mode, "--clock", clock, "--log-level", "WARNING"],
                    cwd=ROOT, check=True)
-    return json.loads((out / "world_summary.json").read_text())
+    res = json.loads((out / "world_summary.json").read_text())
+    res["launch_wall_s"] = time.monotonic() - t0
+    return res
+
+
+def machine_speed_us() -> float:
+    """A fixed pure-Python workload (median of 30 runs, us): how fast this shared machine is right
+    now. Other tenants' load moves it by tens of per cent; compare figures only next to it."""
+    times = []
+    for _ in range(30):
+        t0 = time.perf_counter()
+        acc = 0.0
+        for i in range(20000):
+            acc += (i % 7) * 0.5
+        times.append((time.perf_counter() - t0) * 1e6)
+    return statistics.median(times)
 
 
 def main() -> int:
@@ -135,21 +155,26 @@ def main() -> int:
                                   "launch_realtime": []}
     with tempfile.TemporaryDirectory() as d:
         tmp = Path(d)
+        speed_probe: list[float] = []
         for rep in range(args.reps):
+            speed_probe.append(machine_speed_us())
             res["direct_peers"].append(run_direct(tmp, args.duration, "lockstep"))
             res["launch_client"].append(run_launcher(tmp, args.duration, "client", rep))
             res["launch_peer"].append(run_launcher(tmp, args.duration, "peer", rep))
             res["realtime"].append(run_direct(tmp, args.duration, "realtime"))
-            res["launch_realtime"].append(run_launcher(tmp, args.duration, "client", rep, "realtime"))
+            res["launch_realtime"].append(run_launcher(tmp, args.duration, "peer", rep, "realtime"))
             print(f"rep {rep + 1}/{args.reps} done", file=sys.stderr)
     med = statistics.median
-    print(f"load average at the end: {psutil.getloadavg()}")
+    print(f"load average at the end: {psutil.getloadavg()}; machine speed probe (fixed Python loop, lower = "
+          f"faster) {', '.join(f'{x:.0f}' for x in speed_probe)} us")
     print("lockstep, paper scenario, 4 robots (sim s / wall s, median of %d):" % args.reps)
     for k in ("direct_peers", "launch_client", "launch_peer"):
         sp = [r["speed_x_realtime"] for r in res[k]]
         lat = [r["latency_tick_to_cmd_us"]["p50"] for r in res[k]]
+        whole = [r["launch_wall_s"] for r in res[k] if "launch_wall_s" in r]
         print(f"  {k:14s} {med(sp):5.2f}x  (runs {', '.join(f'{s:.2f}' for s in sp)}); "
-              f"tick->cmd p50 {med(lat):.0f} us; missed {sum(r['missed_deadlines'] for r in res[k])}")
+              f"tick->cmd p50 {med(lat):.0f} us; missed {sum(r['missed_deadlines'] for r in res[k])}"
+              + (f"; whole command {med(whole):.1f} s wall for {args.duration:g} s simulated" if whole else ""))
     rt = res["realtime"]
     print("realtime, Tc = 10 ms, 4 robots (tick->cmd: send time of command k minus that of tick k):")
     for k in ("realtime", "launch_realtime"):
