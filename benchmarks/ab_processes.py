@@ -16,6 +16,7 @@ import argparse
 import os
 import importlib.util
 import statistics
+import sys
 import tempfile
 from pathlib import Path
 
@@ -28,6 +29,15 @@ def _load(tree: Path, tag: str):
     spec.loader.exec_module(mod)
     mod.ROOT = tree  # its processes start from that tree
     return mod
+
+
+def _probe() -> float:
+    """The machine speed probe of benchmarks/bench_processes.py (a fixed Python loop, us; lower =
+    faster), taken before each run: this shared VM's speed moves by tens of per cent within minutes."""
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from bench_processes import machine_speed_us
+
+    return machine_speed_us()
 
 
 def main() -> int:
@@ -54,11 +64,13 @@ def main() -> int:
     with tempfile.TemporaryDirectory() as d:
         for i in range(args.pairs):
             for name in ("old", "new"):
+                probe = _probe()
                 out = mods[name].run_direct(Path(d), args.duration, args.clock)
                 res[name].append(out)
                 cpu = {p: round(sum(v.values())) for p, v in out.get("cpu_us_per_step", {}).items()}
                 lat = out["latency_tick_to_cmd_us"]
-                print(f"pair {i + 1} {name}: {out['speed_x_realtime']:.2f}x, tick->cmd p50 {lat['p50']:.0f} us "
+                print(f"pair {i + 1} {name}: {out['speed_x_realtime']:.2f}x (machine probe {probe:.0f} us), "
+                      f"tick->cmd p50 {lat['p50']:.0f} us "
                       f"p99 {lat['p99']:.0f} us, missed {out['missed_deadlines']}, late "
                       f"{100 * out['late_tick_fraction']:.2f} %, CPU per step {cpu}", flush=True)
     med = statistics.median
