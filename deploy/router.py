@@ -51,6 +51,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.connect:
         cfg.insert_json5("connect/endpoints", json.dumps(args.connect))
     cfg.insert_json5("scouting/multicast/enabled", "false")
+    if not args.zenoh_config:  # as protocol.bus.make_config: the frames are far below SHM's 3 KB
+        cfg.insert_json5("transport/shared_memory/enabled", "false")
     try:
         session = zenoh.open(cfg)
     except Exception as e:

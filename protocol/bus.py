@@ -81,6 +81,7 @@ def make_config(
     Default (no file): ``mode`` peer listening on ``tcp/127.0.0.1:0`` (a free port),
     multicast scouting off, so nothing leaves the machine and runs do not find each
     other by accident; pass ``connect=["tcp/127.0.0.1:PORT"]`` to join a peer/router.
+    Zenoh's shared-memory transport is off (it carries only payloads >= 3 KB).
 
     ``config_file``: start from a Zenoh JSON5 file (then only the explicitly given
     options override it). ``lease_ms``: ``transport/link/tx/lease`` — set it short
@@ -107,6 +108,10 @@ def make_config(
         cfg.insert_json5("listen/endpoints", json.dumps(list(listen)))
         cfg.insert_json5("connect/endpoints", json.dumps(list(connect)))
         cfg.insert_json5("scouting/multicast/enabled", json.dumps(bool(multicast_scouting)))
+        # Zenoh's shared-memory transport only carries payloads of 3 KB or more; every frame
+        # here is under 300 bytes, and with it on each put still pays for it: off, the paper
+        # scenario in lockstep runs ~6 % faster (docs/processes.md).
+        cfg.insert_json5("transport/shared_memory/enabled", "false")
     if connect and connect_timeout_ms is not None:
         cfg.insert_json5("connect/timeout_ms", json.dumps(int(connect_timeout_ms)))
         cfg.insert_json5(
