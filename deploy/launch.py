@@ -114,8 +114,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "gets a core first; the recorder's frames wait in Zenoh's ring (131,072 frames; an "
                         "overflow shows as lost frames) until a core is idle. Default: 19 in lockstep "
                         "(paper scenario 5.6-5.8 -> 7.1x; the recorder then lags the run by 50 ms median, "
-                        "0.3 s at p99, which a killed recorder loses on top of its last flush period; an 80 s "
-                        "run lost nothing), 10 with the realtime clock (the machine idles between ticks: "
+                        "0.3 s at p99, which a killed recorder loses on top of its last flush period; the "
+                        "world holds its clock while the log is more than 500 steps behind, so the ring never "
+                        "overflows), 10 with the realtime clock (the machine idles between ticks: "
                         "tick->command p99 2.4 -> 1.8-2.1 ms on 2 cores)")
     p.add_argument("--no-signing", action="store_true", help="unsigned frames (debugging only)")
     p.add_argument("--no-report", action="store_true", help="skip the report at the end")

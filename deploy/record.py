@@ -33,7 +33,7 @@ from typing import Any
 
 from deploy import mcap_io
 from protocol import keys
-from protocol.bus import Bus
+from protocol.bus import RAW_RING_FRAMES, Bus
 from protocol.cli import (
     StopRequested,
     add_common_args,
@@ -44,13 +44,17 @@ from protocol.cli import (
 )
 from protocol.errors import DecodeError
 from protocol.mavlink import Codec, peek_header
-from protocol.messages import AgentStatus, FormationMode, Heartbeat
+from protocol.messages import AgentStatus, FormationMode, Heartbeat, Tick
 from protocol.scenario import ScenarioError, from_msgpack, load, to_dict
 from protocol.signing import unix_ns_from_10us
 
 log = logging.getLogger("recorder")
 
-__all__ = ["Recorder", "main", "package_versions"]
+__all__ = ["Recorder", "main", "package_versions", "STATUS_PERIOD_S"]
+
+STATUS_PERIOD_S = 0.1
+"""AGENT_STATUS period: 10 Hz, so that a lockstep world that paces itself on the log's progress
+(its ``--recorder-window``) learns it promptly."""
 
 _PACKAGES = ("bearing-formation", "eclipse-zenoh", "pymavlink", "mcap", "zstandard", "numpy", "scipy",
              "filterpy", "msgpack", "fastcrc", "matplotlib")
@@ -81,7 +85,7 @@ class Recorder:
     """
 
     def __init__(self, bus: Bus, writer: mcap_io.LogWriter, swarm: str, *, json_view: bool = True,
-                 ring: int = 1 << 17, batch_s: float = 0.002) -> None:
+                 ring: int = RAW_RING_FRAMES, batch_s: float = 0.002) -> None:
         self.bus = bus
         self.w = writer
         self.swarm = swarm
@@ -90,6 +94,7 @@ class Recorder:
         self.codec = Codec(keys.RECORDER_ID, 1, bus.codec.key, accept_unsigned=bus.codec.accept_unsigned)
         self.count: dict[str, int] = {}
         self._per_key: dict[str, list[Any]] = {}  # key -> [raw channel id, expected sender, view channel id]
+        self.last_tick = 0  # the newest FORMATION_TICK step written
         self.rejected: dict[str, dict[str, int]] = {}
         self.alive_events = 0
         self.sub = bus.inbox_raw(keys.everything(swarm), maxlen=ring)
@@ -120,6 +125,8 @@ class Recorder:
             self._write_rejected(key, payload, recv_ns, idx, per[0], e)
             return
         h = d.header
+        if type(d.msg) is Tick and d.msg.step > self.last_tick:
+            self.last_tick = d.msg.step  # how far the log has got (AGENT_STATUS.last_step)
         ts = h.timestamp_10us
         pub_ns = recv_ns if ts is None else unix_ns_from_10us(ts)
         self.w.add(per[0], payload, recv_ns, pub_ns, idx)
@@ -169,11 +176,14 @@ class Recorder:
         }
 
     def agent_status(self) -> AgentStatus:
-        """AGENT_STATUS of the recorder: frames recorded, rejected, ring drops (as missed_deadlines)."""
+        """AGENT_STATUS of the recorder: frames recorded, rejected, lost, ring drops (as
+        missed_deadlines), and as last_step the newest FORMATION_TICK step written: a lockstep
+        world holds its clock when the log falls too far behind (``python -m world
+        --recorder-window``)."""
         clip = lambda v: int(min(max(v, 0), 0xFFFFFFFF))  # noqa: E731
-        st = self.stats()
-        return AgentStatus(FormationMode.OK, clip(st["frames"]), clip(st["rejected"]),
-                           clip(self.codec.counters()["lost"]), clip(self.bus.codec.tx_frames), clip(self.dropped), 0)
+        return AgentStatus(FormationMode.OK, clip(self.frames), clip(sum(sum(v.values()) for v in self.rejected.values())),
+                           clip(self.codec.counters()["lost"]), clip(self.bus.codec.tx_frames), clip(self.dropped),
+                           clip(self.last_tick))
 
     def pump(self, timeout_s: float = 0.05) -> int:
         """Write what is queued (waiting up to ``timeout_s`` for the first sample); flush if due."""
@@ -331,7 +341,7 @@ def _run(args: argparse.Namespace) -> int:
                             log.info("scenario %s (seed %d) recorded in the metadata", sc.name, sc.seed)
                         except ScenarioError as e:
                             log.warning("scenario served on the bus is invalid: %s", e)
-                    if now - last_status >= 1.0:
+                    if now - last_status >= STATUS_PERIOD_S:
                         last_status = now
                         try:
                             pub_status.put(rec.agent_status())

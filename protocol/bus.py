@@ -466,6 +466,9 @@ class Subscription(Channel[T]):
 
 _WAKE_LEN = 8  # shorter than any MAVLink 2 frame (12 bytes at least)
 
+RAW_RING_FRAMES = 1 << 17
+"""Default ring of :meth:`Bus.inbox_raw` (the recorder's), in frames."""
+
 
 def _wake_key(key: str) -> str:
     """A concrete key matched by ``key`` (its wildcard chunks replaced): where an Inbox's alarm
@@ -940,7 +943,7 @@ class Bus:
         self._closeables.append(sub)
         return sub
 
-    def inbox_raw(self, key: str, maxlen: int = 1 << 17) -> "Inbox":
+    def inbox_raw(self, key: str, maxlen: int = RAW_RING_FRAMES) -> "Inbox":
         """Every sample on ``key`` as a :class:`RawSample`, undecoded, waiting in Zenoh's own ring
         until the consumer takes it (the recorder: no Python callback thread and no hand-over per
         sample; ``recv_ns`` is the time the consumer took the sample). A full ring drops the

@@ -30,6 +30,7 @@ from dataclasses import replace
 from pathlib import Path
 
 from protocol import keys
+from protocol.bus import RAW_RING_FRAMES
 from protocol.cli import (
     StopRequested,
     add_common_args,
@@ -80,6 +81,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--settle", type=float, metavar="S",
                    help="after everyone is alive, wait this long before step 0 (default 0.5 s as a Zenoh peer, "
                         "whose peers link to each other by gossip after they are seen; 0 as a client of a router)")
+    p.add_argument("--recorder-window", type=int, default=None, metavar="STEPS",
+                   help="lockstep with --wait-for 251: hold the clock while the recorder's log is more than "
+                        "this many steps behind (its AGENT_STATUS, 10 Hz, says the newest tick it wrote), so a "
+                        "recorder that runs at a lower priority never overflows its ring and loses at most this "
+                        "much if killed (default: 500 steps, fewer if that would be more than half the recorder's "
+                        "131,072-frame ring; 0: never wait). Realtime never waits for the recorder")
     p.add_argument("--summary", metavar="FILE", help="write the run's clock and link figures to FILE as JSON")
     p.add_argument("--linger", type=float, default=0.5, metavar="S",
                    help="keep serving after the last step so everyone sees STOPPED (default 0.5 s)")
@@ -107,8 +114,25 @@ def effective_scenario(args: argparse.Namespace) -> Scenario:
     return sc
 
 
+RECORDER_RING_FRAMES = RAW_RING_FRAMES  # the recorder's ring (protocol.bus.Bus.inbox_raw), frames
+
+
+def frames_per_step(sc: Scenario) -> int:
+    """Frames the bus carries per step of ``sc`` (what a recorder logs): bearings, observations,
+    tick, truth, and every robot's command and estimate."""
+    n = len(sc.robots)
+    return (len(sc.landmarks) * sum(1 for r in sc.robots if r.role == "leader") + len(sc.followers) + 1
+            + -(-n // TRUE_POSES_MAX) + 2 * n)
+
+
+def default_recorder_window(sc: Scenario) -> int:
+    """500 steps, or fewer so that the recorder's backlog stays under half its ring."""
+    return max(1, min(500, (RECORDER_RING_FRAMES // 2) // frames_per_step(sc)))
+
+
 class WorldNode:
-    def __init__(self, sc: Scenario, bus, wait_for: list[int], start_timeout_s: float, settle_s: float = 0.0) -> None:
+    def __init__(self, sc: Scenario, bus, wait_for: list[int], start_timeout_s: float, settle_s: float = 0.0,
+                 recorder_window: int = 0) -> None:
         self.settle_s = settle_s
         self.sc = sc
         self.bus = bus
@@ -144,6 +168,14 @@ class WorldNode:
         self.late_ticks = 0
         self.latency_ns: list[int] = []
         self._tick_ns: dict[int, int] = {}  # when tick k was sent (wall clock, ns), the last 64 steps
+        # Flow control towards the recorder (lockstep only): its AGENT_STATUS.last_step is the newest
+        # tick it has written; the clock waits while step k is more than the window ahead of it.
+        self.recorder_window = recorder_window if (keys.RECORDER_ID in wait_for and sc.clock.mode == "lockstep") else 0
+        self.recorder_step = -1
+        self.recorder_wait_s = 0.0
+        self.recorder_waits = 0
+        self._rec_status = (bus.subscribe(keys.status(s, keys.RECORDER_ID), maxlen=64, types=(AgentStatus,))
+                            if self.recorder_window > 0 else None)
         self.hb = bus.start_heartbeat(keys.heartbeat(s, keys.WORLD_ID), self._heartbeat)
         self.token = bus.alive(keys.alive(s, keys.WORLD_ID))
 
@@ -182,6 +214,37 @@ class WorldNode:
                 log.info("waiting for %s", _names(missing))
                 last_log = now
             self.alive_sub.wait(0.1)
+
+    # ---- the recorder's pace (lockstep) --------------------------------------------------------
+    def _recorder_progress(self) -> None:
+        sub = self._rec_status
+        if sub is not None and sub.ready():
+            for rx in sub.drain():
+                if rx.msg.last_step > self.recorder_step:
+                    self.recorder_step = rx.msg.last_step
+
+    def _pace_recorder(self, k: int) -> None:
+        """Hold step k while the recorder's log is more than the window behind (lockstep with a
+        recorder). Stops holding if the recorder is gone: logging must never stop the run."""
+        if self.recorder_window <= 0 or k - self.recorder_step <= self.recorder_window:
+            return
+        self._recorder_progress()
+        if k - self.recorder_step <= self.recorder_window:
+            return
+        t0 = time.monotonic()
+        self.recorder_waits += 1
+        if self.recorder_waits == 1:
+            log.info("step %d: the recorder's log is at step %d, more than %d behind: holding the clock until it "
+                     "catches up (--recorder-window)", k, self.recorder_step, self.recorder_window)
+        while k - self.recorder_step > self.recorder_window:
+            self._poll_alive()
+            if keys.RECORDER_ID not in self.alive:
+                log.warning("the recorder is gone: no longer waiting for its log")
+                self.recorder_window = 0
+                break
+            self._rec_status.wait(0.1)  # type: ignore[union-attr]
+            self._recorder_progress()
+        self.recorder_wait_s += time.monotonic() - t0
 
     # ---- commands ------------------------------------------------------------------------------
     def _take_commands(self, k: int) -> None:
@@ -283,6 +346,7 @@ class WorldNode:
                 lag = time.monotonic() - t_tick
                 if lag > 0.2 * dt:
                     self.late_ticks += 1
+            self._pace_recorder(k)
             self._publish_step(k)
             if sc.clock.mode == "lockstep":
                 self._collect_lockstep(k)
@@ -308,6 +372,8 @@ class WorldNode:
             "late_tick_fraction": self.late_ticks / n if n else 0.0,
             "latency_tick_to_cmd_us": {"p50": p(0.5), "p99": p(0.99), "max": lat[-1] / 1e3 if lat else float("nan"),
                                        "count": len(lat)},
+            "recorder_window_steps": self.recorder_window, "recorder_waits": self.recorder_waits,
+            "recorder_wait_s": self.recorder_wait_s,
             "codec": self.bus.counters()["codec"],
         }
         log.info(
@@ -340,7 +406,10 @@ def main(argv: list[str] | None = None) -> int:
             settle = args.settle if args.settle is not None else (0.5 if args.mode == "peer" else 0.0)
             if not settle >= 0:
                 die(f"--settle must be >= 0 s, got {args.settle}")
-            node = WorldNode(sc, bus, args.wait_for, args.start_timeout, settle)
+            window = default_recorder_window(sc) if args.recorder_window is None else args.recorder_window
+            if window < 0:
+                die(f"--recorder-window must be >= 0 steps, got {window}")
+            node = WorldNode(sc, bus, args.wait_for, args.start_timeout, settle, window)
             rc = node.run()
             if args.summary:
                 Path(args.summary).write_text(json.dumps(node.summary, indent=1, default=str))

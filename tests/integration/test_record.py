@@ -87,6 +87,8 @@ def test_log_holds_every_frame_the_bus_carried(procs: Procs, tmp_path: Path) -> 
     assert bus["lost_by_key"] == {keys.cmd(SWARM, 2): {"received": 297, "lost": 3, "duplicated": 0, "reordered": 0}}
     assert bus["ticks"] == 300
     assert bus["agent_status"][str(keys.RECORDER_ID)]["rx_frames"] > 0  # the recorder's own AGENT_STATUS
+    # ... whose last_step is the newest tick it wrote (a lockstep world paces itself on it)
+    assert bus["agent_status"][str(keys.RECORDER_ID)]["last_step"] == 299
     assert len(log.frames[keys.cmd(SWARM, 1)]) == 300  # accepted ones only
 
     # JSON view: one per raw frame, with the decoded fields or the reason
