@@ -213,12 +213,23 @@ class Recorder:
             self.write_alive(ev.key, ev.alive, ev.sysid, ev.recv_ns)
 
 
-class _StopFlag(threading.Event):
+class _StopFlag:
+    """Set from a signal handler, read by the loop. No lock on purpose: a threading.Event's set()
+    takes a non-reentrant lock, and a second signal (Ctrl-C reaches the recorder both from the
+    terminal's process group and from the launcher, microseconds apart) handled while the first
+    handler holds it deadlocks the main thread (seen: a launcher Ctrl-C test whose recorder never
+    finished its file, about 1 run in 10-20 once the recorder ran 19 nice levels lower)."""
+
     why = ""
+    flag = False
 
     def set_why(self, why: str) -> None:
-        self.why = why
-        self.set()
+        if not self.flag:
+            self.why = why
+        self.flag = True
+
+    def is_set(self) -> bool:
+        return self.flag
 
 
 _STOP = _StopFlag()
