@@ -289,6 +289,8 @@ def _run(args: argparse.Namespace) -> int:
         keys.prefix(swarm)
     except ValueError as e:
         die(str(e))
+    if not args.batch_period >= 0:
+        die(f"--batch-period must be >= 0 s, got {args.batch_period}")
     local_sc = None
     if args.scenario:
         try:

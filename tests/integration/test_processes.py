@@ -89,6 +89,10 @@ def test_bad_arguments_give_one_line_errors(tmp_path):
     assert r.returncode == 2 and "robot id 7 is not in scenario" in r.stderr
     r = run("world", "--duration", "-1", "--no-signing")
     assert r.returncode == 2 and "--duration must be a positive" in r.stderr
+    r = run("world", "--recorder-window", "-3", "--no-signing", "--start-timeout", "1")
+    assert r.returncode == 2 and "--recorder-window must be >= 0 steps" in r.stderr and "Traceback" not in r.stderr
+    r = run("deploy.record", "--out", str(tmp_path / "r.mcap"), "--batch-period", "-1", "--no-signing")
+    assert r.returncode == 2 and "--batch-period must be >= 0 s" in r.stderr and "Traceback" not in r.stderr
     bad = tmp_path / "bad.toml"
     bad.write_text(load("paper_2lm").__class__.__name__ and (ROOT / "deploy/scenarios/paper_2lm.toml").read_text()
                    .replace("k2 = 0.15", "k2 = 0.15\nkk = 3"))
