@@ -16,7 +16,10 @@ UNICYCLE_COMMAND for step k:
   (zero-order hold); a command older than step k at that moment is counted stale.
 
 A robot whose liveliness token vanishes is no longer waited for and is stopped (v = w = 0): the
-world's failsafe for a dead controller.
+world's failsafe for a dead controller. In lockstep with a recorder expected (--wait-for 251), the
+clock also holds while the recorder's log is more than --recorder-window steps behind (its 10 Hz
+AGENT_STATUS says the newest tick it wrote), so that a recorder at a lower priority never
+overflows; a vanished recorder is not waited for.
 """
 
 from __future__ import annotations
