@@ -368,7 +368,7 @@ class Publisher:
 
     ``only_if_heard``: while no subscriber matches the key (Zenoh's matching status, kept by a
     listener), ``put`` does nothing and returns None: no encoding, signing or sequence number is
-    spent on a frame nobody receives (the world's TRUE_POSE and the robots' estimates in a run
+    spent on a frame nobody receives (the world's truth and tick and the robots' estimates in a run
     without a recorder). Counted in :attr:`unheard`. A listener keeps :attr:`heard`; when it says
     nobody, :meth:`wanted` asks Zenoh's current matching status (the routing state Zenoh itself
     delivers by; at most every 0.1 s) before skipping. (Frames missing at the start of a logged run
