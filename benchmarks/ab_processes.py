@@ -34,7 +34,9 @@ def _load(tree: Path, tag: str):
 def _probe() -> float:
     """The machine speed probe of benchmarks/bench_processes.py (a fixed Python loop, us; lower =
     faster), taken before each run: this shared VM's speed moves by tens of per cent within minutes."""
-    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    here = str(Path(__file__).resolve().parent)
+    if here not in sys.path:
+        sys.path.insert(0, here)
     from bench_processes import machine_speed_us
 
     return machine_speed_us()

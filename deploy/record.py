@@ -133,7 +133,7 @@ class Recorder:
         if self.json_view:
             obj = mcap_io.message_to_json(d.msg)
             obj["_msg"] = mcap_io.MESSAGE_NAME.get(h.msgid, str(h.msgid))
-            obj["_mavlink"] = h._asdict()
+            obj["_mavlink"] = mcap_io.header_to_json(h)
             view = per[2]
             if view is None:
                 view = per[2] = self.w.view_channel(key, h.msgid if h.msgid in mcap_io.MESSAGE_NAME else None)
@@ -154,7 +154,7 @@ class Recorder:
             obj: dict[str, Any] = {"_msg": mcap_io.MESSAGE_NAME.get(hdr.msgid, "?") if hdr else "?",
                                    "_error": {"reason": e.reason, "detail": e.detail}}
             if hdr is not None:
-                obj["_mavlink"] = hdr._asdict()
+                obj["_mavlink"] = mcap_io.header_to_json(hdr)
             msgid = hdr.msgid if hdr is not None and hdr.msgid in mcap_io.MESSAGE_NAME else None
             self.w.add_json(self.w.view_channel(key, msgid), obj, recv_ns, pub_ns, idx)
 

@@ -902,9 +902,12 @@ class Bus:
         them: no Python callback thread, no hand-over between two Python threads per sample.
         For the hot inputs of a step loop (a robot's sensing and its leader's command, the
         world's commands). Only one thread may consume an Inbox."""
+        return self._new_inbox(key, maxlen, self._decoder(key, expected_sender, types))
+
+    def _new_inbox(self, key: str, maxlen: int, take: Callable[[Any], Any]) -> "Inbox":
         if self._alarm is None:
             self._alarm = _Alarm()
-        ib = Inbox(self, key, maxlen, self._decoder(key, expected_sender, types), self._alarm)
+        ib = Inbox(self, key, maxlen, take, self._alarm)
         self._closeables.append(ib)
         return ib
 
@@ -925,7 +928,8 @@ class Bus:
             st.tx += 1
 
     def subscribe_raw(self, key: str, maxlen: int = 4096) -> Subscription[RawSample]:
-        """Every sample on ``key`` as bytes, undecoded (the recorder decodes for its JSON view)."""
+        """Every sample on ``key`` as bytes, undecoded, via a callback thread (replay tests; the
+        recorder uses :meth:`inbox_raw`)."""
         sub: Subscription[RawSample] = Subscription(key, maxlen)
         stats = self._link(key)
 
@@ -948,8 +952,6 @@ class Bus:
         until the consumer takes it (the recorder: no Python callback thread and no hand-over per
         sample; ``recv_ns`` is the time the consumer took the sample). A full ring drops the
         oldest samples, which the consumer's sequence counters show as lost."""
-        if self._alarm is None:
-            self._alarm = _Alarm()
         stats = self._link(key)
         time_ns = time.time_ns
 
@@ -957,9 +959,7 @@ class Bus:
             stats.rx += 1  # only the consumer's thread writes it
             return RawSample(str(sample.key_expr), sample.payload.to_bytes(), time_ns())
 
-        ib = Inbox(self, key, maxlen, take, self._alarm)  # type: ignore[arg-type]
-        self._closeables.append(ib)
-        return ib
+        return self._new_inbox(key, maxlen, take)
 
     # ----------------------------------------------------------------- liveliness
     def alive(self, key: str) -> AliveToken:

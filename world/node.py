@@ -117,9 +117,6 @@ def effective_scenario(args: argparse.Namespace) -> Scenario:
     return sc
 
 
-RECORDER_RING_FRAMES = RAW_RING_FRAMES  # the recorder's ring (protocol.bus.Bus.inbox_raw), frames
-
-
 def frames_per_step(sc: Scenario) -> int:
     """Frames the bus carries per step of ``sc`` (what a recorder logs): bearings, observations,
     tick, truth, and every robot's command and estimate."""
@@ -130,7 +127,7 @@ def frames_per_step(sc: Scenario) -> int:
 
 def default_recorder_window(sc: Scenario) -> int:
     """500 steps, or fewer so that the recorder's backlog stays under half its ring."""
-    return max(1, min(500, (RECORDER_RING_FRAMES // 2) // frames_per_step(sc)))
+    return max(1, min(500, (RAW_RING_FRAMES // 2) // frames_per_step(sc)))
 
 
 class WorldNode:

@@ -99,6 +99,16 @@ def open_test_bus(sysid: int, key: bytes | None, *, listen: str | None = None, c
     return Bus.open(Codec(sysid, 1, key), cfg)
 
 
+def until(cond, timeout: float = 5.0) -> bool:
+    """True as soon as ``cond()`` is, polling every 10 ms; its last value after ``timeout`` s."""
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if cond():
+            return True
+        time.sleep(0.01)
+    return cond()
+
+
 def wait_alive(bus: Bus, key: str, timeout_s: float) -> bool:
     sub = bus.watch_alive(key, history=True)
     deadline = time.monotonic() + timeout_s

@@ -9,6 +9,7 @@ import threading
 from dataclasses import replace
 import time
 
+from _busproc import until
 from protocol import keys
 from protocol.bus import Bus, free_tcp_endpoint
 from protocol.mavlink import Codec
@@ -23,15 +24,6 @@ def _status(last_step: int) -> AgentStatus:
     return AgentStatus(FormationMode.OK, 0, 0, 0, 0, 0, last_step)
 
 
-def _until(cond, timeout: float = 5.0) -> bool:
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if cond():
-            return True
-        time.sleep(0.01)
-    return cond()
-
-
 def test_the_world_waits_for_a_lagging_recorder_and_not_for_a_gone_one() -> None:
     sc = load("paper_2lm")
     s = sc.bus.swarm
@@ -42,8 +34,8 @@ def test_the_world_waits_for_a_lagging_recorder_and_not_for_a_gone_one() -> None
         node = WorldNode(sc, world_bus, wait_for=[keys.RECORDER_ID], start_timeout_s=1.0, recorder_window=20)
         pub = rec_bus.publisher(keys.status(s, keys.RECORDER_ID))
         token = rec_bus.alive(keys.alive(s, keys.RECORDER_ID))
-        assert _until(lambda: (node._poll_alive(), keys.RECORDER_ID in node.alive)[1])
-        assert _until(lambda: (pub.put(_status(0)), node._recorder_progress(), node.recorder_step == 0)[-1])
+        assert until(lambda: (node._poll_alive(), keys.RECORDER_ID in node.alive)[1])
+        assert until(lambda: (pub.put(_status(0)), node._recorder_progress(), node.recorder_step == 0)[-1])
 
         node._pace_recorder(20)  # within the window: no wait
         assert node.recorder_waits == 0
@@ -98,10 +90,11 @@ def test_default_window_keeps_the_backlog_under_half_the_ring() -> None:
     # frames per step as a recorder counts them: paper 2 bearings + 3 observations + tick + 1 truth + 4 cmd + 4 est
     assert frames_per_step(load("paper_2lm")) == 15
     assert frames_per_step(load("echelon_16")) == 2 + 15 + 1 + 2 + 32
+    # 61 robots (the leader and 60 followers): 2 + 60 + 1 + 7 truth frames + 122 = 192 frames a step;
+    # 500 steps of that would be 96,000 frames, more than half the ring: the window shrinks to 341
     big = load("echelon_16")
-    from dataclasses import replace
-
-    many = big.replace(robots=big.robots + tuple(replace(r, id=r.id + 16, leader_id=(r.leader_id or 0) + 16)
-                                                 for r in big.robots if r.role == "follower") * 1)
-    n = frames_per_step(many)
-    assert default_recorder_window(many) == min(500, (1 << 16) // n)
+    followers = [r for r in big.robots if r.role == "follower"]
+    extra = tuple(replace(r, id=r.id + off, leader_id=r.leader_id + off) for off in (16, 31, 46) for r in followers)
+    many = big.replace(robots=big.robots + extra)
+    assert len(many.robots) == 61 and frames_per_step(many) == 192
+    assert default_recorder_window(many) == (1 << 16) // 192 == 341

@@ -9,6 +9,7 @@ import time
 
 import pytest
 
+from _busproc import until
 from protocol import keys
 from protocol.bus import Bus, free_tcp_endpoint
 from protocol.mavlink import Codec
@@ -17,15 +18,6 @@ from protocol.scenario import load
 from world.node import WorldNode
 
 KEY = bytes(range(32))
-
-
-def _until(cond, timeout: float = 5.0) -> bool:
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if cond():
-            return True
-        time.sleep(0.01)
-    return cond()
 
 
 @pytest.mark.parametrize("reverse", [False, True], ids=["ids_ascending", "scenario_order_reversed"])
@@ -50,11 +42,11 @@ def test_world_sends_one_true_poses_per_group_of_ten(reverse: bool, monkeypatch)
         node._publish_truth(0)  # nobody listens: nothing built or sent
         assert built == [] and sum(tx().values()) == 0
         sub = tap.subscribe(keys.all_truth(s), maxlen=100, types=(TruePoses,))
-        assert _until(lambda: all(p.wanted() for _, p in node.pub_truth)), "the tap never matched"
+        assert until(lambda: all(p.wanted() for _, p in node.pub_truth)), "the tap never matched"
         for _ in range(3):
             node.core.advance({r: (0.4, 0.1 * (r % 3)) for r in node.robot_ids})
         node._publish_truth(3)
-        assert _until(lambda: len(sub) >= 2)
+        assert until(lambda: len(sub) >= 2)
         time.sleep(0.1)
         got = {rx.key: rx.msg for rx in sub.drain()}
         assert built == [3, 3] and tx() == {keys.truth(s, g[0]): 1 for g in groups}
