@@ -1,0 +1,436 @@
+"""The Zenoh transport (eclipse-zenoh 1.10): :class:`ZenohTransport` over a ``zenoh.Session``.
+
+* :func:`make_config` builds the project's Zenoh config (a peer on 127.0.0.1, multicast scouting
+  off, shared memory off, connect retry);
+* a :class:`ZenohReceiver` is a subscriber with a ``zenoh.handlers.RingChannel``: samples wait in
+  Zenoh's own ring and are taken on the consumer's thread, with no Python callback thread and no
+  hand-over between Python threads per sample. zenoh-python has no receive with a timeout, so a
+  deadline is an alarm: one daemon thread per transport puts a session-local wake-up sample (an
+  8-byte random token of the receiver, shorter than any MAVLink frame) on the receiver's key when
+  the deadline passes.
+
+Zenoh's threads: :data:`ZENOH_RUNTIME_DEFAULT` is put in the environment (unless it already has
+``ZENOH_RUNTIME``) when the first session opens, which is when Zenoh starts its runtimes.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import queue
+import socket
+import threading
+import time
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import zenoh
+
+from protocol.transport.base import Handle, QueryError, Receiver, Sample, Sender, Transport
+from protocol.transport.keyexpr import is_concrete
+
+log = logging.getLogger(__name__)
+
+__all__ = ["ZenohTransport", "make_config", "open_session", "free_tcp_endpoint", "LOOPBACK_LISTEN", "ZENOH_RUNTIME_DEFAULT"]
+
+LOOPBACK_LISTEN = "tcp/127.0.0.1:0"
+
+ZENOH_RUNTIME_DEFAULT = "(rx: (handover: net), acc: (handover: net), net: (worker_threads: 1))"
+"""Zenoh's runtime layout for this project's processes (RON, read by Zenoh when its runtimes
+start). By default Zenoh reads a link's socket on one runtime (``net`` for links this process
+opened, ``acc`` for links it accepted) and hands each batch to another (``rx``), so every received
+message wakes two or three threads; handing ``rx`` and ``acc`` over to one ``net`` worker lets the
+thread woken by the socket deliver the sample (docs/processes.md has the figures). ``tx`` stays
+separate: the publisher's thread would otherwise wait for the reader."""
+
+_monotonic = time.monotonic
+_tnew = tuple.__new__  # builds a Sample without a Python-level __new__ frame
+
+
+def make_config(
+    *,
+    mode: str = "peer",
+    listen: Sequence[str] | None = None,
+    connect: Sequence[str] = (),
+    multicast_scouting: bool = False,
+    lease_ms: int | None = None,
+    keep_alive: int | None = None,
+    config_file: str | None = None,
+    connect_timeout_ms: int | None = 10_000,
+    extra: dict[str, Any] | None = None,
+) -> zenoh.Config:
+    """A Zenoh config.
+
+    Default (no file): ``mode`` peer listening on ``tcp/127.0.0.1:0`` (a free port), multicast
+    scouting off, so nothing leaves the machine and runs do not find each other by accident; pass
+    ``connect=["tcp/127.0.0.1:PORT"]`` to join a peer/router. Zenoh's shared-memory transport is off:
+    it only carries payloads of 3 KB or more, every frame here is far smaller, and each put still
+    pays for it.
+
+    ``config_file``: start from a Zenoh JSON5 file (then only the explicitly given options
+    override it). ``lease_ms``: ``transport/link/tx/lease``: set it short on processes that others
+    must see disappear quickly when hung or partitioned (a killed process's token goes at once).
+    ``connect_timeout_ms``: how long opening keeps retrying the ``connect`` endpoints (every 50 ms
+    growing to 1 s), so a client can start before its router; Zenoh's default for a client is to
+    fail at once. None keeps Zenoh's defaults. ``extra``: more ``key -> value`` pairs for
+    ``Config.insert_json5``.
+    """
+    if mode not in ("peer", "client", "router"):
+        raise ValueError(f"zenoh mode must be peer, client or router (got {mode!r})")
+    if config_file is not None:
+        cfg = zenoh.Config.from_file(str(config_file))
+        if listen is not None:
+            cfg.insert_json5("listen/endpoints", json.dumps(list(listen)))
+        if connect:
+            cfg.insert_json5("connect/endpoints", json.dumps(list(connect)))
+    else:
+        cfg = zenoh.Config()
+        cfg.insert_json5("mode", json.dumps(mode))
+        if listen is None:
+            listen = [] if mode == "client" else [LOOPBACK_LISTEN]
+        cfg.insert_json5("listen/endpoints", json.dumps(list(listen)))
+        cfg.insert_json5("connect/endpoints", json.dumps(list(connect)))
+        cfg.insert_json5("scouting/multicast/enabled", json.dumps(bool(multicast_scouting)))
+        cfg.insert_json5("transport/shared_memory/enabled", "false")
+    if connect and connect_timeout_ms is not None:
+        cfg.insert_json5("connect/timeout_ms", json.dumps(int(connect_timeout_ms)))
+        cfg.insert_json5(
+            "connect/retry", json.dumps({"period_init_ms": 50, "period_max_ms": 1000, "period_increase_factor": 2})
+        )
+    if lease_ms is not None:
+        if lease_ms < 100:
+            raise ValueError(f"lease_ms must be >= 100 (got {lease_ms})")
+        cfg.insert_json5("transport/link/tx/lease", json.dumps(int(lease_ms)))
+    if keep_alive is not None:
+        cfg.insert_json5("transport/link/tx/keep_alive", json.dumps(int(keep_alive)))
+    for k, v in (extra or {}).items():
+        cfg.insert_json5(k, json.dumps(v))
+    return cfg
+
+
+def free_tcp_endpoint(host: str = "127.0.0.1") -> str:
+    """``tcp/<host>:<port>`` with a port that was free a moment ago (for tests and local runs)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind((host, 0))
+        return f"tcp/{host}:{s.getsockname()[1]}"
+
+
+_PRIORITIES = {1: "REAL_TIME", 2: "INTERACTIVE_HIGH", 3: "INTERACTIVE_LOW", 4: "DATA_HIGH", 5: "DATA",
+               6: "DATA_LOW", 7: "BACKGROUND"}
+
+
+def _priority(p: int) -> zenoh.Priority:
+    if p not in _PRIORITIES:
+        raise ValueError(f"priority must be 1 (real time) .. 7 (background), got {p!r}")
+    return getattr(zenoh.Priority, _PRIORITIES[p])
+
+
+def _congestion(block: bool) -> zenoh.CongestionControl:
+    return zenoh.CongestionControl.BLOCK if block else zenoh.CongestionControl.DROP
+
+
+class _Declared(Handle):
+    """A Zenoh declaration (subscriber, token, queryable) behind the Handle interface."""
+
+    __slots__ = ("_z",)
+
+    def __init__(self, z: Any) -> None:
+        self._z = z
+
+    def undeclare(self) -> None:
+        z, self._z = self._z, None
+        if z is not None:
+            try:
+                z.undeclare()
+            except Exception:  # session already closed
+                pass
+
+
+class ZenohSender(Sender):
+    def __init__(self, session: zenoh.Session, key: str, block: bool, express: bool, priority: int | None) -> None:
+        self.key = key
+        kw: dict[str, Any] = {"congestion_control": _congestion(block), "express": express}
+        if priority is not None:
+            kw["priority"] = _priority(priority)
+        self._pub = session.declare_publisher(key, **kw)
+        self.put = self._pub.put  # type: ignore[method-assign]  (no Python frame per put)
+        self._listener: Any = None
+
+    def put(self, payload: bytes) -> None:  # replaced per instance by the bound Zenoh method
+        self._pub.put(payload)
+
+    def matching(self) -> bool:
+        return bool(self._pub.matching_status.matching)
+
+    def on_matching(self, callback: Callable[[bool], None]) -> None:
+        def on_status(status: Any) -> None:
+            callback(bool(status.matching))
+
+        self._listener = self._pub.declare_matching_listener(zenoh.handlers.Callback(on_status, indirect=False))
+
+    def undeclare(self) -> None:
+        for z in (self._listener, self._pub):
+            if z is not None:
+                try:
+                    z.undeclare()
+                except Exception:
+                    pass
+        self._listener = None
+
+
+_WAKE_LEN = 8  # shorter than any MAVLink 2 frame (12 bytes at least)
+
+
+def _wake_key(key: str) -> str:
+    """A concrete key matched by ``key`` (wildcard chunks replaced): where the alarm's wake-up goes."""
+    return "/".join("_wake_" if ("*" in c or "$" in c) else c for c in key.split("/"))
+
+
+class ZenohReceiver(Receiver):
+    """A subscriber with a RingChannel; ``recv(deadline)`` ends at the deadline by the alarm's wake-up."""
+
+    def __init__(self, session: zenoh.Session, key: str, maxlen: int, alarm: "_Alarm") -> None:
+        if maxlen < 1:
+            raise ValueError(f"maxlen must be >= 1 (got {maxlen})")
+        self.key = key
+        self._concrete = is_concrete(key)
+        self._alarm = alarm
+        self._deadline: float | None = None
+        self._closed = False
+        self._token = os.urandom(_WAKE_LEN)
+        self._h = session.declare_subscriber(key, zenoh.handlers.RingChannel(maxlen))
+        self._wake_pub = session.declare_publisher(_wake_key(key), allowed_destination=zenoh.Locality.SESSION_LOCAL,
+                                                   congestion_control=zenoh.CongestionControl.DROP)
+        alarm.add(self)
+
+    @property
+    def closed(self) -> bool:
+        return self._closed
+
+    def _sample(self, s: Any) -> Sample | None:
+        p = s.payload
+        if len(p) == _WAKE_LEN and p.to_bytes() == self._token:  # the alarm's wake-up
+            return None
+        return _tnew(Sample, (self.key if self._concrete else str(s.key_expr), p.to_bytes()))
+
+    def try_recv(self) -> Sample | None:
+        h = self._h
+        while h is not None:
+            try:
+                s = h.try_recv()
+            except zenoh.ZError:  # undeclared
+                self._closed = True
+                return None
+            if s is None:
+                return None
+            out = self._sample(s)
+            if out is not None:
+                return out
+        return None
+
+    def recv(self, deadline: float | None) -> Sample | None:
+        while self._h is not None:
+            if deadline is not None:
+                if _monotonic() >= deadline:
+                    return self.try_recv()
+                self._alarm.arm(self, deadline)
+            try:
+                s = self._h.recv()  # a signal handler's exception (Ctrl-C, SIGTERM) comes out of here
+            except zenoh.ZError:  # undeclared
+                self._closed = True
+                return None
+            finally:
+                self._deadline = None
+            out = self._sample(s)
+            if out is not None:
+                return out
+            # the alarm's wake-up: loop, which returns at the deadline
+        return None
+
+    def _wake(self) -> None:
+        try:
+            self._wake_pub.put(self._token)
+        except Exception:  # closing
+            pass
+
+    def undeclare(self) -> None:
+        if self._h is None:
+            return
+        self._closed = True
+        self._alarm.remove(self)
+        for z in (self._h, self._wake_pub):
+            try:
+                z.undeclare()
+            except Exception:
+                pass
+        self._h = None
+
+
+class _Alarm:
+    """One daemon thread per transport that ends the blocking receives at their deadlines.
+
+    A consumer arms its deadline before it blocks (a store and a comparison under a lock; the
+    thread is woken only if this deadline is earlier than the one it sleeps towards) and disarms
+    it after. The thread sleeps to the earliest armed deadline and wakes the receivers past theirs.
+    """
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._receivers: list[ZenohReceiver] = []
+        self._next = float("inf")
+        self._q: queue.SimpleQueue[None] = queue.SimpleQueue()
+        self._stopped = False
+        self._thread = threading.Thread(target=self._run, name="receiver-alarm", daemon=True)
+        self._thread.start()
+
+    def add(self, r: ZenohReceiver) -> None:
+        with self._lock:
+            self._receivers.append(r)
+
+    def remove(self, r: ZenohReceiver) -> None:
+        with self._lock:
+            if r in self._receivers:
+                self._receivers.remove(r)
+
+    def arm(self, r: ZenohReceiver, deadline: float) -> None:
+        with self._lock:
+            r._deadline = deadline
+            early = deadline < self._next
+            if early:
+                self._next = deadline
+        if early:
+            self._q.put(None)
+
+    def _run(self) -> None:
+        while True:
+            with self._lock:
+                if self._stopped:
+                    return
+                now = _monotonic()
+                nxt = float("inf")
+                due = []
+                for r in self._receivers:
+                    d = r._deadline
+                    if d is None:
+                        continue
+                    if d <= now:
+                        r._deadline = None
+                        due.append(r)
+                    elif d < nxt:
+                        nxt = d
+                self._next = nxt
+            for r in due:
+                r._wake()
+            try:
+                self._q.get(True, None if nxt == float("inf") else max(0.0, nxt - _monotonic()))
+            except queue.Empty:
+                pass
+
+    def stop(self) -> None:
+        with self._lock:
+            self._stopped = True
+        self._q.put(None)
+        self._thread.join(timeout=2.0)
+
+
+def open_session(config: zenoh.Config) -> zenoh.Session:
+    """``zenoh.open(config)`` with :data:`ZENOH_RUNTIME_DEFAULT` in the environment unless it
+    already has a ``ZENOH_RUNTIME`` (Zenoh reads it when its runtimes start, at the first open)."""
+    os.environ.setdefault("ZENOH_RUNTIME", ZENOH_RUNTIME_DEFAULT)
+    return zenoh.open(config)
+
+
+class ZenohTransport(Transport):
+    """A Zenoh session behind the :class:`Transport` interface. ``session`` is the Zenoh session."""
+
+    name = "zenoh"
+
+    def __init__(self, session: zenoh.Session) -> None:
+        self.session = session
+        self._alarm: _Alarm | None = None
+
+    @classmethod
+    def open(cls, config: zenoh.Config | None = None, **config_kwargs: Any) -> "ZenohTransport":
+        """Open a session from ``config``, or from :func:`make_config` ``(**config_kwargs)``."""
+        if config is None:
+            config = make_config(**config_kwargs)
+        elif config_kwargs:
+            raise TypeError("give either a zenoh.Config or make_config keyword arguments, not both")
+        return cls(open_session(config))
+
+    # ---- data ----------------------------------------------------------------------------------
+    def sender(self, key: str, *, block: bool = True, express: bool = True, priority: int | None = None) -> Sender:
+        return ZenohSender(self.session, key, block, express, priority)
+
+    def put(self, key: str, payload: bytes) -> None:
+        self.session.put(key, payload, congestion_control=zenoh.CongestionControl.BLOCK, express=True)
+
+    def subscribe(self, key: str, callback: Callable[[Sample], None]) -> Handle:
+        concrete = is_concrete(key)
+
+        def on_sample(s: zenoh.Sample) -> None:
+            try:
+                callback(Sample(key if concrete else str(s.key_expr), s.payload.to_bytes()))
+            except Exception as e:  # never let anything escape into Zenoh's thread
+                log.exception("subscriber callback on %s failed: %s", key, e)
+
+        return _Declared(self.session.declare_subscriber(key, on_sample))
+
+    def receiver(self, key: str, maxlen: int) -> Receiver:
+        if self._alarm is None:
+            self._alarm = _Alarm()
+        return ZenohReceiver(self.session, key, maxlen, self._alarm)
+
+    # ---- liveliness ----------------------------------------------------------------------------
+    def declare_token(self, key: str) -> Handle:
+        return _Declared(self.session.liveliness().declare_token(key))
+
+    def watch_tokens(self, key: str, callback: Callable[[str, bool], None], *, history: bool = True) -> Handle:
+        def on_sample(s: zenoh.Sample) -> None:
+            try:
+                callback(str(s.key_expr), s.kind == zenoh.SampleKind.PUT)
+            except Exception as e:
+                log.exception("liveliness callback on %s failed: %s", key, e)
+
+        return _Declared(self.session.liveliness().declare_subscriber(key, on_sample, history=history))
+
+    def tokens(self, key: str, timeout_s: float = 1.0) -> list[str]:
+        return sorted(str(r.ok.key_expr) for r in self.session.liveliness().get(key, timeout=timeout_s)
+                      if r.ok is not None)
+
+    # ---- queries -------------------------------------------------------------------------------
+    def queryable(self, key: str, reply: Callable[[], bytes]) -> Handle:
+        def on_query(query: zenoh.Query) -> None:
+            try:
+                query.reply(key, reply())
+            except Exception as e:
+                log.warning("serving %s failed: %s", key, e)
+                try:
+                    query.reply_err(str(e).encode())
+                except Exception:
+                    pass
+
+        return _Declared(self.session.declare_queryable(key, on_query, complete=True))
+
+    def query(self, key: str, timeout_s: float) -> bytes:
+        err = "no reply"
+        for r in self.session.get(key, timeout=timeout_s):
+            if r.ok is not None:
+                return r.ok.payload.to_bytes()
+            err = r.err.payload.to_string() if r.err is not None else "error reply"
+        raise QueryError(err)
+
+    # ---- lifecycle -----------------------------------------------------------------------------
+    @property
+    def is_closed(self) -> bool:
+        return bool(self.session.is_closed())
+
+    def close(self) -> None:
+        if self._alarm is not None:
+            self._alarm.stop()
+            self._alarm = None
+        try:
+            self.session.close()
+        except Exception as e:  # pragma: no cover
+            log.debug("closing zenoh session: %s", e)
