@@ -56,8 +56,9 @@ def main() -> int:
             raise SystemExit(f"error: {name} tree {t} is not a checkout of this repository")
     user_runtime = os.environ.get("ZENOH_RUNTIME")
     mods = {name: _load(t, name) for name, t in trees.items()}
-    # Importing a tree's protocol.bus sets ZENOH_RUNTIME in this process (since 2026-12-14), which
-    # every child would inherit: let each tree's processes choose their own, as they would alone.
+    # An older tree's protocol.bus sets ZENOH_RUNTIME in this process when imported (a newer one
+    # when it opens a session), which every child would inherit: let each tree's processes choose
+    # their own, as they would alone.
     import protocol.bus  # noqa: F401  (run_direct imports it; then here, once, before the pop)
 
     if user_runtime is None:

@@ -82,7 +82,7 @@ def _cpu_per_step(samples: list[tuple[float, dict]], t_start: float, t_end: floa
 
 def run_direct(tmp: Path, duration: float, clock: str) -> dict:
     """World listening, robots connecting to it as peers; no router, no recorder."""
-    from protocol.bus import free_tcp_endpoint
+    from protocol.transport.zenoh_transport import free_tcp_endpoint
     from protocol.signing import generate_key, save_key
 
     key = tmp / "k.key"

@@ -38,7 +38,8 @@ import zenoh
 
 from protocol import keys
 from protocol import messages as m
-from protocol.bus import Bus, free_tcp_endpoint
+from protocol.bus import Bus
+from protocol.transport.zenoh_transport import free_tcp_endpoint
 from protocol.mavlink import Codec, make_pymavlink
 
 SWARM = "bench"
@@ -94,7 +95,7 @@ def bench_codec(n: int = 20000) -> dict[str, float]:
 def echo(endpoint: str) -> int:
     """The echo process: answers on the three modes until told to stop."""
     with Bus.open(Codec(4, 1, KEY), listen=[], connect=[endpoint]) as bus:
-        s = bus.session
+        s = bus.transport.session
         pong_cb = s.declare_publisher(_k("raw-cb/pong"), express=True, congestion_control=zenoh.CongestionControl.BLOCK)
         s.declare_subscriber(_k("raw-cb/ping"), lambda sample: pong_cb.put(sample.payload))
         cb_codec = Codec(4, 2, KEY)
@@ -160,7 +161,7 @@ def bench_pingpong(rounds: int, warmup: int = 500) -> dict[str, dict[str, float]
             if ev is None:
                 raise RuntimeError("echo process did not come up")
             time.sleep(0.5)
-            s = bus.session
+            s = bus.transport.session
             payload = Codec(250, 1, KEY).encode(m.UnicycleCommand(1, 3, 0.1, 0.2))  # same size as a frame
 
             # raw-cb: wait on an Event set from the callback (no channel)

@@ -34,7 +34,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from protocol import keys
-from protocol.bus import Bus, free_tcp_endpoint, make_config
+from protocol.bus import Bus
+from protocol.transport.zenoh_transport import free_tcp_endpoint, make_config
 from protocol.mavlink import Codec
 from protocol.messages import AgentStatus, Heartbeat
 from protocol.scenario import Scenario, ScenarioError, load, to_dict

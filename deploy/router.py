@@ -17,6 +17,7 @@ import threading
 import zenoh
 
 from protocol.cli import setup_logging
+from protocol.transport.zenoh_transport import open_session
 
 __all__ = ["main"]
 
@@ -51,10 +52,10 @@ def main(argv: list[str] | None = None) -> int:
     if args.connect:
         cfg.insert_json5("connect/endpoints", json.dumps(args.connect))
     cfg.insert_json5("scouting/multicast/enabled", "false")
-    if not args.zenoh_config:  # as protocol.bus.make_config: the frames are far below SHM's 3 KB
+    if not args.zenoh_config:  # as make_config: every frame is far below shared memory's 3 KB
         cfg.insert_json5("transport/shared_memory/enabled", "false")
     try:
-        session = zenoh.open(cfg)
+        session = open_session(cfg)
     except Exception as e:
         die(f"cannot start the router on {', '.join(listen)}: {e}")
     stop = threading.Event()

@@ -1,316 +1,44 @@
-"""Thin typed layer over ``zenoh.Session`` (eclipse-zenoh 1.10).
+"""The typed, signed bus: MAVLink 2 frames of :mod:`protocol.messages` over any transport.
 
-* :func:`make_config` builds a Zenoh config: the embedded default is a peer on
-  127.0.0.1 with multicast scouting off; listen/connect endpoints, mode
-  (peer/client/router), a lease and a config file are options.
-* :meth:`Bus.publisher` encodes typed messages with the :class:`~protocol.mavlink.Codec`
-  (one signed MAVLink 2 frame per sample).
-* :meth:`Bus.subscribe` decodes each sample on Zenoh's callback thread and puts it in a
-  bounded :class:`Channel` (drops the oldest when full, counted); the caller's loop
-  drains it, or blocks in :meth:`Channel.get`/:meth:`Channel.wait` with a timeout (the
-  lockstep loop). Decode errors are counted per key and sender, logged at debug level
-  (rate-limited) and never raised into the loop.
-* liveliness tokens (:meth:`Bus.alive`) and watchers (:meth:`Bus.watch_alive`) whose
-  PUT/DELETE events go into a Channel; :meth:`Bus.serve_bytes` / :meth:`Bus.fetch_bytes`
-  for opaque blobs (the msgpack scenario); raw byte publish/subscribe for the
-  recorder and replay; :meth:`Bus.start_heartbeat` for the 1 Hz HEARTBEAT.
+:class:`Bus` pairs this process's :class:`~protocol.mavlink.Codec` (encode, sign, verify, count
+sequence numbers) with a :class:`~protocol.transport.base.Transport` (Zenoh between processes,
+the memory hub within one), and does not know which it has:
 
-Open it with ``with Bus.open(codec, ...) as bus:`` — an unclosed Zenoh session can hang
-the interpreter at exit.
+* :meth:`Bus.publisher` encodes typed messages, one signed frame per sample;
+* :meth:`Bus.subscribe` decodes on the transport's callback thread into a bounded
+  :class:`~protocol.channel.Channel`; :meth:`Bus.inbox` decodes on the consumer's thread from the
+  transport's own ring (the hot inputs of a step loop). Both are :class:`~protocol.channel.Mailbox`
+  es. Rejected frames (bad signature, wrong sender, garbage) are counted per key, reason and
+  sender, logged at debug level (rate-limited) and never raised into the loop;
+* liveliness tokens and watchers, queried blobs (the msgpack scenario), raw bytes for the
+  recorder and replay, the 1 Hz HEARTBEAT, and the link counters.
 
-Importing this module sets ``ZENOH_RUNTIME`` (unless the environment already has it) to
-:data:`ZENOH_RUNTIME_DEFAULT`, before Zenoh starts its runtimes: see there why.
+Open it with ``with Bus.open(codec, ...) as bus:`` (Zenoh) or ``Bus(codec, transport)``; an
+unclosed Zenoh session can hang the interpreter at exit.
 """
 
 from __future__ import annotations
 
 import collections
-import json
-import os
 import logging
-import queue
 import threading
 import time
-from typing import Any, Callable, Generic, NamedTuple, Sequence, TypeVar
-
-ZENOH_RUNTIME_DEFAULT = "(rx: (handover: net), acc: (handover: net), net: (worker_threads: 1))"
-"""Zenoh's runtime layout for this project's processes (RON, read by Zenoh when its runtimes
-start; an explicit ``ZENOH_RUNTIME`` in the environment wins). Zenoh's default reads a link's
-socket on one runtime (``net`` for links this process opened, ``acc`` for links it accepted)
-and hands each batch to another (``rx``, two workers), so every received message wakes two or
-three Rust threads; on this project's 2-core VM a thread wake-up costs 10-30 us. With ``rx``
-and ``acc`` handed over to a single ``net`` worker the thread that is woken by the socket
-also delivers the sample: a received message costs 40 instead of 67 us of CPU, and the
-paper scenario in lockstep runs ~10 % faster (docs/processes.md). ``tx`` stays separate
-(handing it over too was slower: the publisher's thread then waits for the reader)."""
-os.environ.setdefault("ZENOH_RUNTIME", ZENOH_RUNTIME_DEFAULT)
-
-import zenoh  # noqa: E402  (after ZENOH_RUNTIME is set)
+from typing import Any, Callable, NamedTuple
 
 from protocol import keys as _keys
+from protocol.channel import Channel
 from protocol.errors import DecodeError, ProtocolError
 from protocol.mavlink import Codec, FrameHeader
 from protocol.messages import Heartbeat, Message
+from protocol.transport.base import Handle, QueryError, Receiver, Sample, Sender, Transport
 
 log = logging.getLogger(__name__)
 
-T = TypeVar("T")
-
-LOOPBACK_LISTEN = "tcp/127.0.0.1:0"
 _monotonic = time.monotonic
 _tnew = tuple.__new__  # builds NamedTuples without a Python-level __new__ frame
 
-
-# --------------------------------------------------------------------------- config
-
-
-def make_config(
-    *,
-    mode: str = "peer",
-    listen: Sequence[str] | None = None,
-    connect: Sequence[str] = (),
-    multicast_scouting: bool = False,
-    lease_ms: int | None = None,
-    keep_alive: int | None = None,
-    config_file: str | None = None,
-    connect_timeout_ms: int | None = 10_000,
-    extra: dict[str, Any] | None = None,
-) -> zenoh.Config:
-    """A Zenoh config.
-
-    Default (no file): ``mode`` peer listening on ``tcp/127.0.0.1:0`` (a free port),
-    multicast scouting off, so nothing leaves the machine and runs do not find each
-    other by accident; pass ``connect=["tcp/127.0.0.1:PORT"]`` to join a peer/router.
-    Zenoh's shared-memory transport is off (it carries only payloads >= 3 KB).
-
-    ``config_file``: start from a Zenoh JSON5 file (then only the explicitly given
-    options override it). ``lease_ms``: ``transport/link/tx/lease`` — set it short
-    (e.g. 1000) on processes that others must see disappear quickly when hung or
-    partitioned (a killed process's token goes at once anyway).
-    ``connect_timeout_ms``: how long opening keeps retrying the ``connect`` endpoints
-    (retry every 50 ms growing to 1 s), so a client can start before its router; Zenoh's
-    default for a client is to fail at once. None keeps Zenoh's defaults. ``extra``: more
-    ``key -> value`` pairs for ``Config.insert_json5``.
-    """
-    if mode not in ("peer", "client", "router"):
-        raise ValueError(f"zenoh mode must be peer, client or router (got {mode!r})")
-    if config_file is not None:
-        cfg = zenoh.Config.from_file(str(config_file))
-        if listen is not None:
-            cfg.insert_json5("listen/endpoints", json.dumps(list(listen)))
-        if connect:
-            cfg.insert_json5("connect/endpoints", json.dumps(list(connect)))
-    else:
-        cfg = zenoh.Config()
-        cfg.insert_json5("mode", json.dumps(mode))
-        if listen is None:
-            listen = [] if mode == "client" else [LOOPBACK_LISTEN]
-        cfg.insert_json5("listen/endpoints", json.dumps(list(listen)))
-        cfg.insert_json5("connect/endpoints", json.dumps(list(connect)))
-        cfg.insert_json5("scouting/multicast/enabled", json.dumps(bool(multicast_scouting)))
-        # Zenoh's shared-memory transport only carries payloads of 3 KB or more; every frame
-        # here is under 300 bytes, and with it on each put still pays for it: off, the paper
-        # scenario in lockstep runs ~6 % faster (docs/processes.md).
-        cfg.insert_json5("transport/shared_memory/enabled", "false")
-    if connect and connect_timeout_ms is not None:
-        cfg.insert_json5("connect/timeout_ms", json.dumps(int(connect_timeout_ms)))
-        cfg.insert_json5(
-            "connect/retry", json.dumps({"period_init_ms": 50, "period_max_ms": 1000, "period_increase_factor": 2})
-        )
-    if lease_ms is not None:
-        if lease_ms < 100:
-            raise ValueError(f"lease_ms must be >= 100 (got {lease_ms})")
-        cfg.insert_json5("transport/link/tx/lease", json.dumps(int(lease_ms)))
-    if keep_alive is not None:
-        cfg.insert_json5("transport/link/tx/keep_alive", json.dumps(int(keep_alive)))
-    for k, v in (extra or {}).items():
-        cfg.insert_json5(k, json.dumps(v))
-    return cfg
-
-
-def free_tcp_endpoint(host: str = "127.0.0.1") -> str:
-    """``tcp/<host>:<port>`` with a port that was free a moment ago (for tests and local runs)."""
-    import socket
-
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind((host, 0))
-        return f"tcp/{host}:{s.getsockname()[1]}"
-
-
-# --------------------------------------------------------------------------- channel
-
-
-class _Sleep:
-    """Where a consumer thread sleeps until a producer wakes it: C-level primitives only.
-
-    ``threading.Condition``/``Event`` are written in Python (a lock allocated per wait, a waiter
-    list); a wake-up per received sample made them a visible part of a robot's step. Here a
-    producer (holding the owner's lock) reads :attr:`sleepers` and puts one token per sleeper in a
-    ``queue.SimpleQueue`` (C); a sleeper registers under the same lock before it blocks in
-    ``SimpleQueue.get``, so no wake-up is lost. A token left over from an earlier wake-up can only
-    cause an early return, which every caller loops over.
-    """
-
-    __slots__ = ("sleepers", "_tokens")
-
-    def __init__(self) -> None:
-        self.sleepers = 0
-        self._tokens: queue.SimpleQueue[None] = queue.SimpleQueue()
-
-    def wake(self, n: int) -> None:
-        for _ in range(n):
-            self._tokens.put(None)
-
-    def sleep(self, timeout: float | None) -> None:
-        try:
-            self._tokens.get(True, timeout)
-        except queue.Empty:
-            pass
-
-
-class Waker:
-    """One wake-up shared by several channels: a loop that needs inputs from several keys sleeps
-    until any of them receives something (``wait``), then drains them all."""
-
-    def __init__(self) -> None:
-        self._lock = threading.Lock()
-        self._flag = False
-        self._sleep = _Sleep()
-
-    def set(self) -> None:
-        with self._lock:
-            self._flag = True
-            n = self._sleep.sleepers
-        if n:
-            self._sleep.wake(n)
-
-    def wait(self, timeout: float | None = None) -> bool:
-        """True if something arrived since the last wait (or within ``timeout``)."""
-        deadline = None if timeout is None else _monotonic() + timeout
-        sl = self._sleep
-        while True:
-            with self._lock:
-                if self._flag:
-                    self._flag = False
-                    return True
-                remaining = None if deadline is None else deadline - _monotonic()
-                if remaining is not None and remaining <= 0:
-                    return False
-                sl.sleepers += 1
-            sl.sleep(remaining)
-            with self._lock:
-                sl.sleepers -= 1
-
-
-class Channel(Generic[T]):
-    """Bounded thread-safe ring: producers (Zenoh threads) ``push``, one loop consumes.
-
-    When full, the oldest item is dropped and counted in :attr:`dropped`. An optional
-    :class:`Waker` is set on every push (to wait on several channels at once).
-    """
-
-    def __init__(self, maxlen: int, waker: Waker | None = None) -> None:
-        if maxlen < 1:
-            raise ValueError(f"maxlen must be >= 1 (got {maxlen})")
-        self.maxlen = maxlen
-        self.waker = waker
-        self._q: collections.deque[T] = collections.deque()
-        self._lock = threading.Lock()
-        self._sleep = _Sleep()
-        self._want = 1  # how many queued items wake the sleeping consumer (see wait(min_items=))
-        self.dropped = 0
-        self.pushed = 0
-        self._closed = False
-
-    def push(self, item: T) -> None:
-        q = self._q
-        with self._lock:
-            if len(q) >= self.maxlen:
-                q.popleft()
-                self.dropped += 1
-            q.append(item)
-            self.pushed += 1
-            n = self._sleep.sleepers if len(q) >= self._want else 0
-        if n:
-            self._sleep.wake(n)
-        if self.waker is not None:
-            self.waker.set()
-
-    def _await(self, timeout: float | None, want: int = 1) -> bool:
-        """Sleep until ``want`` items are queued (True) or timeout / closed (False). Caller holds no lock."""
-        deadline = None if timeout is None else _monotonic() + timeout
-        sl = self._sleep
-        q = self._q
-        while True:
-            with self._lock:
-                if len(q) >= want:
-                    return True
-                if self._closed:
-                    return False
-                remaining = None if deadline is None else deadline - _monotonic()
-                if remaining is not None and remaining <= 0:
-                    return False
-                sl.sleepers += 1
-                self._want = want
-            sl.sleep(remaining)
-            with self._lock:
-                sl.sleepers -= 1
-                self._want = 1
-
-    def get(self, timeout: float | None = None) -> T | None:
-        """Oldest item; wait up to ``timeout`` s (None: forever, 0: don't wait). None on timeout."""
-        q = self._q
-        while True:
-            with self._lock:
-                if q:
-                    return q.popleft()
-                if timeout == 0 or self._closed:
-                    return None
-            if not self._await(timeout):
-                with self._lock:
-                    return q.popleft() if q else None
-
-    def wait(self, timeout: float | None = None, min_items: int = 1) -> bool:
-        """True as soon as ``min_items`` items (default 1) are queued, False on timeout (or when
-        closed). A loop that needs n more items (the world: the commands still missing for this
-        step) sleeps through the first n - 1 arrivals instead of waking for each."""
-        if len(self._q) >= min_items:
-            return True
-        return self._await(timeout, max(1, min_items))
-
-    def ready(self) -> bool:
-        """True if an item is queued. No lock (a deque's truth value is atomic under the GIL):
-        a loop that checks a rarely used channel every step calls this before ``drain()``."""
-        return bool(self._q)
-
-    def drain(self) -> list[T]:
-        """Every queued item, oldest first, without waiting."""
-        with self._lock:
-            out = list(self._q)
-            self._q.clear()
-            return out
-
-    def latest(self) -> T | None:
-        """Newest item, discarding older ones (zero-order hold)."""
-        with self._lock:
-            if not self._q:
-                return None
-            item = self._q[-1]
-            self._q.clear()
-            return item
-
-    def close(self) -> None:
-        with self._lock:
-            self._closed = True
-            n = self._sleep.sleepers
-        self._sleep.wake(n)
-
-    def __len__(self) -> int:
-        with self._lock:
-            return len(self._q)
-
-
-# --------------------------------------------------------------------------- items
+RAW_RING_FRAMES = 1 << 17
+"""Default ring of :meth:`Bus.inbox_raw` (the recorder's), in frames."""
 
 
 class Received(NamedTuple):
@@ -331,7 +59,7 @@ class RawSample(NamedTuple):
 
 
 class AliveEvent(NamedTuple):
-    """A liveliness token appeared (``alive=True``, Zenoh PUT) or vanished (DELETE)."""
+    """A liveliness token appeared (``alive=True``) or vanished."""
 
     key: str
     alive: bool
@@ -366,42 +94,39 @@ class _LinkStats:
 class Publisher:
     """Typed publisher on one key: ``put(msg)`` encodes, signs and sends one frame.
 
-    ``only_if_heard``: while no subscriber matches the key (Zenoh's matching status, kept by a
-    listener), ``put`` does nothing and returns None: no encoding, signing or sequence number is
-    spent on a frame nobody receives (the world's truth and tick and the robots' estimates in a run
-    without a recorder). Counted in :attr:`unheard`. A listener keeps :attr:`heard`; when it says
-    nobody, :meth:`wanted` asks Zenoh's current matching status (the routing state Zenoh itself
-    delivers by; at most every 0.1 s) before skipping. (Frames missing at the start of a logged run
-    were Zenoh peers not yet linked to the recorder, which the world's ``--settle`` waits for.)
-    Callers that want to skip building the message ask :meth:`wanted` first.
+    ``only_if_heard``: while no subscriber matches the key, ``put`` does nothing and returns None:
+    no encoding, signing or sequence number is spent on a frame nobody receives (the world's truth
+    and tick and the robots' estimates in a run without a recorder). Counted in :attr:`unheard`.
+    A listener keeps :attr:`heard`; when it says nobody, :meth:`wanted` asks the transport's
+    current matching status (at most every 0.1 s: it costs as much as a put) before skipping, so a
+    late or out-of-order listener event cannot leave it stale. Callers that want to skip building
+    the message ask :meth:`wanted` first.
     """
 
-    def __init__(self, bus: "Bus", key: str, zpub: Any, stats: _LinkStats, only_if_heard: bool = False) -> None:
+    def __init__(self, bus: "Bus", key: str, tx: Sender, stats: _LinkStats, only_if_heard: bool = False) -> None:
         self._bus = bus
         self.key = key
-        self._pub = zpub
+        self._tx = tx
+        self._send = tx.put
         self._stats = stats
         self.heard = True
         self.unheard = 0
-        self._listener = None
-        self._checked = -1e18  # when wanted() last asked Zenoh's matching status
+        self._checked = -1e18  # when wanted() last asked the matching status
         if only_if_heard:
-            def on_match(status: Any) -> None:
-                self.heard = bool(status.matching)
+            def on_match(matching: bool) -> None:
+                self.heard = matching
 
-            self._listener = zpub.declare_matching_listener(zenoh.handlers.Callback(on_match, indirect=False))
-            self.heard = bool(zpub.matching_status.matching)
+            tx.on_matching(on_match)
+            self.heard = tx.matching()
 
     def wanted(self) -> bool:
         """True if a put now would be sent (always, unless ``only_if_heard`` and nobody listens)."""
         if self.heard:
             return True
-        # the listener's flag says nobody: ask Zenoh's current state (a late or out-of-order
-        # listener event cannot leave it stale) at most every 0.1 s, it costs as much as a put
         now = _monotonic()
         if now - self._checked >= 0.1:
             self._checked = now
-            if self._pub.matching_status.matching:
+            if self._tx.matching():
                 self.heard = True
                 return True
         return False
@@ -414,139 +139,77 @@ class Publisher:
             return None
         with self._bus._tx_lock:
             frame = self._bus.codec.encode(msg, self.key)
-            self._pub.put(frame)
+            self._send(frame)
         with self._stats.lock:
             self._stats.tx += 1
         return frame
 
     def undeclare(self) -> None:
-        if self._listener is not None:
-            try:
-                self._listener.undeclare()
-            except Exception:
-                pass
-        self._pub.undeclare()
+        self._tx.undeclare()
 
 
 class RawPublisher:
     """Publisher of opaque bytes (replay of recorded frames)."""
 
-    def __init__(self, key: str, zpub: Any, stats: _LinkStats) -> None:
+    def __init__(self, key: str, tx: Sender, stats: _LinkStats) -> None:
         self.key = key
-        self._pub = zpub
+        self._tx = tx
         self._stats = stats
 
     def put(self, payload: bytes) -> None:
-        self._pub.put(payload)
+        self._tx.put(payload)
         with self._stats.lock:
             self._stats.tx += 1
 
     def undeclare(self) -> None:
-        self._pub.undeclare()
+        self._tx.undeclare()
 
 
-class Subscription(Channel[T]):
-    """A :class:`Channel` fed by a Zenoh subscriber; ``close()`` undeclares it."""
+class Subscription(Channel[Any]):
+    """A :class:`Channel` fed by a transport subscription; ``close()`` undeclares it."""
 
-    def __init__(self, key: str, maxlen: int, waker: Waker | None = None) -> None:
-        super().__init__(maxlen, waker)
-        self.key = key
-        self._zsub: Any = None
+    def __init__(self, key: str, maxlen: int) -> None:
+        super().__init__(maxlen, key)
+        self.handle: Handle | None = None
 
     def close(self) -> None:
         super().close()
-        if self._zsub is not None:
-            try:
-                self._zsub.undeclare()
-            except Exception:  # session already closed
-                pass
-            self._zsub = None
-
-
-
-_WAKE_LEN = 8  # shorter than any MAVLink 2 frame (12 bytes at least)
-
-RAW_RING_FRAMES = 1 << 17
-"""Default ring of :meth:`Bus.inbox_raw` (the recorder's), in frames."""
-
-
-def _wake_key(key: str) -> str:
-    """A concrete key matched by ``key`` (its wildcard chunks replaced): where an Inbox's alarm
-    puts the session-local wake-up sample that ends a blocking receive."""
-    return "/".join("_wake_" if ("*" in c or "$" in c) else c for c in key.split("/"))
+        h, self.handle = self.handle, None
+        if h is not None:
+            h.undeclare()
 
 
 class Inbox:
-    """Decoded samples of one key, received on the consumer's own thread.
+    """Decoded samples of one key, taken from the transport's ring on the consumer's own thread.
 
-    Zenoh keeps the samples in a ``RingChannel`` (``maxlen``; when full the oldest are dropped,
-    which the receiver's sequence counters report as lost); :meth:`get`/:meth:`wait` block in
-    Zenoh's ``recv()`` (the GIL released, signals still handled). zenoh-python has no receive
-    with a timeout, so a timeout is an alarm: the Bus's alarm thread puts a wake-up sample on
-    this key with ``Locality.SESSION_LOCAL`` (it never leaves the process) when the deadline
-    passes. The wake-up's payload is an 8-byte random token of this Inbox (no MAVLink frame is
-    that short): anything else, empty samples from elsewhere included, is decoded and, if bad,
-    rejected and counted like any frame.
-    The same interface as :class:`Channel` (``get``, ``wait``, ``ready``, ``drain``, ``latest``).
+    The transport keeps the samples (a full ring drops the oldest, which the receiver's sequence
+    counters report as lost); :meth:`get`/:meth:`wait` block in the receiver. Only one thread may
+    consume an Inbox. The same interface as :class:`~protocol.channel.Channel`.
     """
 
-    def __init__(self, bus: "Bus", key: str, maxlen: int, decode: Callable[[Any], "Received | None"],
-                 alarm: "_Alarm") -> None:
-        if maxlen < 1:
-            raise ValueError(f"maxlen must be >= 1 (got {maxlen})")
+    def __init__(self, key: str, rx: Receiver, take: Callable[[Sample], Any]) -> None:
         self.key = key
-        self.maxlen = maxlen
         self.dropped = 0  # ring overflows are not visible here: the sequence counters show them as lost
         self.pushed = 0
-        self._decode = decode
-        self._buf: collections.deque[Received] = collections.deque()
-        self._deadline: float | None = None
-        self._closed = False
-        self._alarm = alarm
-        self._token = os.urandom(_WAKE_LEN)
-        self._h = bus.session.declare_subscriber(key, zenoh.handlers.RingChannel(maxlen))
-        self._wake_pub = bus.session.declare_publisher(
-            _wake_key(key), allowed_destination=zenoh.Locality.SESSION_LOCAL,
-            congestion_control=zenoh.CongestionControl.DROP)
-        alarm.add(self)
+        self._rx = rx
+        self._decode = take
+        self._buf: collections.deque[Any] = collections.deque()
 
-    # ---- receiving ---------------------------------------------------------------------------
-    def _take(self, sample: Any) -> None:
-        p = sample.payload
-        if len(p) == _WAKE_LEN and p.to_bytes() == self._token:  # the alarm's wake-up
-            return
-        item = self._decode(sample)
+    def _take(self, s: Sample) -> None:
+        item = self._decode(s)
         if item is not None:
             self.pushed += 1
             self._buf.append(item)
 
     def _pull(self) -> None:
-        """Decode everything Zenoh holds for us, without blocking."""
-        h = self._h
-        if h is None:  # closed
-            return
+        """Decode everything the transport holds for us, without blocking."""
+        recv = self._rx.try_recv
+        take = self._take
         while True:
-            try:
-                s = h.try_recv()
-            except zenoh.ZError:  # undeclared
-                self._closed = True
-                return
+            s = recv()
             if s is None:
                 return
-            self._take(s)
-
-    def _block(self, deadline: float | None) -> None:
-        """One blocking receive: returns after a sample (maybe the alarm's) or at ``deadline``."""
-        if deadline is not None:
-            self._alarm.arm(self, deadline)
-        try:
-            s = self._h.recv()  # a signal handler's exception (Ctrl-C, SIGTERM) comes out of here
-        except zenoh.ZError:  # undeclared
-            self._closed = True
-            return
-        finally:
-            self._deadline = None
-        self._take(s)
+            take(s)
 
     def _fill(self, timeout: float | None, n: int) -> bool:
         buf = self._buf
@@ -554,18 +217,19 @@ class Inbox:
             self._pull()
         if len(buf) >= n:
             return True
-        if timeout == 0 or self._closed:
+        if timeout == 0 or self._rx.closed:
             return False
         deadline = None if timeout is None else _monotonic() + timeout
+        recv = self._rx.recv
         while True:
-            self._block(deadline)
+            s = recv(deadline)
+            if s is None:  # the deadline, or closed
+                return len(buf) >= n
+            self._take(s)
             if len(buf) >= n:
                 return True
-            if self._closed or (deadline is not None and _monotonic() >= deadline):
-                self._pull()
-                return len(buf) >= n
 
-    def get(self, timeout: float | None = None) -> "Received | None":
+    def get(self, timeout: float | None = None) -> Any:
         """Oldest item; wait up to ``timeout`` s (None: forever, 0: don't wait). None on timeout."""
         if self._buf or self._fill(timeout, 1):
             return self._buf.popleft()
@@ -580,13 +244,13 @@ class Inbox:
             self._pull()
         return bool(self._buf)
 
-    def drain(self) -> "list[Received]":
+    def drain(self) -> list[Any]:
         self._pull()
         out = list(self._buf)
         self._buf.clear()
         return out
 
-    def latest(self) -> "Received | None":
+    def latest(self) -> Any:
         out = self.drain()
         return out[-1] if out else None
 
@@ -594,107 +258,21 @@ class Inbox:
         self._pull()
         return len(self._buf)
 
-    # ---- alarm and lifecycle -----------------------------------------------------------------
-    def _wake(self) -> None:
-        try:
-            self._wake_pub.put(self._token)
-        except Exception:  # closing
-            pass
-
     def close(self) -> None:
-        if self._h is None:
-            return
-        self._closed = True
-        self._alarm.remove(self)
-        for z in (self._h, self._wake_pub):
-            try:
-                z.undeclare()
-            except Exception:
-                pass
-        self._h = None
-
-
-class _Alarm:
-    """One daemon thread per Bus that ends the blocking receives of Inboxes at their deadlines.
-
-    A consumer arms its deadline before it blocks (a store and a comparison under a lock; the
-    thread is woken only if this deadline is earlier than the one it sleeps towards) and disarms
-    it after. The thread sleeps to the earliest armed deadline and wakes the Inboxes past theirs.
-    """
-
-    def __init__(self) -> None:
-        self._lock = threading.Lock()
-        self._inboxes: list[Inbox] = []
-        self._next = float("inf")
-        self._q: queue.SimpleQueue[None] = queue.SimpleQueue()
-        self._stopped = False
-        self._thread = threading.Thread(target=self._run, name="inbox-alarm", daemon=True)
-        self._thread.start()
-
-    def add(self, ib: Inbox) -> None:
-        with self._lock:
-            self._inboxes.append(ib)
-
-    def remove(self, ib: Inbox) -> None:
-        with self._lock:
-            if ib in self._inboxes:
-                self._inboxes.remove(ib)
-
-    def arm(self, ib: Inbox, deadline: float) -> None:
-        with self._lock:
-            ib._deadline = deadline
-            early = deadline < self._next
-            if early:
-                self._next = deadline
-        if early:
-            self._q.put(None)
-
-    def _run(self) -> None:
-        while True:
-            with self._lock:
-                if self._stopped:
-                    return
-                now = _monotonic()
-                nxt = float("inf")
-                due = []
-                for ib in self._inboxes:
-                    d = ib._deadline
-                    if d is None:
-                        continue
-                    if d <= now:
-                        ib._deadline = None
-                        due.append(ib)
-                    elif d < nxt:
-                        nxt = d
-                self._next = nxt
-            for ib in due:
-                ib._wake()
-            try:
-                self._q.get(True, None if nxt == float("inf") else max(0.0, nxt - _monotonic()))
-            except queue.Empty:
-                pass
-
-    def stop(self) -> None:
-        with self._lock:
-            self._stopped = True
-        self._q.put(None)
-        self._thread.join(timeout=2.0)
+        self._rx.undeclare()
 
 
 class AliveToken:
     """A declared liveliness token; context manager, ``undeclare()`` to withdraw it."""
 
-    def __init__(self, key: str, token: Any) -> None:
+    def __init__(self, key: str, handle: Handle) -> None:
         self.key = key
-        self._token = token
+        self._h: Handle | None = handle
 
     def undeclare(self) -> None:
-        if self._token is not None:
-            try:
-                self._token.undeclare()
-            except Exception:
-                pass
-            self._token = None
+        h, self._h = self._h, None
+        if h is not None:
+            h.undeclare()
 
     def __enter__(self) -> "AliveToken":
         return self
@@ -722,44 +300,42 @@ class HeartbeatThread:
                 log.debug("heartbeat on %s failed: %s", self._pub.key, e)
             self._stop.wait(self._period)
 
-    def stop(self) -> None:
+    def undeclare(self) -> None:
         self._stop.set()
         self._thread.join(timeout=2.0)
+
+    stop = undeclare
 
 
 # --------------------------------------------------------------------------- bus
 
 
 class Bus:
-    """A Zenoh session plus the Codec of this process. Use as a context manager."""
+    """A transport plus the Codec of this process. Use as a context manager."""
 
-    def __init__(self, codec: Codec, session: zenoh.Session) -> None:
+    def __init__(self, codec: Codec, transport: Transport) -> None:
         self.codec = codec
-        self.session = session
+        self.transport = transport
         self._tx_lock = threading.Lock()
         self._rx_lock = threading.Lock()
         self._stats: dict[str, _LinkStats] = {}
         self._stats_lock = threading.Lock()
-        self._closeables: list[Any] = []
+        self._closeables: list[Any] = []  # everything with undeclare() or close(), closed in reverse
         self._last_log: dict[tuple[str, str], float] = {}
         self._closed = False
-        self._alarm: _Alarm | None = None
 
     @classmethod
-    def open(
-        cls,
-        codec: Codec,
-        config: zenoh.Config | None = None,
-        **config_kwargs: Any,
-    ) -> "Bus":
-        """Open a session from ``config``, or from :func:`make_config` ``(**config_kwargs)``."""
-        if config is None:
-            config = make_config(**config_kwargs)
-        elif config_kwargs:
-            raise TypeError("give either a zenoh.Config or make_config keyword arguments, not both")
-        return cls(codec, zenoh.open(config))
+    def open(cls, codec: Codec, config: Any = None, **config_kwargs: Any) -> "Bus":
+        """A Bus on a new Zenoh session from ``config`` or :func:`~protocol.transport.zenoh_transport.make_config`
+        ``(**config_kwargs)``."""
+        from protocol.transport.zenoh_transport import ZenohTransport
 
-    # ----------------------------------------------------------------- info
+        return cls(codec, ZenohTransport.open(config, **config_kwargs))
+
+    def _keep(self, obj: Any) -> Any:
+        self._closeables.append(obj)
+        return obj
+
     def _link(self, key: str) -> _LinkStats:
         with self._stats_lock:
             st = self._stats.get(key)
@@ -775,88 +351,58 @@ class Bus:
             log.debug("rejected frame on %s: %s", key, text)
 
     # ----------------------------------------------------------------- typed pub/sub
-    def publisher(
-        self,
-        key: str,
-        *,
-        block: bool = True,
-        express: bool = True,
-        priority: zenoh.Priority | None = None,
-        only_if_heard: bool = False,
-    ) -> Publisher:
+    def publisher(self, key: str, *, block: bool = True, express: bool = True, priority: int | None = None,
+                  only_if_heard: bool = False) -> Publisher:
         """Typed publisher. ``block``: congestion control BLOCK (lockstep loops must not lose
         frames) rather than DROP (realtime). ``express``: send at once, no batching.
-        ``only_if_heard``: send nothing while no subscriber matches (see :class:`Publisher`)."""
-        zpub = self.session.declare_publisher(
-            key,
-            congestion_control=zenoh.CongestionControl.BLOCK if block else zenoh.CongestionControl.DROP,
-            express=express,
-            priority=priority,
-        )
-        pub = Publisher(self, key, zpub, self._link(key), only_if_heard)
-        self._closeables.append(pub)
-        return pub
+        ``priority``: 1 (real time) .. 7 (background). ``only_if_heard``: see :class:`Publisher`."""
+        tx = self.transport.sender(key, block=block, express=express, priority=priority)
+        return self._keep(Publisher(self, key, tx, self._link(key), only_if_heard))
 
     def put(self, key: str, msg: Message) -> bytes:
         """One-off typed put (declare a :meth:`publisher` for anything periodic)."""
         with self._tx_lock:
             frame = self.codec.encode(msg, key)
-            self.session.put(key, frame, congestion_control=zenoh.CongestionControl.BLOCK, express=True)
+            self.transport.put(key, frame)
         st = self._link(key)
         with st.lock:
             st.tx += 1
         return frame
 
-    def subscribe(
-        self,
-        key: str,
-        maxlen: int = 64,
-        *,
-        expected_sender: int | tuple[int, int] | None | str = "auto",
-        types: tuple[type, ...] | None = None,
-        waker: Waker | None = None,
-    ) -> Subscription[Received]:
-        """Decode every sample on ``key`` (wildcards allowed) into a bounded channel.
+    def subscribe(self, key: str, maxlen: int = 64, *, expected_sender: int | tuple[int, int] | None | str = "auto",
+                  types: tuple[type, ...] | None = None) -> Subscription:
+        """Decode every sample on ``key`` (wildcards allowed) into a bounded channel of :class:`Received`.
 
         ``expected_sender``: ``"auto"`` (default) derives it from each sample's concrete key
         with :func:`protocol.keys.expected_sender` (a ``cmd`` sample on robot 3's key must
         come from sysid 3; bearings from the world); an int / (sysid, compid) fixes it; None
         accepts any authenticated sender. ``types``: accept only these message classes
-        (others counted as ``wrong_type``). ``waker``: set on every received item.
+        (others counted as ``wrong_type``).
         """
-        sub: Subscription[Received] = Subscription(key, maxlen, waker)
+        sub = Subscription(key, maxlen)
         decode = self._decoder(key, expected_sender, types)
         push = sub.push
 
-        def on_sample(sample: zenoh.Sample) -> None:
-            try:
-                item = decode(sample)
-            except Exception as e:  # never let anything escape into Zenoh's thread
-                log.exception("subscriber callback on %s failed: %s", key, e)
-                return
+        def on_sample(s: Sample) -> None:
+            item = decode(s)
             if item is not None:
                 push(item)
 
-        sub._zsub = self.session.declare_subscriber(key, on_sample)
-        self._closeables.append(sub)
-        return sub
+        sub.handle = self.transport.subscribe(key, on_sample)
+        return self._keep(sub)
 
-    def _decoder(
-        self, key: str, expected_sender: int | tuple[int, int] | None | str, types: tuple[type, ...] | None
-    ) -> Callable[[zenoh.Sample], "Received | None"]:
+    def _decoder(self, key: str, expected_sender: int | tuple[int, int] | None | str,
+                 types: tuple[type, ...] | None) -> Callable[[Sample], Received | None]:
         """``decode(sample)``: the sample as a :class:`Received`, or None if rejected (counted per
-        key, reason and sender; logged at debug level, rate-limited). Used on Zenoh's callback
-        thread by :meth:`subscribe` and on the consumer's thread by :meth:`inbox`."""
+        key, reason and sender; logged at debug level, rate-limited)."""
         stats = self._link(key)
         codec = self.codec
         rx_lock = self._rx_lock
         auto = expected_sender == "auto"
         sender_cache: dict[str, int | None] = {}
-        concrete = not any(c in key for c in "*$")  # then every sample's key is `key` itself
 
-        def decode(sample: zenoh.Sample) -> Received | None:
-            k = key if concrete else str(sample.key_expr)
-            data = sample.payload.to_bytes()
+        def decode(sample: Sample) -> Received | None:
+            k, data = sample
             if auto:
                 exp = sender_cache.get(k, -1)
                 if exp == -1:
@@ -889,129 +435,80 @@ class Bus:
 
         return decode
 
-    def inbox(
-        self,
-        key: str,
-        maxlen: int = 256,
-        *,
-        expected_sender: int | tuple[int, int] | None | str = "auto",
-        types: tuple[type, ...] | None = None,
-    ) -> "Inbox":
-        """Like :meth:`subscribe`, but the samples wait in Zenoh's own ring (a
-        ``zenoh.handlers.RingChannel``) and are decoded on the consumer's thread when it takes
-        them: no Python callback thread, no hand-over between two Python threads per sample.
-        For the hot inputs of a step loop (a robot's sensing and its leader's command, the
-        world's commands). Only one thread may consume an Inbox."""
-        return self._new_inbox(key, maxlen, self._decoder(key, expected_sender, types))
-
-    def _new_inbox(self, key: str, maxlen: int, take: Callable[[Any], Any]) -> "Inbox":
-        if self._alarm is None:
-            self._alarm = _Alarm()
-        ib = Inbox(self, key, maxlen, take, self._alarm)
-        self._closeables.append(ib)
-        return ib
+    def inbox(self, key: str, maxlen: int = 256, *, expected_sender: int | tuple[int, int] | None | str = "auto",
+              types: tuple[type, ...] | None = None) -> Inbox:
+        """Like :meth:`subscribe`, but the samples wait in the transport's ring and are decoded on
+        the consumer's thread when it takes them: for the hot inputs of a step loop."""
+        rx = self.transport.receiver(key, maxlen)
+        return self._keep(Inbox(key, rx, self._decoder(key, expected_sender, types)))
 
     # ----------------------------------------------------------------- raw bytes
     def raw_publisher(self, key: str, *, block: bool = True, express: bool = True) -> RawPublisher:
-        zpub = self.session.declare_publisher(
-            key,
-            congestion_control=zenoh.CongestionControl.BLOCK if block else zenoh.CongestionControl.DROP,
-            express=express,
-        )
-        self._closeables.append(zpub)
-        return RawPublisher(key, zpub, self._link(key))
+        tx = self.transport.sender(key, block=block, express=express)
+        return self._keep(RawPublisher(key, tx, self._link(key)))
 
     def put_raw(self, key: str, payload: bytes) -> None:
-        self.session.put(key, payload, congestion_control=zenoh.CongestionControl.BLOCK, express=True)
+        self.transport.put(key, payload)
         st = self._link(key)
         with st.lock:
             st.tx += 1
 
-    def subscribe_raw(self, key: str, maxlen: int = 4096) -> Subscription[RawSample]:
-        """Every sample on ``key`` as bytes, undecoded, via a callback thread (replay tests; the
-        recorder uses :meth:`inbox_raw`)."""
-        sub: Subscription[RawSample] = Subscription(key, maxlen)
+    def subscribe_raw(self, key: str, maxlen: int = 4096) -> Subscription:
+        """Every sample on ``key`` as a :class:`RawSample`, undecoded, via the callback thread."""
+        sub = Subscription(key, maxlen)
         stats = self._link(key)
 
-        def on_sample(sample: zenoh.Sample) -> None:
-            try:
-                item = RawSample(str(sample.key_expr), sample.payload.to_bytes(), time.time_ns())
-            except Exception as e:  # pragma: no cover
-                log.exception("raw subscriber on %s failed: %s", key, e)
-                return
+        def on_sample(s: Sample) -> None:
             with stats.lock:
                 stats.rx += 1
-            sub.push(item)
+            sub.push(_tnew(RawSample, (s[0], s[1], time.time_ns())))
 
-        sub._zsub = self.session.declare_subscriber(key, on_sample)
-        self._closeables.append(sub)
-        return sub
+        sub.handle = self.transport.subscribe(key, on_sample)
+        return self._keep(sub)
 
-    def inbox_raw(self, key: str, maxlen: int = RAW_RING_FRAMES) -> "Inbox":
-        """Every sample on ``key`` as a :class:`RawSample`, undecoded, waiting in Zenoh's own ring
-        until the consumer takes it (the recorder: no Python callback thread and no hand-over per
-        sample; ``recv_ns`` is the time the consumer took the sample). A full ring drops the
-        oldest samples, which the consumer's sequence counters show as lost."""
+    def inbox_raw(self, key: str, maxlen: int = RAW_RING_FRAMES) -> Inbox:
+        """Every sample on ``key`` as a :class:`RawSample`, undecoded, waiting in the transport's
+        ring until the consumer takes it (the recorder; ``recv_ns`` is when it took the sample).
+        A full ring drops the oldest samples, which the consumer's sequence counters show as lost."""
         stats = self._link(key)
         time_ns = time.time_ns
 
-        def take(sample: zenoh.Sample) -> RawSample:
+        def take(s: Sample) -> RawSample:
             stats.rx += 1  # only the consumer's thread writes it
-            return RawSample(str(sample.key_expr), sample.payload.to_bytes(), time_ns())
+            return _tnew(RawSample, (s[0], s[1], time_ns()))
 
-        return self._new_inbox(key, maxlen, take)
+        return self._keep(Inbox(key, self.transport.receiver(key, maxlen), take))
 
     # ----------------------------------------------------------------- liveliness
     def alive(self, key: str) -> AliveToken:
         """Declare a liveliness token (``keys.alive(swarm, sysid)``); withdraw with ``undeclare``."""
-        tok = AliveToken(key, self.session.liveliness().declare_token(key))
-        self._closeables.append(tok)
-        return tok
+        return self._keep(AliveToken(key, self.transport.declare_token(key)))
 
-    def watch_alive(self, key: str, maxlen: int = 256, *, history: bool = True) -> Subscription[AliveEvent]:
-        """PUT/DELETE events of tokens matching ``key`` (e.g. ``keys.all_alive(swarm)``).
+    def watch_alive(self, key: str, maxlen: int = 256, *, history: bool = True) -> Subscription:
+        """:class:`AliveEvent` s of tokens matching ``key`` (e.g. ``keys.all_alive(swarm)``).
 
         ``history``: also report tokens that already exist when the watch starts.
         """
-        sub: Subscription[AliveEvent] = Subscription(key, maxlen)
+        sub = Subscription(key, maxlen)
 
-        def on_sample(sample: zenoh.Sample) -> None:
-            k = str(sample.key_expr)
+        def on_token(k: str, alive: bool) -> None:
             try:
                 sysid = _keys.parse(k).sysid
             except ValueError:
                 sysid = None
-            sub.push(AliveEvent(k, sample.kind == zenoh.SampleKind.PUT, sysid, time.time_ns()))
+            sub.push(AliveEvent(k, alive, sysid, time.time_ns()))
 
-        sub._zsub = self.session.liveliness().declare_subscriber(key, on_sample, history=history)
-        self._closeables.append(sub)
-        return sub
+        sub.handle = self.transport.watch_tokens(key, on_token, history=history)
+        return self._keep(sub)
 
     def alive_now(self, key: str, timeout_s: float = 1.0) -> list[str]:
         """Keys of the tokens alive now that match ``key`` (a liveliness query)."""
-        out = []
-        for reply in self.session.liveliness().get(key, timeout=timeout_s):
-            if reply.ok is not None:
-                out.append(str(reply.ok.key_expr))
-        return sorted(out)
+        return self.transport.tokens(key, timeout_s)
 
     # ----------------------------------------------------------------- queryable bytes
-    def serve_bytes(self, key: str, payload_fn: Callable[[], bytes]) -> Any:
+    def serve_bytes(self, key: str, payload_fn: Callable[[], bytes]) -> Handle:
         """Answer every query on ``key`` with ``payload_fn()`` (e.g. the msgpack scenario)."""
-
-        def on_query(query: zenoh.Query) -> None:
-            try:
-                query.reply(key, payload_fn())
-            except Exception as e:
-                log.warning("serving %s failed: %s", key, e)
-                try:
-                    query.reply_err(str(e).encode())
-                except Exception:
-                    pass
-
-        q = self.session.declare_queryable(key, on_query, complete=True)
-        self._closeables.append(q)
-        return q
+        return self._keep(self.transport.queryable(key, payload_fn))
 
     def fetch_bytes(self, key: str, timeout_s: float = 5.0, *, retry_until_s: float | None = None) -> bytes:
         """Query ``key`` and return the first successful reply's bytes.
@@ -1020,12 +517,11 @@ class Bus:
         Raises TimeoutError if nothing answered.
         """
         deadline = time.monotonic() + (retry_until_s if retry_until_s is not None else 0.0)
-        last_err = "no reply"
         while True:
-            for reply in self.session.get(key, timeout=timeout_s):
-                if reply.ok is not None:
-                    return reply.ok.payload.to_bytes()
-                last_err = reply.err.payload.to_string() if reply.err is not None else "error reply"
+            try:
+                return self.transport.query(key, timeout_s)
+            except QueryError as e:
+                last_err = str(e)
             if time.monotonic() >= deadline:
                 raise TimeoutError(f"no answer for {key} within {timeout_s} s: {last_err}")
             time.sleep(0.05)
@@ -1033,9 +529,7 @@ class Bus:
     # ----------------------------------------------------------------- heartbeat
     def start_heartbeat(self, key: str, make: Callable[[], Heartbeat], period_s: float = 1.0) -> HeartbeatThread:
         """Send ``make()`` on ``key`` every ``period_s`` (MAVLink convention: 1 Hz)."""
-        hb = HeartbeatThread(self.publisher(key, block=False), make, period_s)
-        self._closeables.append(hb)
-        return hb
+        return self._keep(HeartbeatThread(self.publisher(key, block=False), make, period_s))
 
     # ----------------------------------------------------------------- counters
     def counters(self) -> dict[str, Any]:
@@ -1072,23 +566,11 @@ class Bus:
         self._closed = True
         for c in reversed(self._closeables):
             try:
-                if isinstance(c, HeartbeatThread):
-                    c.stop()
-                elif isinstance(c, (Subscription, Inbox)):
-                    c.close()
-                elif isinstance(c, AliveToken):
-                    c.undeclare()
-                else:
-                    c.undeclare()
-            except Exception:
-                pass
+                (c.close if isinstance(c, (Subscription, Inbox)) else c.undeclare)()
+            except Exception as e:
+                log.debug("closing %r: %s", c, e)
         self._closeables.clear()
-        if self._alarm is not None:
-            self._alarm.stop()
-        try:
-            self.session.close()
-        except Exception as e:  # pragma: no cover
-            log.debug("closing zenoh session: %s", e)
+        self.transport.close()
 
     def __enter__(self) -> "Bus":
         return self
@@ -1101,16 +583,13 @@ __all__ = [
     "AliveEvent",
     "AliveToken",
     "Bus",
-    "Channel",
     "HeartbeatThread",
     "Inbox",
     "ProtocolError",
     "Publisher",
     "RawPublisher",
     "RawSample",
+    "RAW_RING_FRAMES",
     "Received",
     "Subscription",
-    "Waker",
-    "free_tcp_endpoint",
-    "make_config",
 ]

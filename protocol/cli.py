@@ -21,7 +21,8 @@ import sys
 from pathlib import Path
 from typing import Any, NoReturn
 
-from protocol.bus import Bus, make_config
+from protocol.bus import Bus
+from protocol.transport.zenoh_transport import make_config
 from protocol.mavlink import Codec
 from protocol.scenario import Scenario, ScenarioError, from_msgpack, load
 from protocol.signing import load_key

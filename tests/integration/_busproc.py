@@ -27,7 +27,8 @@ if str(ROOT) not in sys.path:  # run as a script
     sys.path.insert(0, str(ROOT))
 
 from protocol import keys  # noqa: E402
-from protocol.bus import Bus, free_tcp_endpoint, make_config  # noqa: E402
+from protocol.bus import Bus  # noqa: E402
+from protocol.transport.zenoh_transport import free_tcp_endpoint, make_config  # noqa: E402
 from protocol.mavlink import Codec  # noqa: E402
 from protocol.messages import (  # noqa: E402
     LandmarkBearing,

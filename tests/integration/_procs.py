@@ -11,7 +11,8 @@ from pathlib import Path
 import numpy as np
 
 from protocol import keys
-from protocol.bus import Bus, make_config
+from protocol.bus import Bus
+from protocol.transport.zenoh_transport import make_config
 from protocol.mavlink import Codec
 from protocol.messages import TruePose, TruePoses
 from _busproc import Procs as _BaseProcs  # noqa: E402  (same folder, on sys.path under pytest)

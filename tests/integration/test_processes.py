@@ -133,7 +133,7 @@ def test_processes_join_through_a_router_from_zenoh_config_files(tmp_path):
     configured from a Zenoh JSON5 file rather than flags."""
     import json
 
-    from protocol.bus import free_tcp_endpoint
+    from protocol.transport.zenoh_transport import free_tcp_endpoint
     from protocol.signing import generate_key, save_key
 
     ep = free_tcp_endpoint()
@@ -169,7 +169,8 @@ INTRUDER = r'''
 import sys, time
 import numpy as np
 from protocol import keys
-from protocol.bus import Bus, make_config
+from protocol.bus import Bus
+from protocol.transport.zenoh_transport import make_config
 from protocol.mavlink import Codec
 from protocol.messages import RelativeObservation, UnicycleCommand
 from protocol.signing import generate_key, load_key

@@ -25,7 +25,7 @@ from protocol.signing import now_10us
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _busproc import Procs, open_test_bus  # noqa: E402
 
-from protocol.bus import free_tcp_endpoint  # noqa: E402
+from protocol.transport.zenoh_transport import free_tcp_endpoint  # noqa: E402
 
 SWARM = "replaytest"
 

@@ -11,7 +11,8 @@ import pytest
 
 from _busproc import until
 from protocol import keys
-from protocol.bus import Bus, free_tcp_endpoint
+from protocol.bus import Bus
+from protocol.transport.zenoh_transport import free_tcp_endpoint
 from protocol.mavlink import Codec
 from protocol.messages import TruePoses
 from protocol.scenario import load

@@ -1,4 +1,6 @@
-"""Bus over real Zenoh sessions on 127.0.0.1 (two sessions in this process, scouting off)."""
+"""The Bus over each transport: real Zenoh sessions on 127.0.0.1 (two in this process, scouting
+off) and two sessions of one in-memory hub. The same tests run on both: the semantics the nodes
+rely on are the transport interface's, not Zenoh's alone."""
 
 from __future__ import annotations
 
@@ -12,9 +14,12 @@ import pytest
 
 from protocol import keys
 from protocol import messages as m
-from protocol.bus import Bus, Channel, free_tcp_endpoint, make_config
+from protocol.bus import Bus
+from protocol.channel import Channel
+from protocol.transport.zenoh_transport import free_tcp_endpoint, make_config
 from protocol.errors import EncodeError
 from protocol.mavlink import Codec
+from protocol.transport import MemoryHub
 
 KEY = bytes(range(32))
 WRONG = bytes(range(1, 33))
@@ -30,13 +35,24 @@ def _until(cond: Callable[[], bool], timeout: float = 5.0) -> bool:
     return cond()
 
 
-@pytest.fixture()
-def pair():
-    ep = free_tcp_endpoint()
-    a = Bus.open(Codec(keys.WORLD_ID, 1, KEY), listen=[ep])
-    b = Bus.open(Codec(3, 1, KEY), listen=[], connect=[ep])
+@pytest.fixture(params=["zenoh", "memory"])
+def pair(request):
+    """Two buses that hear each other, and ``join(codec)``: a third one on the same medium."""
+    if request.param == "zenoh":
+        ep = free_tcp_endpoint()
+        a = Bus.open(Codec(keys.WORLD_ID, 1, KEY), listen=[ep])
+
+        def join(codec: Codec) -> Bus:
+            return Bus.open(codec, listen=[], connect=[ep])
+    else:
+        hub = MemoryHub()
+        a = Bus(Codec(keys.WORLD_ID, 1, KEY), hub.session())
+
+        def join(codec: Codec) -> Bus:
+            return Bus(codec, hub.session())
+    b = join(Codec(3, 1, KEY))
     try:
-        yield a, b, ep
+        yield a, b, join
     finally:
         b.close()
         a.close()
@@ -76,12 +92,12 @@ def test_encode_error_raises_at_the_publisher(pair) -> None:
 
 
 def test_wrong_key_and_wrong_sender_counted_never_raised(pair, caplog) -> None:
-    a, b, ep = pair
+    a, b, join = pair
     sub = a.subscribe(keys.all_of_topic(S, "cmd"))
     good = b.publisher(keys.cmd(S, 3))
     _settle(lambda: good.put(m.UnicycleCommand(0, 3, 0.0, 0.0)), sub)
     spoof = b.publisher(keys.cmd(S, 4))  # robot 3 publishing on robot 4's key
-    with Bus.open(Codec(3, 1, WRONG), listen=[], connect=[ep]) as evil, caplog.at_level(logging.DEBUG, "protocol.bus"):
+    with join(Codec(3, 1, WRONG)) as evil, caplog.at_level(logging.DEBUG, "protocol.bus"):
         forged = evil.publisher(keys.cmd(S, 3))
         raw = evil.raw_publisher(keys.cmd(S, 3))
         assert _until(lambda: (forged.put(m.UnicycleCommand(1, 3, 9.0, 9.0)),
@@ -276,28 +292,8 @@ def test_make_config_options(tmp_path) -> None:
 
 def test_short_lease_session_opens() -> None:
     with Bus.open(Codec(9, 1, KEY), lease_ms=500) as bus:
-        assert not bus.session.is_closed()
-    assert bus.session.is_closed()
-
-
-def test_waker_shared_by_two_subscriptions(pair) -> None:
-    from protocol.bus import Waker
-
-    a, b, _ = pair
-    w = Waker()
-    s1 = a.subscribe(keys.cmd(S, 3), waker=w)
-    s2 = a.subscribe(keys.status(S, 3), waker=w)
-    p1, p2 = b.publisher(keys.cmd(S, 3)), b.publisher(keys.status(S, 3))
-    _settle(lambda: p1.put(m.UnicycleCommand(0, 3, 0.0, 0.0)), s1)
-    _settle(lambda: p2.put(m.AgentStatus(m.FormationMode.OK, 0, 0, 0, 0, 0, 0)), s2)
-    w.wait(0)  # clear
-    assert not w.wait(0.05)
-    p2.put(m.AgentStatus(m.FormationMode.WAITING, 0, 0, 0, 0, 0, 1))
-    assert w.wait(2.0)
-    assert _until(lambda: len(s2) == 1) and len(s1) == 0
-    p1.put(m.UnicycleCommand(1, 3, 0.0, 0.0))
-    assert w.wait(2.0)
-    assert _until(lambda: len(s1) == 1)
+        assert not bus.transport.is_closed
+    assert bus.transport.is_closed
 
 
 # --------------------------------------------------------------------------- Inbox
@@ -322,8 +318,8 @@ def test_inbox_round_trip_decodes_on_the_consumer_thread(pair) -> None:
 
 
 def test_inbox_timeouts_end_the_blocking_receive(pair) -> None:
-    """zenoh-python's recv() has no timeout: the Bus's alarm thread ends it with a session-local
-    empty sample, which nobody else sees and which is not a frame."""
+    """zenoh-python's recv() has no timeout: the transport's alarm thread ends it with a
+    session-local wake-up sample, which nobody else sees and which is not a frame."""
     a, b, _ = pair
     ib = a.inbox(keys.cmd(S, 3))
     other = b.subscribe(keys.cmd(S, 3))  # a remote subscriber of the same key

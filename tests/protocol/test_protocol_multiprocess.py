@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from protocol.bus import free_tcp_endpoint
+from protocol.transport.zenoh_transport import free_tcp_endpoint
 
 HERE = Path(__file__).resolve().parent
 
