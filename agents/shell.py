@@ -1,6 +1,10 @@
 """What every robot process shares: start-up, the step loop, liveliness, heartbeats and status.
 
-A robot process is a thin shell over its pure core (agents/leader/core.py, agents/follower/core.py):
+A robot process is a thin shell over its pure core (agents/leader/core.py, agents/follower/core.py).
+:class:`RobotNode` holds what every robot shares; :class:`agents.leader.node.LeaderNode` and
+:class:`agents.follower.node.FollowerNode` add their inputs (``next_step``) and their step
+(``step``). A node takes any :class:`~protocol.bus.Bus` (Zenoh between processes, the memory hub
+in a test) and keeps all its state as attributes:
 
     start: open the bus, fetch the scenario from the world (or --scenario FILE), declare
            subscriptions and publishers, then the liveliness token (so whoever sees the token
@@ -21,7 +25,6 @@ from __future__ import annotations
 import argparse
 import logging
 import time
-from collections.abc import Callable
 
 from protocol import keys
 from protocol.bus import Bus
@@ -40,7 +43,7 @@ from protocol.cli import (
 from protocol.messages import AgentStatus, FormationMode, Heartbeat
 from protocol.scenario import Scenario
 
-__all__ = ["AgentShell", "agent_parser", "run_agent", "upper6", "role_problem"]
+__all__ = ["RobotNode", "agent_parser", "run_agent", "upper6", "role_problem"]
 
 
 def upper6(cov) -> tuple[float, ...]:
@@ -83,10 +86,18 @@ def agent_parser(prog: str, description: str, epilog: str, id_required: bool) ->
     return p
 
 
-class AgentShell:
-    """Bus plumbing around one robot's core. The role-specific node supplies `inputs` and `step`."""
+class RobotNode:
+    """Bus plumbing around one robot's core. Subclasses supply :meth:`next_step`, :meth:`step`
+    and :attr:`inputs_from`; :meth:`run` is the loop."""
 
-    def __init__(self, sc: Scenario, bus: Bus, robot_id: int, log: logging.Logger, world_timeout_s: float) -> None:
+    role = ""
+    inputs_from: frozenset[int] = frozenset()  # robots whose frames this one reads directly
+
+    def __init__(self, sc: Scenario, bus: Bus, robot_id: int, log: logging.Logger,
+                 world_timeout_s: float = 15.0) -> None:
+        problem = role_problem(sc, robot_id, self.role)
+        if problem:
+            raise ValueError(problem)
         self.sc = sc
         self.bus = bus
         self.id = robot_id
@@ -171,14 +182,19 @@ class AgentShell:
             return False
         return any(rx.msg.mode == FormationMode.STOPPED for rx in self.world_status.drain())
 
-    def run(self, step: Callable[[int, bool], None], next_step: Callable[[float], int | None],
-            inputs_from: set[int] | None = None) -> int:
-        """Loop over steps. `next_step(timeout)` waits until this robot's sensing of a step has
-        arrived and returns that step (None on timeout); `step(k, gap)` computes and publishes
-        step k (gap: no fresh inputs, predict only). `inputs_from`: robots whose frames this one
-        reads directly (see :meth:`await_peers`)."""
-        if inputs_from:
-            self.await_peers(set(inputs_from))
+    def next_step(self, timeout: float) -> int | None:
+        """Wait up to `timeout` s until this robot's sensing of some step has arrived; that step, or None."""
+        raise NotImplementedError
+
+    def step(self, k: int, gap: bool) -> None:
+        """Compute and publish step `k` (gap: no fresh inputs, predict only)."""
+        raise NotImplementedError
+
+    def run(self) -> int:
+        """Loop over steps until the world stops (0) or has been gone too long (3)."""
+        step, next_step = self.step, self.next_step
+        if self.inputs_from:
+            self.await_peers(set(self.inputs_from))
         self.declare_alive()
         self.log.info("robot %d ready (%s clock, %d steps); waiting for the world",
                       self.id, self.sc.clock.mode, self.sc.n_steps)
@@ -212,13 +228,7 @@ class AgentShell:
         return f"rx {c['rx']} tx {c['tx']} rejected {c['rejected']} lost {c['lost']} missed deadlines {self.missed}"
 
 
-def run_agent(
-    args: argparse.Namespace,
-    name: str,
-    make_node: Callable[[Scenario, Bus, AgentShell],
-                        tuple[Callable[[int, bool], None], Callable[[float], int | None]]],
-    check_role: Callable[[Scenario, int], str | None],
-) -> int:
+def run_agent(args: argparse.Namespace, name: str, node_cls: type[RobotNode]) -> int:
     """Common main(): logging, signals, bus, scenario, the role check, the loop."""
     log = setup_logging(args.log_level, name)
     install_stop_handlers(args.exit_with_parent)
@@ -230,13 +240,10 @@ def run_agent(
         with open_bus(args, args.id, key) as bus:
             sc = local if local is not None else fetch_scenario(
                 bus, keys.scenario(args.swarm), args.fetch_timeout)
-            problem = check_role(sc, args.id)
+            problem = role_problem(sc, args.id, node_cls.role)
             if problem:
                 die(problem)
-            shell = AgentShell(sc, bus, args.id, log, args.world_timeout)
-            step, next_step = make_node(sc, bus, shell)
-            spec = sc.robot(args.id)
-            return shell.run(step, next_step, {spec.leader_id} if spec.role == "follower" else set())
+            return node_cls(sc, bus, args.id, log, args.world_timeout).run()
     except StopRequested as e:
         log.warning("stopped by %s", e)
         return 130

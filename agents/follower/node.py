@@ -12,86 +12,98 @@ command up to the deadline; in realtime it uses the newest one it has.
 
 from __future__ import annotations
 
+import logging
 import math
 import time
 
-
 from agents.follower.core import FollowerCore
-from agents.shell import AgentShell, agent_parser, role_problem, run_agent, upper6
+from agents.shell import RobotNode, agent_parser, run_agent, upper6
 from protocol import keys
 from protocol.bus import Bus
 from protocol.messages import RelativeObservation, RelativeStateEstimate, UnicycleCommand
 from protocol.scenario import Scenario
 
-__all__ = ["main", "make_node"]
+__all__ = ["FollowerNode", "main"]
 
 
-def check_role(sc: Scenario, robot_id: int) -> str | None:
-    return role_problem(sc, robot_id, "follower")
+class FollowerNode(RobotNode):
+    """A follower: its clock is its RELATIVE_OBSERVATION; it also reads its leader's command.
 
+    State: ``obs[k]`` the observation of step k; ``lead[k]`` the leader's command of step k
+    (v, w); ``newest_lead_step`` / ``newest_lead_cmd`` the newest leader command seen (the
+    zero-order hold in realtime); the core (UKF and controller).
+    """
 
-def make_node(sc: Scenario, bus: Bus, shell: AgentShell):
-    rid = shell.id
-    spec = sc.robot(rid)
-    lid = spec.leader_id
-    core = FollowerCore(sc, rid)
-    s = sc.bus.swarm
-    obs_sub = bus.inbox(keys.relobs(s, rid), maxlen=256, types=(RelativeObservation,))
-    lead_sub = bus.inbox(keys.cmd(s, lid), maxlen=256, types=(UnicycleCommand,))
-    obs: dict[int, RelativeObservation] = {}
-    lead: dict[int, tuple[float, float]] = {}
-    newest_lead = [-1, (0.0, 0.0)]
-    lockstep = sc.clock.mode == "lockstep"
-    wait_s = sc.clock.deadline_s
+    role = "follower"
 
-    def take() -> None:
-        for rx in obs_sub.drain():
-            if rx.msg.target_system == rid and shell.fresh(rx.msg.step):
-                obs[rx.msg.step] = rx.msg
-        for rx in lead_sub.drain():
+    def __init__(self, sc: Scenario, bus: Bus, robot_id: int, log: logging.Logger,
+                 world_timeout_s: float = 15.0) -> None:
+        super().__init__(sc, bus, robot_id, log, world_timeout_s)
+        spec = sc.robot(robot_id)
+        self.leader_id = lid = spec.leader_id
+        self.inputs_from = frozenset({lid})
+        self.core = FollowerCore(sc, robot_id)
+        s = sc.bus.swarm
+        self.obs_in = bus.inbox(keys.relobs(s, robot_id), maxlen=256, types=(RelativeObservation,))
+        self.lead_in = bus.inbox(keys.cmd(s, lid), maxlen=256, types=(UnicycleCommand,))
+        self.obs: dict[int, RelativeObservation] = {}
+        self.lead: dict[int, tuple[float, float]] = {}
+        self.newest_lead_step = -1
+        self.newest_lead_cmd = (0.0, 0.0)
+        self.lockstep = sc.clock.mode == "lockstep"
+        self.wait_s = sc.clock.deadline_s
+
+    def _take(self) -> None:
+        rid, lid = self.id, self.leader_id
+        for rx in self.obs_in.drain():
+            if rx.msg.target_system == rid and self.fresh(rx.msg.step):
+                self.obs[rx.msg.step] = rx.msg
+        for rx in self.lead_in.drain():
             c = rx.msg
             if c.target_system == lid and math.isfinite(c.v_mps) and math.isfinite(c.w_radps):
-                lead[c.step] = (c.v_mps, c.w_radps)
-                if c.step > newest_lead[0]:
-                    newest_lead[0], newest_lead[1] = c.step, (c.v_mps, c.w_radps)
+                self.lead[c.step] = (c.v_mps, c.w_radps)
+                if c.step > self.newest_lead_step:
+                    self.newest_lead_step, self.newest_lead_cmd = c.step, (c.v_mps, c.w_radps)
 
-    def next_step(timeout: float) -> int | None:
+    def next_step(self, timeout: float) -> int | None:
         """The oldest step whose observation has arrived (waiting up to `timeout`), or None."""
-        take()
-        if not obs:
-            obs_sub.wait(timeout)
-            take()
-        return min(obs) if obs else None
+        self._take()
+        if not self.obs:
+            self.obs_in.wait(timeout)
+            self._take()
+        return min(self.obs) if self.obs else None
 
-    def step(k: int, gap: bool) -> None:
-        take()
-        if not gap and lockstep and k > 0 and (k - 1) not in lead:
-            deadline = time.monotonic() + wait_s
-            while (k - 1) not in lead:
-                remaining = deadline - time.monotonic()
-                if remaining <= 0:
-                    shell.missed += 1
-                    shell.log.warning("step %d: leader %d's command late", k, lid)
-                    break
-                lead_sub.wait(remaining)
-                take()
-        u1 = (0.0, 0.0) if k == 0 else lead.get(k - 1, newest_lead[1])
-        o = None if gap else obs.get(k)
+    def _await_leader(self, k: int) -> None:
+        """Lockstep: wait up to the deadline for the leader's command of step k - 1."""
+        deadline = time.monotonic() + self.wait_s
+        while (k - 1) not in self.lead:
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                self.missed += 1
+                self.log.warning("step %d: leader %d's command late", k, self.leader_id)
+                return
+            self.lead_in.wait(remaining)
+            self._take()
+
+    def step(self, k: int, gap: bool) -> None:
+        self._take()
+        if not gap and self.lockstep and k > 0 and (k - 1) not in self.lead:
+            self._await_leader(k)
+        u1 = (0.0, 0.0) if k == 0 else self.lead.get(k - 1, self.newest_lead_cmd)
+        o = None if gap else self.obs.get(k)
         if o is None:
-            out = core.step(k, float("nan"), float("nan"), False, u1)
+            out = self.core.step(k, float("nan"), float("nan"), False, u1)
         else:
-            out = core.step(k, o.phi_rad, o.alpha_rad, bool(o.valid), u1)
-        for old in [j for j in obs if j <= k]:
-            del obs[old]
-        for old in [j for j in lead if j < k - 1]:
-            del lead[old]
+            out = self.core.step(k, o.phi_rad, o.alpha_rad, bool(o.valid), u1)
+        for old in [j for j in self.obs if j <= k]:
+            del self.obs[old]
+        for old in [j for j in self.lead if j < k - 1]:
+            del self.lead[old]
         v, w = out.command
-        shell.pub_cmd.put(UnicycleCommand(k, rid, float(v), float(w)))
-        if shell.pub_est.wanted():  # else not even the message is built
+        self.pub_cmd.put(UnicycleCommand(k, self.id, float(v), float(w)))
+        if self.pub_est.wanted():  # else not even the message is built
             x = out.s.tolist()
-            shell.pub_est.put(RelativeStateEstimate(k, lid, x[0], x[1], x[2], upper6(out.P)))
-
-    return step, next_step
+            self.pub_est.put(RelativeStateEstimate(k, self.leader_id, x[0], x[1], x[2], upper6(out.P)))
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -99,4 +111,4 @@ def main(argv: list[str] | None = None) -> int:
                      "Follower robot: UKF on (rho, phi, alpha) and input-output feedback-linearising control.",
                      __doc__, id_required=True)
     args = p.parse_args(argv)
-    return run_agent(args, f"follower{args.id}", make_node, check_role)
+    return run_agent(args, f"follower{args.id}", FollowerNode)

@@ -16,73 +16,82 @@ through without measurements.
 
 from __future__ import annotations
 
+import logging
+
 from agents.leader.core import LeaderCore
-from agents.shell import AgentShell, agent_parser, role_problem, run_agent, upper6
+from agents.shell import RobotNode, agent_parser, run_agent, upper6
 from protocol import keys
 from protocol.bus import Bus
 from protocol.messages import LandmarkBearing, PoseEstimate, Tick, UnicycleCommand
 from protocol.scenario import Scenario
 
-__all__ = ["main", "make_node"]
+__all__ = ["LeaderNode", "main"]
 
 
-def check_role(sc: Scenario, robot_id: int) -> str | None:
-    return role_problem(sc, robot_id, "leader")
+class LeaderNode(RobotNode):
+    """The leader: its clock is its landmark bearings (all ``n_lm`` of a step), or the world's
+    tick in a scenario without landmarks.
 
+    State: ``pending[k][landmark_id]`` the bearings of step k received so far; ``complete`` the
+    steps whose bearings have all arrived; the core (particle filter, profile or waypoints).
+    """
 
-def make_node(sc: Scenario, bus: Bus, shell: AgentShell):
-    rid = shell.id
-    core = LeaderCore(sc, rid, sc.rng("agent", rid))
-    s = sc.bus.swarm
-    n_lm = len(sc.landmarks)
-    # the leader's clock: its bearings (n_lm per step), or the world's tick without landmarks
-    sub = (bus.inbox(keys.bearing(s, rid), maxlen=1024, types=(LandmarkBearing,)) if n_lm
-           else bus.inbox(keys.tick(s), maxlen=256, types=(Tick,)))
-    pending: dict[int, dict[int, tuple[int, float, bool]]] = {}
-    complete: list[int] = []
+    role = "leader"
 
-    def take() -> None:
-        for rx in sub.drain():
+    def __init__(self, sc: Scenario, bus: Bus, robot_id: int, log: logging.Logger,
+                 world_timeout_s: float = 15.0) -> None:
+        super().__init__(sc, bus, robot_id, log, world_timeout_s)
+        self.core = LeaderCore(sc, robot_id, sc.rng("agent", robot_id))
+        self.n_lm = len(sc.landmarks)
+        s = sc.bus.swarm
+        self.sensing = (bus.inbox(keys.bearing(s, robot_id), maxlen=1024, types=(LandmarkBearing,)) if self.n_lm
+                        else bus.inbox(keys.tick(s), maxlen=256, types=(Tick,)))
+        self.pending: dict[int, dict[int, tuple[int, float, bool]]] = {}
+        self.complete: list[int] = []
+
+    def _take(self) -> None:
+        n_lm, rid = self.n_lm, self.id
+        for rx in self.sensing.drain():
             msg = rx.msg
-            if not shell.fresh(msg.step):
+            if not self.fresh(msg.step):
                 continue
             if not n_lm:
-                complete.append(msg.step)
+                self.complete.append(msg.step)
                 continue
             if msg.target_system != rid:
                 continue
-            got = pending.setdefault(msg.step, {})
+            got = self.pending.setdefault(msg.step, {})
             got[msg.landmark_id] = (msg.landmark_id, msg.bearing_rad, bool(msg.valid))
             if len(got) == n_lm:
-                complete.append(msg.step)
+                self.complete.append(msg.step)
 
-    def next_step(timeout: float) -> int | None:
+    def next_step(self, timeout: float) -> int | None:
         """The oldest step whose bearings have all arrived (waiting up to `timeout`), or None."""
-        take()
-        if not complete:
+        self._take()
+        if not self.complete:
             # the missing bearings of the oldest pending step (or the next step's n_lm)
-            sub.wait(timeout, min_items=max(1, n_lm - max((len(v) for v in pending.values()), default=0)))
-            take()
-        return min(complete) if complete else None
+            have = max((len(v) for v in self.pending.values()), default=0)
+            self.sensing.wait(timeout, min_items=max(1, self.n_lm - have))
+            self._take()
+        return min(self.complete) if self.complete else None
 
-    def step(k: int, gap: bool) -> None:
-        readings = [] if gap else sorted(pending.get(k, {}).values())
-        for old in [j for j in pending if j <= k]:
-            del pending[old]
-        complete[:] = [j for j in complete if j > k]
+    def step(self, k: int, gap: bool) -> None:
+        rid, core = self.id, self.core
+        readings = [] if gap else sorted(self.pending.get(k, {}).values())
+        for old in [j for j in self.pending if j <= k]:
+            del self.pending[old]
+        self.complete[:] = [j for j in self.complete if j > k]
         planned = core.planned_command(k)  # profile mode: known before the filter runs
         if planned is not None:
-            shell.pub_cmd.put(UnicycleCommand(k, rid, planned[0], planned[1]))
+            self.pub_cmd.put(UnicycleCommand(k, rid, planned[0], planned[1]))
         out = core.step(k, readings)
         if planned is None:
             v, w = out.command
-            shell.pub_cmd.put(UnicycleCommand(k, rid, float(v), float(w)))
-        if shell.pub_est.wanted():  # else not even the message is built
+            self.pub_cmd.put(UnicycleCommand(k, rid, float(v), float(w)))
+        if self.pub_est.wanted():  # else not even the message is built
             m = out.mean.tolist()
-            shell.pub_est.put(PoseEstimate(k, m[0], m[1], m[2], upper6(out.cov),
-                                           float(out.n_eff), float(max(out.obs_sv, 0.0))))
-
-    return step, next_step
+            self.pub_est.put(PoseEstimate(k, m[0], m[1], m[2], upper6(out.cov),
+                                          float(out.n_eff), float(max(out.obs_sv, 0.0))))
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -90,4 +99,4 @@ def main(argv: list[str] | None = None) -> int:
                      "Leader robot: particle-filter localisation from landmark bearings, velocity profile or waypoints.",
                      __doc__, id_required=False)
     args = p.parse_args(argv)
-    return run_agent(args, f"leader{args.id}", make_node, check_role)
+    return run_agent(args, f"leader{args.id}", LeaderNode)
