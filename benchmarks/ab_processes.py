@@ -3,8 +3,9 @@
     git worktree add /tmp/old <rev>                      # the tree to compare against
     .venv/bin/python benchmarks/ab_processes.py /tmp/old . [--pairs 3] [--duration 8] [--clock lockstep]
 
-Runs ``run_direct`` of benchmarks/bench_processes.py imported from each tree (world + 4 robots
-as Zenoh peers, every process started from that tree's code), alternating old, new, old, new...
+Runs ``run_direct`` of benchmarks/bench_processes.py of each tree in a Python process started in
+that tree (world + 4 robots as Zenoh peers, every process from that tree's code, and the tree's
+own ``protocol`` package), alternating old, new, old, new...
 so that the load of a shared machine weighs on both alike, and prints each run (speed, tick->command
 latency from the world's summary, CPU per step of every process) and the medians. Each tree must
 have benchmarks/bench_processes.py (any revision since the per-thread CPU figures, 2026-12-13).
@@ -13,22 +14,26 @@ have benchmarks/bench_processes.py (any revision since the per-thread CPU figure
 from __future__ import annotations
 
 import argparse
-import os
-import importlib.util
+import json
 import statistics
+import subprocess
 import sys
 import tempfile
 from pathlib import Path
 
 
-def _load(tree: Path, tag: str):
-    spec = importlib.util.spec_from_file_location(f"bench_processes_{tag}", tree / "benchmarks" / "bench_processes.py")
-    if spec is None or spec.loader is None:
-        raise SystemExit(f"error: no benchmarks/bench_processes.py in {tree}")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    mod.ROOT = tree  # its processes start from that tree
-    return mod
+_RUN = ("import json, sys; from pathlib import Path; sys.path.insert(0, 'benchmarks'); "
+        "import bench_processes as b; "
+        "print(json.dumps(b.run_direct(Path(sys.argv[1]), float(sys.argv[2]), sys.argv[3])))")
+
+
+def _run_direct(tree: Path, tmp: Path, duration: float, clock: str) -> dict:
+    """``run_direct`` of ``tree``'s bench, in a process of its own whose imports are that tree's."""
+    r = subprocess.run([sys.executable, "-c", _RUN, str(tmp), str(duration), clock], cwd=tree,
+                       capture_output=True, text=True)
+    if r.returncode != 0:
+        raise SystemExit(f"error: the run in {tree} failed:\n{r.stderr[-3000:]}")
+    return json.loads(r.stdout.strip().splitlines()[-1])
 
 
 def _probe() -> float:
@@ -54,21 +59,12 @@ def main() -> int:
     for name, t in trees.items():
         if not (t / "world").is_dir():
             raise SystemExit(f"error: {name} tree {t} is not a checkout of this repository")
-    user_runtime = os.environ.get("ZENOH_RUNTIME")
-    mods = {name: _load(t, name) for name, t in trees.items()}
-    # An older tree's protocol.bus sets ZENOH_RUNTIME in this process when imported (a newer one
-    # when it opens a session), which every child would inherit: let each tree's processes choose
-    # their own, as they would alone.
-    import protocol.bus  # noqa: F401  (run_direct imports it; then here, once, before the pop)
-
-    if user_runtime is None:
-        os.environ.pop("ZENOH_RUNTIME", None)
     res: dict[str, list[dict]] = {"old": [], "new": []}
     with tempfile.TemporaryDirectory() as d:
         for i in range(args.pairs):
             for name in ("old", "new"):
                 probe = _probe()
-                out = mods[name].run_direct(Path(d), args.duration, args.clock)
+                out = _run_direct(trees[name], Path(d), args.duration, args.clock)
                 res[name].append(out)
                 cpu = {p: round(sum(v.values())) for p, v in out.get("cpu_us_per_step", {}).items()}
                 lat = out["latency_tick_to_cmd_us"]
