@@ -41,6 +41,7 @@ from agents.estimation.particle_filter import BearingParticleFilter
 from agents.estimation.resampling import systematic_indices
 from agents.leader.core import LeaderCore
 from deploy.experiments_leader import PAPER_TABLES, leader_accuracy_mc, table_runtime_and_errors
+from protocol.angles import wrap
 from protocol.scenario import load
 
 LM2 = np.array([[5.0, 5.0], [10.0, -5.0]])
@@ -94,7 +95,7 @@ def _measurements(steps: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
     zs = np.empty((steps, 2))
     for k in range(steps):
         x = lmod.step(x, 0.4, 0.1, 0.01) + 0.005 * g.standard_normal(3)
-        zs[k] = lmod.wrap(lmod.bearings(x, LM2) + 0.05 * g.standard_normal(2))
+        zs[k] = wrap(lmod.bearings(x, LM2) + 0.05 * g.standard_normal(2))
     return zs
 
 

@@ -17,7 +17,8 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from deploy.metrics import leader_errors, wrap  # noqa: E402
+from deploy.metrics import leader_errors  # noqa: E402
+from protocol.angles import wrap  # noqa: E402
 from deploy.sim import RunResult  # noqa: E402
 
 __all__ = ["plot_leader", "plot_formation"]

@@ -21,15 +21,14 @@ from typing import Any
 import numpy as np
 
 from deploy.sim import RunResult
+from protocol.angles import wrap
 
-__all__ = ["wrap", "leader_errors", "run_metrics", "T_CONVERGED_S", "RHO_TOL_M"]
+__all__ = ["leader_errors", "run_metrics", "T_CONVERGED_S", "RHO_TOL_M"]
 
 T_CONVERGED_S = 5.0
 RHO_TOL_M = 0.05
 
 
-def wrap(a: np.ndarray) -> np.ndarray:
-    return (np.asarray(a) + np.pi) % (2 * np.pi) - np.pi
 
 
 def leader_errors(run: RunResult) -> dict[str, np.ndarray]:

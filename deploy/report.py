@@ -36,14 +36,13 @@ import numpy as np  # noqa: E402
 from deploy.logread import LogData, LogError, bus_health, load_log, run_from_log, sent_ns  # noqa: E402
 from deploy.sim import RunResult  # noqa: E402
 from protocol import keys  # noqa: E402
+from protocol.angles import wrap  # noqa: E402
 
 log = logging.getLogger("report")
 
 __all__ = ["make_report", "main"]
 
 
-def _wrap(a: np.ndarray) -> np.ndarray:
-    return (np.asarray(a) + np.pi) % (2 * np.pi) - np.pi
 
 
 def _clean(d: Any) -> Any:
@@ -90,7 +89,7 @@ def fig_leader_errors(run: RunResult, out: Path) -> str:
     li = run.ids.index(run.scenario.leader_robot.id)
     true = run.poses[:-1, li]
     e = run.leader_mean - true
-    e[:, 2] = _wrap(e[:, 2])
+    e[:, 2] = wrap(e[:, 2])
     sd = np.sqrt(np.maximum(np.stack([run.leader_cov[:, i, i] for i in range(3)], axis=1), 0.0))
     fig, ax = plt.subplots(3, 1, figsize=(9, 8), sharex=True)
     for i, (name, unit) in enumerate((("x", "m"), ("y", "m"), ("theta", "rad"))):
@@ -110,7 +109,7 @@ def fig_formation_errors(run: RunResult, out: Path) -> str:
     for j, fid in enumerate(run.follower_ids):
         spec = sc.robot(fid)
         ax[0].plot(run.t_s, run.follower_true[:, j, 0] - spec.rho_des_m, lw=1, label=f"R{fid}")
-        ax[1].plot(run.t_s, _wrap(run.follower_true[:, j, 1] - spec.phi_des_rad), lw=1, label=f"R{fid}")
+        ax[1].plot(run.t_s, wrap(run.follower_true[:, j, 1] - spec.phi_des_rad), lw=1, label=f"R{fid}")
     ax[0].set(title="Formation error (true - desired)", ylabel="rho - rho_des (m)")
     ax[1].set(xlabel="t (s)", ylabel="phi - phi_des (rad)")
     for a in ax:
@@ -122,7 +121,7 @@ def fig_formation_errors(run: RunResult, out: Path) -> str:
 def fig_estimation_errors(run: RunResult, out: Path) -> str:
     fig, ax = plt.subplots(3, 1, figsize=(9, 8), sharex=True)
     err = run.follower_s - run.follower_true
-    err[:, :, 1:] = _wrap(err[:, :, 1:])
+    err[:, :, 1:] = wrap(err[:, :, 1:])
     for j, fid in enumerate(run.follower_ids):
         for i in range(3):
             ax[i].plot(run.t_s, err[:, j, i], lw=1, label=f"R{fid}")

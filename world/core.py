@@ -25,7 +25,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from protocol.scenario import Scenario
-from world.kinematics import step_exact_rows, wrap, wrap_f
+from protocol.angles import wrap, wrap_f
+from world.kinematics import step_exact_rows
 from world.sensing import bearing_range, relative_xyt
 
 FloatArray = NDArray[np.float64]

@@ -11,24 +11,11 @@ import math
 import numpy as np
 from numpy.typing import NDArray
 
+from protocol.angles import wrap, wrap_f
+
 FloatArray = NDArray[np.float64]
 
-__all__ = ["wrap", "wrap_f", "step_exact", "step_exact_many", "step_exact_rows"]
-
-_PI = math.pi
-_TWO_PI = 2.0 * math.pi
-
-
-def wrap(a: FloatArray | float) -> FloatArray | float:
-    """Wrap angle(s) to [-pi, pi)."""
-    if isinstance(a, np.ndarray):
-        return (a + np.pi) % (2.0 * np.pi) - np.pi
-    return float((a + np.pi) % (2.0 * np.pi) - np.pi)
-
-
-def wrap_f(a: float) -> float:
-    """`wrap` for one Python float (same formula, no type dispatch): the world's hot path."""
-    return (a + _PI) % _TWO_PI - _PI
+__all__ = ["step_exact", "step_exact_many", "step_exact_rows"]
 
 
 def step_exact_many(poses: FloatArray, v: FloatArray, w: FloatArray, dt_s: float) -> FloatArray:
@@ -73,7 +60,6 @@ def step_exact_rows(
     per-call overhead costs far more than the arithmetic.
     """
     sin, cos = math.sin, math.cos
-    pi, two_pi = _PI, _TWO_PI
     sx, sy, st = noise_std
     out: list[float] = []
     for (x, y, th), vi, wi, (nx, ny, nt) in zip(rows, v, w, noise):
@@ -83,6 +69,6 @@ def step_exact_rows(
         else:
             chord = 2.0 * vi / wi * sin(dth / 2.0)
         mid = th + dth / 2.0
-        t = (th + dth + pi) % two_pi - pi
-        out += (x + chord * cos(mid) + nx * sx, y + chord * sin(mid) + ny * sy, (t + nt * st + pi) % two_pi - pi)
+        t = wrap_f(th + dth)
+        out += (x + chord * cos(mid) + nx * sx, y + chord * sin(mid) + ny * sy, wrap_f(t + nt * st))
     return out

@@ -13,7 +13,7 @@ import math
 import numpy as np
 from numpy.typing import NDArray
 
-from world.kinematics import wrap, wrap_f
+from protocol.angles import wrap, wrap_f
 
 FloatArray = NDArray[np.float64]
 

@@ -44,7 +44,8 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from agents.estimation.relative_model import RHO_FLOOR_M, wrap
+from agents.estimation.relative_model import RHO_FLOOR_M
+from protocol.angles import wrap, wrap_f
 from protocol.scenario import ControlParams
 
 FloatArray = NDArray[np.float64]
@@ -113,7 +114,7 @@ class FormationController:
         v1 = float(u1[0])
         rho = rho if rho > RHO_FLOOR_M else RHO_FLOOR_M
         c1 = p.k1 * (self.rho_des - rho)
-        c2 = p.k2 * (((self.phi_des - phi) + math.pi) % (2.0 * math.pi) - math.pi)
+        c2 = p.k2 * wrap_f(self.phi_des - phi)
         d = phi - alpha
         cphi, sphi = math.cos(phi), math.sin(phi)
         cd, sd = math.cos(d), math.sin(d)

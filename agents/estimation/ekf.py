@@ -33,8 +33,8 @@ from agents.estimation.leader_model import (
     check_shape,
     motion_jacobian,
     step,
-    wrap,
 )
+from protocol.angles import wrap
 from protocol.scenario import PFParams
 
 FloatArray = NDArray[np.float64]

@@ -33,6 +33,8 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
+from protocol.angles import wrap  # re-exported for particle_filter, leader/core, experiments_leader
+
 FloatArray = NDArray[np.float64]
 
 __all__ = [
@@ -59,13 +61,6 @@ def check_shape(name: str, a: FloatArray, shape: tuple[int | None, ...]) -> Floa
         want = "(" + ", ".join("N" if s is None else str(s) for s in shape) + ("," if len(shape) == 1 else "") + ")"
         raise ValueError(f"{name} must have shape {want}, got {arr.shape}")
     return arr
-
-
-def wrap(a: FloatArray | float) -> FloatArray | float:
-    """Wrap angle(s) to [-pi, pi)."""
-    if isinstance(a, np.ndarray):
-        return (a + np.pi) % (2.0 * np.pi) - np.pi
-    return float((a + np.pi) % (2.0 * np.pi) - np.pi)
 
 
 def circular_mean(angles: FloatArray, weights: FloatArray | None = None) -> float:

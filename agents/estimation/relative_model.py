@@ -49,11 +49,12 @@ import math
 import numpy as np
 from numpy.typing import NDArray
 
+from protocol.angles import wrap, wrap_f
+
 FloatArray = NDArray[np.float64]
 
 __all__ = [
     "RHO_FLOOR_M",
-    "wrap",
     "f_continuous",
     "step_euler",
     "step_exact",
@@ -70,16 +71,6 @@ __all__ = [
 # Smallest range the belief allows (m). Two robot bodies cannot be closer than this, and a belief of
 # rho -> 0 makes phi' = (...)/rho blow up: sigma points and estimates are held at this floor.
 RHO_FLOOR_M = 0.05
-
-_TWO_PI = 2.0 * math.pi
-
-
-def wrap(a: FloatArray | float) -> FloatArray | float:
-    """Wrap angle(s) to [-pi, pi). Scalars give a float, arrays an array of the same shape."""
-    if isinstance(a, np.ndarray):
-        return (a + np.pi) % _TWO_PI - np.pi
-    return float((a + math.pi) % _TWO_PI - math.pi)
-
 
 def _states(s: FloatArray) -> FloatArray:
     s = np.asarray(s, dtype=np.float64)
@@ -184,7 +175,7 @@ def step_exact_points(states, u1: tuple[float, float], u2: tuple[float, float], 
     turn = 2.0 * h2
     dal = (w1 - w2) * dt_s
     cos, sin, atan2, hypot = math.cos, math.sin, math.atan2, math.hypot
-    pi, tau, floor = math.pi, _TWO_PI, RHO_FLOOR_M
+    floor = RHO_FLOOR_M
     out = []
     for rho, phi, alpha in states:
         a = alpha + h1
@@ -192,8 +183,8 @@ def step_exact_points(states, u1: tuple[float, float], u2: tuple[float, float], 
         ry = rho * sin(phi) + (c1 * sin(a) - ky)
         r = hypot(rx, ry)
         out.append((floor if r < floor else r,
-                    (atan2(ry, rx) - turn + pi) % tau - pi,
-                    (alpha + dal + pi) % tau - pi))
+                    wrap_f(atan2(ry, rx) - turn),
+                    wrap_f(alpha + dal)))
     return out
 
 
@@ -208,7 +199,7 @@ def step_euler_points(states, u1: tuple[float, float], u2: tuple[float, float], 
     v1, w1 = _pair(u1, "u1")
     v2, w2 = _pair(u2, "u2")
     cos, sin = math.cos, math.sin
-    pi, tau, floor = math.pi, _TWO_PI, RHO_FLOOR_M
+    floor = RHO_FLOOR_M
     da = dt_s * (w1 - w2)
     out = []
     for rho, phi, alpha in states:
@@ -216,7 +207,7 @@ def step_euler_points(states, u1: tuple[float, float], u2: tuple[float, float], 
         delta = phi - alpha
         r = rho + dt_s * (v1 * cos(delta) - v2 * cos(phi))
         p = phi + dt_s * ((-v1 * sin(delta) + v2 * sin(phi)) / rg - w2)
-        out.append((floor if r < floor else r, (p + pi) % tau - pi, (alpha + da + pi) % tau - pi))
+        out.append((floor if r < floor else r, wrap_f(p), wrap_f(alpha + da)))
     return out
 
 

@@ -52,7 +52,8 @@ import math
 import numpy as np
 from numpy.typing import NDArray
 
-from agents.estimation.relative_model import RHO_FLOOR_M, _pair, step_euler_points, step_exact_points, wrap
+from agents.estimation.relative_model import RHO_FLOOR_M, _pair, step_euler_points, step_exact_points
+from protocol.angles import wrap, wrap_f
 from protocol.scenario import UKFParams
 
 FloatArray = NDArray[np.float64]
@@ -124,8 +125,6 @@ def _readonly(a: FloatArray) -> FloatArray:
     return a
 
 
-_PI = math.pi
-_TAU = 2.0 * math.pi
 _isfinite = math.isfinite
 
 # A 3 x 3 matrix is a row-major 9-tuple (p00, p01, p02, p10, ..., p22); a lower Cholesky factor
@@ -311,7 +310,6 @@ class RelativeUKF:
         L, self._Pt = self._factor(self._Pt)
         sf = self._fx(self._points(self._xt, L), u1, u2, dt_s)
         cos, sin, atan2 = math.cos, math.sin, math.atan2
-        pi, tau = _PI, _TAU
         wm0, wc0, wi = self._wm0, self._wc0, self._wi
         # mean: linear in rho, circular in phi and alpha
         (r0, p0, a0), *rest = sf
@@ -327,13 +325,13 @@ class RelativeUKF:
         x2 = atan2(wm0 * sin(a0) + wi * ss2, wm0 * cos(a0) + wi * sc2)
         # covariance: sum Wc_i d_i d_i^T + Q, d_i = res_x(chi_f_i, x)
         d0 = r0 - x0
-        d1 = (p0 - x1 + pi) % tau - pi
-        d2 = (a0 - x2 + pi) % tau - pi
+        d1 = wrap_f(p0 - x1)
+        d2 = wrap_f(a0 - x2)
         s00 = s10 = s11 = s20 = s21 = s22 = 0.0
         for r, p, a in rest:
             e0 = r - x0
-            e1 = (p - x1 + pi) % tau - pi
-            e2 = (a - x2 + pi) % tau - pi
+            e1 = wrap_f(p - x1)
+            e2 = wrap_f(a - x2)
             s00 += e0 * e0
             s10 += e1 * e0
             s11 += e1 * e1
@@ -364,7 +362,6 @@ class RelativeUKF:
         if not (_isfinite(z0) and _isfinite(z1)):
             _vec(z, _NZ, "z")  # raises with the message naming z
         cos, sin, atan2 = math.cos, math.sin, math.atan2
-        pi, tau = _PI, _TAU
         wm0, wc0, wi = self._wm0, self._wc0, self._wi
         sf = self._sf
         (_, p0, a0), *rest = sf
@@ -380,20 +377,20 @@ class RelativeUKF:
         # S = sum Wc_i e_i e_i^T + R,  Pxz = sum Wc_i dx_i e_i^T;  e_i = res_z(Y_i, z^), dx_i = res_x(chi_i, x)
         x0, x1, x2 = self._xt
         r = sf[0][0]
-        e0 = (p0 - zp0 + pi) % tau - pi
-        e1 = (a0 - zp1 + pi) % tau - pi
+        e0 = wrap_f(p0 - zp0)
+        e1 = wrap_f(a0 - zp1)
         d0 = r - x0
-        d1 = (p0 - x1 + pi) % tau - pi
-        d2 = (a0 - x2 + pi) % tau - pi
+        d1 = wrap_f(p0 - x1)
+        d2 = wrap_f(a0 - x2)
         w00, w01, w11 = e0 * e0, e0 * e1, e1 * e1  # point 0 (weight Wc0)
         c00, c01, c10, c11, c20, c21 = d0 * e0, d0 * e1, d1 * e0, d1 * e1, d2 * e0, d2 * e1
         t00 = t01 = t11 = u00 = u01 = u10 = u11 = u20 = u21 = 0.0  # points 1..6 (weight Wc_i)
         for r, p, a in rest:
-            e0 = (p - zp0 + pi) % tau - pi
-            e1 = (a - zp1 + pi) % tau - pi
+            e0 = wrap_f(p - zp0)
+            e1 = wrap_f(a - zp1)
             d0 = r - x0
-            d1 = (p - x1 + pi) % tau - pi
-            d2 = (a - x2 + pi) % tau - pi
+            d1 = wrap_f(p - x1)
+            d2 = wrap_f(a - x2)
             t00 += e0 * e0
             t01 += e0 * e1
             t11 += e1 * e1
@@ -419,14 +416,14 @@ class RelativeUKF:
         K00, K01 = X00 * i00 + X01 * i01, X00 * i01 + X01 * i11
         K10, K11 = X10 * i00 + X11 * i01, X10 * i01 + X11 * i11
         K20, K21 = X20 * i00 + X21 * i01, X20 * i01 + X21 * i11
-        y0 = (z0 - zp0 + pi) % tau - pi
-        y1 = (z1 - zp1 + pi) % tau - pi
+        y0 = wrap_f(z0 - zp0)
+        y1 = wrap_f(z1 - zp1)
         # x+ = x (+) K y
         n0 = x0 + (K00 * y0 + K01 * y1)
         if n0 < RHO_FLOOR_M:
             n0 = RHO_FLOOR_M
-        n1 = (x1 + (K10 * y0 + K11 * y1) + pi) % tau - pi
-        n2 = (x2 + (K20 * y0 + K21 * y1) + pi) % tau - pi
+        n1 = wrap_f(x1 + (K10 * y0 + K11 * y1))
+        n2 = wrap_f(x2 + (K20 * y0 + K21 * y1))
         # P+ = P - K S K^T  (K S K^T symmetric: 6 entries)
         A00, A01 = K00 * S00 + K01 * S01, K00 * S01 + K01 * S11
         A10, A11 = K10 * S00 + K11 * S01, K10 * S01 + K11 * S11

@@ -8,6 +8,7 @@ import pytest
 from agents.estimation import leader_model as lmod
 from agents.estimation.bounds import pcrb_averaged, pcrb_trajectory, rmse_bound_theta, rmse_bound_xy
 from agents.estimation.ekf import BearingEKF
+from protocol.angles import wrap
 
 LM2 = np.array([[5.0, 5.0], [10.0, -5.0]])
 Q = np.array([0.005, 0.005, 0.005])
@@ -80,7 +81,7 @@ def test_ekf_with_true_noise_is_not_below_the_bound_on_average():
         for k in range(300):
             if k:
                 ekf.predict(*u[k - 1], 0.01)
-            ekf.update(lmod.wrap(lmod.bearings(x[k], LM2) + 0.05 * g.standard_normal(2)))
+            ekf.update(wrap(lmod.bearings(x[k], LM2) + 0.05 * g.standard_normal(2)))
         err2.append(np.sum((ekf.x[:2] - x[-1, :2]) ** 2))
         B = pcrb_trajectory(x, u, 0.01, LM2, Q, 0.05, P0)
         bnd2.append(B[-1, 0, 0] + B[-1, 1, 1])

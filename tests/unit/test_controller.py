@@ -10,6 +10,7 @@ import pytest
 
 from agents.control.feedback_linearization import FormationController, linearizing_input
 from agents.estimation.relative_model import f_continuous
+from protocol.angles import wrap_f
 from protocol.scenario import ControlParams
 
 WIDE = ControlParams(k1=0.85, k2=0.15, v_min_mps=-1e9, v_max_mps=1e9, w_max_radps=1e9, cos_phi_min=1e-6,
@@ -36,7 +37,7 @@ def test_exact_linearisation_z_dot_equals_C():
         zdot = f_continuous(s, u1, (t.v_mps, t.w_radps))[:2]
         np.testing.assert_allclose(zdot, t.c, atol=1e-12)
         assert t.c[0] == pytest.approx(0.85 * (0.6 - s[0]))
-        e = (phi_des - s[1] + math.pi) % (2 * math.pi) - math.pi
+        e = wrap_f(phi_des - s[1])
         assert t.c[1] == pytest.approx(0.15 * e)  # sign: C drives z to z_des
         np.testing.assert_allclose(linearizing_input(s, u1, t.c), [t.v_mps, t.w_radps], atol=1e-10)
 
@@ -89,7 +90,7 @@ def test_singularity_guard_gets_out_of_cos_phi_zero():
             assert math.isfinite(t.v_unsat_mps) and abs(t.v_unsat_mps) <= (0.4 + p.k1) / p.cos_phi_min + 1e-9
             assert 0.0 <= t.v_mps <= p.v_max_mps
             phidot = f_continuous(s, u1, (t.v_mps, t.w_radps))[1]
-            e = (math.pi / 4 - phi + math.pi) % (2 * math.pi) - math.pi
+            e = wrap_f(math.pi / 4 - phi)
             assert phidot * e > 0, "must rotate towards phi_des"
     # without the guard the same state gives an unbounded v2
     assert abs(linearizing_input(np.array([0.35, -math.pi / 2, 0.0]), (0.4, 0.0), (0.1, 0.1))[0]) > 1e12

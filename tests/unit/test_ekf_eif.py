@@ -7,6 +7,7 @@ import pytest
 
 from agents.estimation import leader_model as lmod
 from agents.estimation.ekf import BearingEIF, BearingEKF
+from protocol.angles import wrap
 from protocol.scenario import load
 
 LM2 = np.array([[5.0, 5.0], [10.0, -5.0]])
@@ -32,12 +33,12 @@ def test_eif_equals_ekf(scenario):
             x = lmod.step(x, v, w, dt) + 0.005 * g.standard_normal(3)
             ekf.predict(v, w, dt)
             eif.predict(v, w, dt)
-        z = lmod.wrap(lmod.bearings(x, LM2) + 0.05 * g.standard_normal(2))
+        z = wrap(lmod.bearings(x, LM2) + 0.05 * g.standard_normal(2))
         valid = np.array([True, k % 7 != 3])  # sometimes a landmark is not seen
         ekf.update(z, valid)
         eif.update(z, valid)
         (xa, Pa), (xb, Pb) = ekf.estimate(), eif.estimate()
-        worst_x = max(worst_x, float(np.max(np.abs(lmod.wrap(xa - xb)))))
+        worst_x = max(worst_x, float(np.max(np.abs(wrap(xa - xb)))))
         worst_p = max(worst_p, float(np.max(np.abs(Pa - Pb))))
     assert worst_x < 1e-9 and worst_p < 1e-9
     assert np.hypot(*(ekf.x[:2] - x[:2])) < 0.5  # and it actually tracked

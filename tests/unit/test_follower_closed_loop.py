@@ -17,7 +17,7 @@ import pytest
 from agents.follower.core import FollowerCore
 from protocol.scenario import Scenario, WorldNoise, load
 from world.core import WorldCore
-from world.kinematics import wrap
+from protocol.angles import wrap
 from world.sensing import relative_observation
 
 

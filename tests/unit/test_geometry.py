@@ -11,7 +11,8 @@ import numpy as np
 import pytest
 
 from agents.estimation import relative_model as rm
-from world.kinematics import step_exact, wrap
+from protocol.angles import wrap
+from world.kinematics import step_exact
 from world.sensing import relative_observation
 
 N_CASES = 300

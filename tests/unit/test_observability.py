@@ -17,6 +17,7 @@ from agents.observability import (
     windowed_observability_matrix,
     windowed_observability_sv,
 )
+from protocol.angles import wrap_f
 
 LM2 = np.array([[5.0, 5.0], [10.0, -5.0]])
 POSE = np.array([0.3, -0.2, 0.4])
@@ -61,7 +62,7 @@ def _grad(fn, x, e):
     for j in range(3):
         d = np.zeros(3)
         d[j] = e
-        out[j] = math.remainder(fn(x + d) - fn(x - d), 2 * math.pi) / (2 * e)
+        out[j] = wrap_f(fn(x + d) - fn(x - d)) / (2 * e)
     return out
 
 

@@ -11,6 +11,7 @@ import pytest
 from agents.control.feedback_linearization import FormationController
 from agents.estimation import relative_model as rm
 from agents.estimation.ukf import RelativeUKF
+from protocol.angles import wrap
 from protocol.scenario import ControlParams, UKFParams
 
 
@@ -27,7 +28,7 @@ _INPUTS = [((0.4, 0.3), (0.35, -0.2)), ((0.4, 0.0), (0.0, 0.0)), ((0.0, 2.0), (0
 
 def _close(a, b, atol):
     d = np.asarray(a, dtype=float) - np.asarray(b, dtype=float)
-    d[..., 1:] = rm.wrap(d[..., 1:])
+    d[..., 1:] = wrap(d[..., 1:])
     return np.abs(d).max() <= atol
 
 

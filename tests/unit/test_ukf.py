@@ -8,8 +8,9 @@ from filterpy.kalman import MerweScaledSigmaPoints, UnscentedKalmanFilter
 
 from agents.estimation import relative_model as rm
 from agents.estimation.ukf import RelativeUKF, filterpy_hooks
+from protocol.angles import wrap
 from protocol.scenario import UKFParams
-from world.kinematics import step_exact, wrap
+from world.kinematics import step_exact
 from world.sensing import relative_observation
 
 

@@ -9,16 +9,9 @@ import pytest
 
 from protocol.scenario import SensorSpec, load
 from world.core import WorldCore
-from world.kinematics import step_exact, step_exact_many, wrap
+from protocol.angles import wrap
+from world.kinematics import step_exact, step_exact_many
 from world.sensing import bearings_to_landmarks, in_view, relative_observation
-
-
-def test_wrap_range():
-    a = np.linspace(-20, 20, 1001)
-    w = wrap(a)
-    assert np.all(w >= -math.pi) and np.all(w < math.pi)
-    assert np.allclose(np.sin(w), np.sin(a)) and np.allclose(np.cos(w), np.cos(a))
-    assert wrap(math.pi) == -math.pi
 
 
 def test_exact_arc_matches_fine_euler():

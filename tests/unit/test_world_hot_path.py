@@ -12,9 +12,10 @@ import math
 import numpy as np
 import pytest
 
+from protocol.angles import wrap
 from protocol.scenario import SensorSpec, load
 from world.core import BearingReading, Observations, RelativeReading, WorldCore
-from world.kinematics import step_exact_many, step_exact_rows, wrap, wrap_f
+from world.kinematics import step_exact_many, step_exact_rows
 from world.sensing import bearing_range, bearings_to_landmarks, in_view, relative_observation, relative_xyt
 
 
@@ -129,7 +130,6 @@ def test_scalar_helpers_match_array_functions():
     rng = np.random.default_rng(1)
     for _ in range(200):
         a = float(rng.uniform(-20, 20))
-        assert wrap_f(a) == wrap(a)
         pose, lm = rng.uniform(-5, 5, 3), rng.uniform(-5, 5, 2)
         b, r = bearing_range(*pose.tolist(), *lm.tolist())
         assert _adiff(b, float(bearings_to_landmarks(pose, lm[None, :])[0])) < 1e-14
