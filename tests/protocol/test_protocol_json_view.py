@@ -1,5 +1,6 @@
 """The recorder's JSON view of a message (deploy.mcap_io.message_to_json, precomputed per type)
-gives what a plain walk over the dataclass fields gives, for every message type."""
+gives what a plain walk over the dataclass fields gives, for every message type, and fits the
+JSON schema its channel is written with (deploy.mcap_io.message_json_schema)."""
 
 from __future__ import annotations
 
@@ -40,6 +41,30 @@ def test_json_view_matches_a_field_walk(cls) -> None:
         # same JSON text, types included (no enum or tuple leaks into the encoder)
         assert json.dumps(got) == json.dumps(ref)
         assert all(type(a) is type(b) for a, b in zip(got.values(), ref.values()))
+
+
+_JSON_TYPES = {"number": (float,), "integer": (int,), "boolean": (bool,)}
+
+
+@pytest.mark.parametrize("cls", m.ALL_MESSAGES, ids=lambda c: c.__name__)
+def test_json_view_fits_its_schema(cls) -> None:
+    name, data = mcap_io.message_json_schema(cls.MSG_ID)
+    schema = json.loads(data)
+    assert name == schema["title"] == f"{mcap_io.DIALECT_SCHEMA_NAME}.{mcap_io.MESSAGE_NAME[cls.MSG_ID]}"
+    props = schema["properties"]
+    tx, rx = Codec(3, 1, None), Codec(250, 1, None)
+    msg = rx.decode(tx.encode(random_message(np.random.default_rng(3), cls))).msg
+    got = mcap_io.message_to_json(msg)
+    json.dumps(got, allow_nan=False)
+    assert set(props) - {"_msg", "_mavlink", "_error"} == set(got)
+    for k, v in got.items():
+        p = props[k]
+        if p["type"] == "array":
+            assert len(v) == p["minItems"] == p["maxItems"]
+            want = _JSON_TYPES[p["items"]["type"]]
+            assert all(type(x) in want for x in v), (k, v)
+        else:
+            assert type(v) in _JSON_TYPES[p["type"]], (k, v)
 
 
 def test_header_view_names_every_header_field() -> None:

@@ -1,9 +1,8 @@
-"""Message dataclasses: frozen, slotted, JSON views for the recorder."""
+"""Message dataclasses: frozen, slotted; the conventions of their constructors."""
 
 from __future__ import annotations
 
 import dataclasses
-import json
 
 import numpy as np
 import pytest
@@ -13,26 +12,11 @@ from protocol_testgen import random_message
 
 
 @pytest.mark.parametrize("cls", m.ALL_MESSAGES, ids=lambda c: c.__name__)
-def test_frozen_slots_and_json(cls) -> None:
+def test_frozen_and_slots(cls) -> None:
     msg = random_message(np.random.default_rng(3), cls)
     assert not hasattr(msg, "__dict__")
     with pytest.raises(dataclasses.FrozenInstanceError):
         setattr(msg, dataclasses.fields(cls)[0].name, 1)
-    d = m.to_dict(msg)
-    json.dumps(d, allow_nan=False)
-    schema = m.json_schema(cls)
-    assert set(schema["required"]) == set(d)
-    for k, v in d.items():
-        t = schema["properties"][k].get("type")
-        if t == "number":
-            assert isinstance(v, float)
-        elif t == "integer":
-            assert isinstance(v, int) and not isinstance(v, bool)
-        elif t == "array":
-            p = schema["properties"][k]
-            assert len(v) == p["minItems"] == p["maxItems"]
-            want = int if p["items"]["type"] == "integer" else float
-            assert all(type(x) is want for x in v), (k, v)
 
 
 def test_heartbeat_conventions() -> None:
