@@ -367,20 +367,10 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=getattr(logging, args.log_level), stream=sys.stderr,
                         format="%(asctime)s launch %(levelname)s %(message)s", datefmt="%H:%M:%S")
     try:
-        sc = load(args.scenario)
+        sc = load(args.scenario).with_overrides(duration_s=args.duration, clock=args.clock, seed=args.seed)
     except ScenarioError as e:
         return _die(str(e))
     args.scenario_path = Path(args.scenario).resolve() if Path(args.scenario).is_file() else args.scenario
-    from dataclasses import replace
-
-    if args.duration is not None:
-        if not (args.duration > 0 and math.isfinite(args.duration)):
-            return _die(f"--duration must be a positive number of seconds, got {args.duration}")
-        sc = sc.replace(clock=replace(sc.clock, duration_s=args.duration))
-    if args.clock:
-        sc = sc.replace(clock=replace(sc.clock, mode=args.clock))
-    if args.seed is not None:
-        sc = sc.replace(seed=args.seed)
     out = Path(args.out) if args.out else Path("runs") / f"{sc.name}-{time.strftime('%Y%m%d-%H%M%S')}"
     try:
         out.mkdir(parents=True, exist_ok=True)

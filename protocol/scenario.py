@@ -222,6 +222,31 @@ class Scenario:
     def replace(self, **changes: Any) -> Scenario:
         return dataclasses.replace(self, **changes)
 
+    def with_overrides(self, *, duration_s: float | None = None, clock: str | None = None,
+                       seed: int | None = None, deadline_s: float | None = None) -> Scenario:
+        """This scenario with a run's command-line overrides (``--duration``, ``--clock``, ``--seed``,
+        ``--deadline``; None keeps the scenario's value). A bad value raises ScenarioError with a
+        one-line message naming the option."""
+        c = self.clock
+        if duration_s is not None:
+            if not (duration_s > 0 and math.isfinite(duration_s)):
+                raise ScenarioError(f"--duration must be a positive number of seconds, got {duration_s}")
+            c = dataclasses.replace(c, duration_s=duration_s)
+        if deadline_s is not None:
+            if not deadline_s > 0:
+                raise ScenarioError(f"--deadline must be a positive number of seconds, got {deadline_s}")
+            c = dataclasses.replace(c, deadline_s=deadline_s)
+        if clock is not None:
+            if clock not in ("lockstep", "realtime"):
+                raise ScenarioError(f"--clock must be 'lockstep' or 'realtime', got {clock!r}")
+            c = dataclasses.replace(c, mode=clock)
+        s = self if c is self.clock else dataclasses.replace(self, clock=c)
+        if seed is not None:
+            if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+                raise ScenarioError(f"--seed must be a non-negative integer, got {seed!r}")
+            s = dataclasses.replace(s, seed=seed)
+        return s
+
     def seed_sequence(self, stream: str, robot_id: int = 0) -> np.random.SeedSequence:
         """The one place random streams are derived: world process noise, world sensor noise and
         each agent's own filter get independent, reproducible streams from `seed`."""

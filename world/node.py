@@ -29,7 +29,6 @@ import json
 import logging
 import math
 import time
-from dataclasses import replace
 from pathlib import Path
 
 from protocol import keys
@@ -56,7 +55,7 @@ from protocol.messages import (
     TruePoses,
     UnicycleCommand,
 )
-from protocol.scenario import Scenario, to_msgpack
+from protocol.scenario import Scenario, ScenarioError, to_msgpack
 from protocol.signing import unix_ns_from_10us
 from world.core import WorldCore
 
@@ -100,21 +99,10 @@ def build_parser() -> argparse.ArgumentParser:
 def effective_scenario(args: argparse.Namespace) -> Scenario:
     sc = resolve_scenario(args.scenario)
     assert sc is not None
-    clock = sc.clock
-    if args.clock:
-        clock = replace(clock, mode=args.clock)
-    if args.duration is not None:
-        if not (args.duration > 0 and math.isfinite(args.duration)):
-            die(f"--duration must be a positive number of seconds, got {args.duration}")
-        clock = replace(clock, duration_s=args.duration)
-    if args.deadline is not None:
-        if not args.deadline > 0:
-            die(f"--deadline must be positive, got {args.deadline}")
-        clock = replace(clock, deadline_s=args.deadline)
-    sc = sc.replace(clock=clock)
-    if args.seed is not None:
-        sc = sc.replace(seed=args.seed)
-    return sc
+    try:
+        return sc.with_overrides(duration_s=args.duration, clock=args.clock, seed=args.seed, deadline_s=args.deadline)
+    except ScenarioError as e:
+        die(str(e))
 
 
 def frames_per_step(sc: Scenario) -> int:

@@ -37,6 +37,20 @@ def test_paper_values():
     assert sc.leader_input(5.0) == (0.4, 0.0)
 
 
+def test_run_overrides_apply_and_bad_values_are_named():
+    sc = S.load("paper_2lm")
+    assert sc.with_overrides() == sc
+    o = sc.with_overrides(duration_s=2.5, clock="realtime", seed=7, deadline_s=0.1)
+    assert (o.clock.duration_s, o.clock.mode, o.seed, o.clock.deadline_s) == (2.5, "realtime", 7, 0.1)
+    assert o.replace(clock=sc.clock, seed=sc.seed) == sc
+    for kw, opt in [({"duration_s": 0.0}, "--duration"), ({"duration_s": math.inf}, "--duration"),
+                    ({"duration_s": math.nan}, "--duration"), ({"deadline_s": -1.0}, "--deadline"),
+                    ({"clock": "fast"}, "--clock"), ({"seed": -1}, "--seed")]:
+        with pytest.raises(S.ScenarioError, match=f"^{opt} must be") as e:
+            sc.with_overrides(**kw)
+        assert "\n" not in str(e.value)
+
+
 def test_accuracy_scenario_has_matched_noise():
     sc = S.load("accuracy_2lm")
     assert sc.world.process_std == sc.pf.process_std == (0.005, 0.005, 0.005)
