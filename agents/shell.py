@@ -60,13 +60,6 @@ def role_problem(sc: Scenario, robot_id: int, role: str) -> str | None:
         return f"robot {robot_id} is {article} {r.role} in scenario {sc.name!r}: start it with python -m {other} --id {robot_id}"
     return None
 
-_ROLE_NAMES = {keys.WORLD_ID: "world", keys.RECORDER_ID: "recorder", keys.LAUNCHER_ID: "launcher"}
-
-
-def _names(ids) -> str:
-    return ", ".join(_ROLE_NAMES.get(i, f"robot {i}") for i in sorted(ids)) or "nobody"
-
-
 def agent_parser(prog: str, description: str, epilog: str, id_required: bool) -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog=prog, description=description, epilog=epilog,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -124,10 +117,11 @@ class AgentShell:
         while not ids <= self.seen:
             now = time.monotonic()
             if now > deadline:
-                self.log.warning("%s not seen within %.0f s: joining anyway", _names(ids - self.seen), timeout_s)
+                self.log.warning("%s not seen within %.0f s: joining anyway", keys.role_names(ids - self.seen),
+                                 timeout_s)
                 return
             if now - last_log > 5.0:
-                self.log.info("waiting for %s before joining", _names(ids - self.seen))
+                self.log.info("waiting for %s before joining", keys.role_names(ids - self.seen))
                 last_log = now
             self.alive_sub.wait(0.1)
             self._poll_alive()
@@ -154,14 +148,14 @@ class AgentShell:
                 continue
             if ev.alive and ev.sysid not in self.seen:
                 self.seen.add(ev.sysid)
-                self.log.info("sees %s (now: %s)", _names([ev.sysid]), _names(self.seen))
+                self.log.info("sees %s (now: %s)", keys.role_names([ev.sysid]), keys.role_names(self.seen))
                 if ev.sysid == keys.WORLD_ID and self.world_gone_since is not None:
                     self.log.warning("world is back")
                     self.world_gone_since = None
                     self.mode = FormationMode.WAITING
             elif not ev.alive and ev.sysid in self.seen:
                 self.seen.discard(ev.sysid)
-                self.log.warning("lost %s (now: %s)", _names([ev.sysid]), _names(self.seen))
+                self.log.warning("lost %s (now: %s)", keys.role_names([ev.sysid]), keys.role_names(self.seen))
                 if ev.sysid == keys.WORLD_ID:
                     self.world_gone_since = time.monotonic()
                     self.mode = FormationMode.FAILSAFE

@@ -30,7 +30,7 @@ Wildcards: :func:`everything` (``swarm/<s>/**``, the recorder), :func:`all_alive
 from __future__ import annotations
 
 import re
-from typing import NamedTuple
+from typing import Iterable, NamedTuple
 
 ROOT = "swarm"
 
@@ -72,6 +72,19 @@ def _robot(robot_id: int) -> int:
     if isinstance(robot_id, bool) or not isinstance(robot_id, int) or not MIN_ROBOT_ID <= robot_id <= MAX_ROBOT_ID:
         raise ValueError(f"robot id must be an int in {MIN_ROBOT_ID}..{MAX_ROBOT_ID} (got {robot_id!r})")
     return robot_id
+
+
+_ROLE_NAMES = {WORLD_ID: "world", RECORDER_ID: "recorder", LAUNCHER_ID: "launcher"}
+
+
+def role_name(sysid: int) -> str:
+    """The process behind a system id, for log lines: ``world``, ``recorder``, ``launcher`` or ``robot <id>``."""
+    return _ROLE_NAMES.get(sysid, f"robot {sysid}")
+
+
+def role_names(ids: Iterable[int]) -> str:
+    """:func:`role_name` of each id, ascending, comma-separated; ``nobody`` for none."""
+    return ", ".join(role_name(i) for i in sorted(ids)) or "nobody"
 
 
 def prefix(swarm: str) -> str:

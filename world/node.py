@@ -179,10 +179,10 @@ class WorldNode:
                 continue
             if ev.alive and ev.sysid not in self.alive:
                 self.alive.add(ev.sysid)
-                log.info("sees %s alive (now: %s)", _name(ev.sysid), _names(self.alive))
+                log.info("sees %s alive (now: %s)", keys.role_name(ev.sysid), keys.role_names(self.alive))
             elif not ev.alive and ev.sysid in self.alive:
                 self.alive.discard(ev.sysid)
-                log.warning("%s is gone (now: %s)", _name(ev.sysid), _names(self.alive))
+                log.warning("%s is gone (now: %s)", keys.role_name(ev.sysid), keys.role_names(self.alive))
                 if ev.sysid in self.held:
                     self.held[ev.sysid] = (0.0, 0.0)  # failsafe: a robot without a controller stops
 
@@ -197,9 +197,10 @@ class WorldNode:
                 return
             now = time.monotonic()
             if now > deadline:
-                die(f"start timeout: {_names(missing)} never came alive within {self.start_timeout_s:.0f} s", code=4)
+                die(f"start timeout: {keys.role_names(missing)} never came alive within {self.start_timeout_s:.0f} s",
+                    code=4)
             if now - last_log > 5.0:
-                log.info("waiting for %s", _names(missing))
+                log.info("waiting for %s", keys.role_names(missing))
                 last_log = now
             self.alive_sub.wait(0.1)
 
@@ -265,7 +266,7 @@ class WorldNode:
             remaining = deadline - time.monotonic()
             if remaining <= 0:
                 self.missed += len(waiting)
-                log.warning("step %d: no command from %s within %.3f s (holding last)", k, _names(waiting),
+                log.warning("step %d: no command from %s within %.3f s (holding last)", k, keys.role_names(waiting),
                             self.sc.clock.deadline_s)
                 return
             # drained above, so each missing command adds one item: sleep until that many arrived
@@ -370,17 +371,6 @@ class WorldNode:
             n, wall, self.summary["speed_x_realtime"], self.missed, self.stale, self.late_ticks, p(0.5), p(0.99),
         )
         return 0
-
-
-_ROLE_NAMES = {keys.WORLD_ID: "world", keys.RECORDER_ID: "recorder", keys.LAUNCHER_ID: "launcher"}
-
-
-def _name(sysid: int) -> str:
-    return _ROLE_NAMES.get(sysid, f"robot {sysid}")
-
-
-def _names(ids) -> str:
-    return ", ".join(_name(i) for i in sorted(ids)) or "nobody"
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -105,3 +105,9 @@ def test_infrastructure_ids_distinct_from_robots() -> None:
     infra = {keys.WORLD_ID, keys.RECORDER_ID, keys.LAUNCHER_ID}
     assert len(infra) == 3
     assert all(i > keys.MAX_ROBOT_ID for i in infra)
+
+
+def test_role_names_for_log_lines() -> None:
+    assert keys.role_name(keys.WORLD_ID) == "world" and keys.role_name(3) == "robot 3"
+    assert keys.role_names({keys.RECORDER_ID, 2, keys.LAUNCHER_ID}) == "robot 2, recorder, launcher"
+    assert keys.role_names([]) == "nobody"
