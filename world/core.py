@@ -128,7 +128,7 @@ class WorldCore:
                     readings.append(BearingReading(  # (landmark_id, bearing_rad, valid)
                         lm_id,
                         wrap_f(b + n),
-                        # in_view(b, r, fov, range), with the half field of view precomputed
+                        # valid: within the field of view (centred on the heading; half of it precomputed) and range
                         not ((half_fov is not None and abs(b) > half_fov)
                                    or (max_range is not None and r > max_range)),
                     ))

@@ -17,7 +17,7 @@ from protocol.angles import wrap, wrap_f
 
 FloatArray = NDArray[np.float64]
 
-__all__ = ["bearings_to_landmarks", "relative_observation", "relative_xyt", "bearing_range", "in_view"]
+__all__ = ["bearings_to_landmarks", "relative_observation", "relative_xyt", "bearing_range"]
 
 
 def bearings_to_landmarks(pose: FloatArray, landmarks_xy: FloatArray) -> FloatArray:
@@ -42,12 +42,3 @@ def bearing_range(x: float, y: float, th: float, lx: float, ly: float) -> tuple[
     """Noise-free (bearing, range) of one landmark (lx, ly) from pose (x, y, th), plain floats (Eq. 2)."""
     dx, dy = lx - x, ly - y
     return wrap_f(math.atan2(dy, dx) - th), math.hypot(dx, dy)
-
-
-def in_view(bearing_rad: float, range_m: float, fov_rad: float | None, max_range_m: float | None) -> bool:
-    """Whether a target at (bearing, range) lies in a sensor's field of view (centred on the heading)."""
-    if fov_rad is not None and abs(bearing_rad) > fov_rad / 2.0:
-        return False
-    if max_range_m is not None and range_m > max_range_m:
-        return False
-    return True

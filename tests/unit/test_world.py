@@ -11,7 +11,7 @@ from protocol.scenario import SensorSpec, load
 from world.core import WorldCore
 from protocol.angles import wrap
 from world.kinematics import step_exact, step_exact_many
-from world.sensing import bearings_to_landmarks, in_view, relative_observation
+from world.sensing import bearings_to_landmarks, relative_observation
 
 
 def test_exact_arc_matches_fine_euler():
@@ -40,12 +40,6 @@ def test_bearing_and_relative_geometry():
     assert np.allclose(b, [-math.pi / 2, 0.0])
     rho, phi, alpha = relative_observation(np.array([0.0, 0.0, 0.0]), np.array([1.0, 1.0, 0.3]))
     assert math.isclose(rho, math.sqrt(2)) and math.isclose(phi, math.pi / 4) and math.isclose(alpha, 0.3)
-
-
-def test_field_of_view_and_range():
-    assert in_view(0.5, 3.0, None, None)
-    assert not in_view(1.0, 3.0, math.radians(90), None)
-    assert not in_view(0.1, 30.0, None, 10.0)
 
 
 def test_world_is_seeded_and_bit_identical():

@@ -16,7 +16,13 @@ from protocol.angles import wrap
 from protocol.scenario import SensorSpec, load
 from world.core import BearingReading, Observations, RelativeReading, WorldCore
 from world.kinematics import step_exact_many, step_exact_rows
-from world.sensing import bearing_range, bearings_to_landmarks, in_view, relative_observation, relative_xyt
+from world.sensing import bearing_range, bearings_to_landmarks, relative_observation, relative_xyt
+
+
+def in_view(bearing_rad, range_m, fov_rad, max_range_m) -> bool:
+    """The sensor's validity rule, spelled out: a full field of view centred on the heading, a range."""
+    return not ((fov_rad is not None and abs(bearing_rad) > fov_rad / 2.0)
+                or (max_range_m is not None and range_m > max_range_m))
 
 
 class _Reference:
