@@ -30,7 +30,6 @@ Metadata records: ``run`` (swarm, start time, host, pid, argv, recorder options)
 
 from __future__ import annotations
 
-import io
 import json
 import threading
 import time
@@ -46,7 +45,6 @@ from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
 from protocol import mavlink as _mav
-from protocol.signing import MAVLINK_EPOCH_UNIX_S, unix_ns_from_10us
 
 __all__ = [
     "RAW_ENCODING",
@@ -59,7 +57,6 @@ __all__ = [
     "LogContents",
     "read_log",
     "recover",
-    "signing_ts_to_unix_ns",
     "message_to_json",
     "is_raw_channel",
 ]
@@ -78,14 +75,6 @@ DEFAULT_FLUSH_PERIOD_S = 0.25
 MESSAGE_NAME: dict[int, str] = dict(_mav.MESSAGE_NAMES)
 
 _DIALECT_XML = Path(_mav.__file__).resolve().parent / "dialect" / "formation.xml"
-
-
-signing_ts_to_unix_ns = unix_ns_from_10us
-"""MAVLink signing timestamp (10 us since 2015-01-01) -> ns since the Unix epoch."""
-
-
-def unix_ns_to_signing_ts(t_ns: int) -> int:
-    return int(t_ns) // 10_000 - MAVLINK_EPOCH_UNIX_S * 100_000
 
 
 # --------------------------------------------------------------------------- JSON schemas
@@ -339,10 +328,6 @@ class LogContents:
             out.setdefault(self.channels[m.channel_id].topic, []).append(m)
         return out
 
-    def raw_topics(self) -> list[str]:
-        return sorted({c.topic for c in self.channels.values() if is_raw_channel(c)})
-
-
 def iter_records(path: str | Path) -> Iterator[Any]:
     """Records of the file in order (the NonSeekingReader's view). Raises at a cut."""
     with open(path, "rb") as f:
@@ -416,7 +401,3 @@ def recover(cut: str | Path, out_path: str | Path) -> dict[str, Any]:
         w.add_metadata("recovery", {k: v if isinstance(v, str) else json.dumps(v) for k, v in info.items()})
         w.finish()
     return info
-
-
-def log_bytes(path: str | Path) -> io.BytesIO:  # pragma: no cover - convenience for notebooks
-    return io.BytesIO(Path(path).read_bytes())
