@@ -74,9 +74,6 @@ class SeqTracker:
             s.lost -= 1
         return REORDERED
 
-    def stats(self, sender: tuple[int, int]) -> SeqStats | None:
-        return self._streams.get(sender)
-
     def counters(self) -> dict[tuple[int, int], dict[str, int]]:
         """Per sender: received, lost, duplicated, reordered."""
         return {k: v.as_dict() for k, v in self._streams.items()}
