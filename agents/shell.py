@@ -216,8 +216,8 @@ def run_agent(
     """Common main(): logging, signals, bus, scenario, the role check, the loop."""
     log = setup_logging(args.log_level, name)
     install_stop_handlers(args.exit_with_parent)
-    if not 1 <= args.id <= keys.MAX_ROBOT_ID:
-        die(f"--id must be a robot system id in 1..{keys.MAX_ROBOT_ID}, got {args.id}")
+    if not keys.MIN_ROBOT_ID <= args.id <= keys.MAX_ROBOT_ID:
+        die(f"--id must be a robot system id in {keys.MIN_ROBOT_ID}..{keys.MAX_ROBOT_ID}, got {args.id}")
     local = resolve_scenario(args.scenario)
     key = signing_key(args, local)
     try:

@@ -22,6 +22,8 @@ from typing import Any, Literal
 import msgpack
 import numpy as np
 
+from protocol.keys import MAX_ROBOT_ID, MIN_ROBOT_ID
+
 __all__ = [
     "ScenarioError",
     "Pose2D",
@@ -93,7 +95,7 @@ class LeaderSpec:
 
 @dataclass(frozen=True, slots=True)
 class RobotSpec:
-    """One robot. `id` is its MAVLink system id (1..200). A follower names its leader."""
+    """One robot. `id` is its MAVLink system id (protocol.keys: 1..MAX_ROBOT_ID). A follower names its leader."""
 
     id: int
     role: Literal["leader", "follower"]
@@ -280,8 +282,8 @@ def _validate(s: Scenario) -> Scenario:
     if len(set(ids)) != len(ids):
         raise bad(f"robots: duplicate ids {ids}")
     for r in s.robots:
-        if not 1 <= r.id <= 200:
-            raise bad(f"robots: id {r.id} outside the robot system-id range 1..200")
+        if not MIN_ROBOT_ID <= r.id <= MAX_ROBOT_ID:
+            raise bad(f"robots: id {r.id} outside the robot system-id range {MIN_ROBOT_ID}..{MAX_ROBOT_ID}")
         if r.role not in ("leader", "follower"):
             raise bad(f"robots[id={r.id}].role must be 'leader' or 'follower', got {r.role!r}")
     leaders = [r for r in s.robots if r.role == "leader"]

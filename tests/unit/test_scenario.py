@@ -51,6 +51,17 @@ def test_run_overrides_apply_and_bad_values_are_named():
         assert "\n" not in str(e.value)
 
 
+def test_robot_ids_are_the_protocol_range():
+    from protocol.keys import MAX_ROBOT_ID
+
+    d = S.to_dict(S.load("paper_2lm"))
+    d["robots"][-1]["id"] = MAX_ROBOT_ID  # the last follower: nobody follows it
+    assert S.from_dict(d).robots[-1].id == MAX_ROBOT_ID
+    d["robots"][-1]["id"] = MAX_ROBOT_ID + 1
+    with pytest.raises(S.ScenarioError, match=f"range 1..{MAX_ROBOT_ID}"):
+        S.from_dict(d)
+
+
 def test_accuracy_scenario_has_matched_noise():
     sc = S.load("accuracy_2lm")
     assert sc.world.process_std == sc.pf.process_std == (0.005, 0.005, 0.005)
