@@ -109,16 +109,16 @@ def build_parser() -> argparse.ArgumentParser:
                    help="world, robots and recorder as Zenoh peers that link to each other directly (default; "
                         "the router only introduces them), or as clients of the router (a star: every frame "
                         "crosses the router, as between hosts that only reach each other through routers; "
-                        "lockstep ~15%% slower here)")
+                        "slower: docs/processes.md)")
     p.add_argument("--recorder-nice", type=int, default=None, metavar="N",
                    help="run the recorder N nice levels lower, so that a robot or the world that wakes always "
                         "gets a core first; the recorder's frames wait in Zenoh's ring (131,072 frames; an "
-                        "overflow shows as lost frames) until a core is idle. Default: 19 in lockstep "
-                        "(paper scenario 5.6-5.8 -> 7.1x; the recorder then lags the run by 50 ms median, "
-                        "0.3 s at p99, which a killed recorder loses on top of its last flush period; the "
-                        "world holds its clock while the log is more than 500 steps behind, so the ring never "
-                        "overflows), 10 with the realtime clock (the machine idles between ticks: "
-                        "tick->command p99 2.4 -> 1.8-2.1 ms on 2 cores)")
+                        "overflow shows as lost frames) until a core is idle. Default: 19 in lockstep (the "
+                        "run is faster; the recorder lags behind it, and a killed recorder loses that lag on "
+                        "top of its last flush period; the world holds its clock while the log is more than "
+                        "500 steps behind, so the ring never overflows), 10 with the realtime clock (the "
+                        "machine idles between ticks, so the recorder keeps up and the robots' tick-to-command "
+                        "latency drops). Figures: docs/processes.md")
     p.add_argument("--no-signing", action="store_true", help="unsigned frames (debugging only)")
     p.add_argument("--no-report", action="store_true", help="skip the report at the end")
     p.add_argument("--timeout", type=float, metavar="S", help="wall-clock limit for the run (default: generous)")

@@ -217,8 +217,7 @@ class _StopFlag:
     """Set from a signal handler, read by the loop. No lock on purpose: a threading.Event's set()
     takes a non-reentrant lock, and a second signal (Ctrl-C reaches the recorder both from the
     terminal's process group and from the launcher, microseconds apart) handled while the first
-    handler holds it deadlocks the main thread (seen: a launcher Ctrl-C test whose recorder never
-    finished its file, about 1 run in 10-20 once the recorder ran 19 nice levels lower)."""
+    handler holds it deadlocks the main thread, and the file is never finished (docs/log.md)."""
 
     why = ""
     flag = False

@@ -11,8 +11,8 @@ Framing follows the MAVLink 2 spec exactly (so pymavlink, MAVProxy and QGroundCo
 parse our frames and we parse theirs); the per-message layout (field order, struct
 format, CRC_EXTRA) comes from the generated dialect ``protocol/dialect/formation.py``.
 The frame handling is written here rather than through ``pymavlink.MAVLink.parse_char``
-because it is about 2x faster, has no parser state to poison, and verifies the signature
-before it touches the anti-replay state (see :mod:`protocol.signing`).
+because it is faster (docs/protocol.md has the figures), has no parser state to poison, and
+verifies the signature before it touches the anti-replay state (see :mod:`protocol.signing`).
 
 :class:`FixedSigningMAVLink` is a pymavlink ``MAVLink`` subclass with the same HMAC-first
 fix, for code that must use pymavlink's own parser (e.g. a bridge to a ground station).
@@ -70,7 +70,7 @@ REJECT_REASONS = (
 class FrameHeader(NamedTuple):
     """What the frame says about itself. ``timestamp_10us``/``link_id`` are None if unsigned.
 
-    (A NamedTuple rather than a dataclass: built once per received frame, 3x cheaper.)
+    (A NamedTuple rather than a dataclass: it is built once per received frame and is cheaper to build.)
     """
 
     sysid: int
@@ -332,7 +332,7 @@ def _unflatten(lay: _Layout, flat: tuple) -> Any:
 # accepts the common case (exact Python types, finite values, in range), else a fall back
 # to the generic _flatten/_unflatten above, which convert or raise the error naming the
 # field. In a ping-pong the codec runs with cold caches, where fewer bytecodes matter
-# 4x more than in a tight loop (see docs/protocol.md).
+# more than in a tight loop (figures: docs/protocol.md).
 
 _MODES = tuple(m.FormationMode)
 

@@ -102,7 +102,7 @@ class FormationController:
         """Evaluate the law at estimate s = [rho, phi, alpha] (3,) with leader input u1 = (v1, w1).
 
         s and u1 may be arrays or tuples of floats (the follower core passes tuples)."""
-        # (np.shape costs ~1 us a call; tuples of the right length skip it)
+        # (np.shape would cost more than the law itself; tuples of the right length skip it)
         if not (type(s) is tuple and len(s) == 3) and np.shape(s) != (3,):
             raise ValueError(f"s must have shape (3,), got {np.shape(s)}")
         if not (type(u1) is tuple and len(u1) == 2) and np.shape(u1) != (2,):

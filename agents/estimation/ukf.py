@@ -36,8 +36,8 @@ Known limit: rho enters phi' as 1/rho. With a wide prior on rho (the paper's P =
 world and the loop runs away; docs/follower.md has the numbers. A log-range state would remove it.
 
 Implementation: predict and update run in plain Python floats (``math``, tuples), not numpy: at
-3 states, 7 points and 2 outputs numpy's ~1 us per call (several times that with cold caches, as in
-the deployed follower) was most of the cost. The state, covariance and sigma points are held as
+3 states, 7 points and 2 outputs numpy's per-call overhead (larger still with cold caches, as in
+the deployed follower) was most of the cost (figures: docs/follower.md). The state, covariance and sigma points are held as
 float tuples; ``x``, ``P``, ``sigmas_f``, ``innovation`` and ``S`` are numpy arrays built on first
 read after a step. The module-level hooks stay vectorised numpy (filterpy calls them with arrays).
 The positive-definiteness repair stays numpy (it never runs normally).
