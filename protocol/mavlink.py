@@ -214,6 +214,18 @@ def _bad_float(v: float, kind: str) -> str | None:
     return None
 
 
+def _finite_float(label: str, x: Any, kind: str) -> float:
+    """``x`` as a float that fits ``kind`` ("f32" or "f64"), or EncodeError naming ``label``."""
+    try:
+        x = float(x)
+    except (TypeError, ValueError):
+        raise EncodeError(f"{label}: not a number ({x!r})") from None
+    bad = _bad_float(x, kind)
+    if bad:
+        raise EncodeError(f"{label} is {bad} ({x!r})")
+    return x
+
+
 def _flatten(lay: _Layout, msg: Any) -> list:
     """Validated wire-ordered values of ``msg``; raises EncodeError naming the field."""
     vals: list = []
@@ -236,13 +248,7 @@ def _flatten(lay: _Layout, msg: Any) -> list:
                     vals.append(int(x))
                 continue
             for j, x in enumerate(seq):
-                try:
-                    x = float(x)
-                except (TypeError, ValueError):
-                    raise EncodeError(f"{name}.{f.name}[{j}]: not a number ({x!r})") from None
-                bad = _bad_float(x, f.kind)
-                if bad:
-                    raise EncodeError(f"{name}.{f.name}[{j}] is {bad} ({x!r})")
+                x = _finite_float(f"{name}.{f.name}[{j}]", x, f.kind)
                 if j in _COV_DIAG and f.name == "covariance" and x < 0.0:
                     raise EncodeError(f"{name}.{f.name}[{j}] is a variance and must be >= 0 (got {x!r})")
                 vals.append(x)
@@ -265,13 +271,7 @@ def _flatten(lay: _Layout, msg: Any) -> list:
                     raise EncodeError(f"{name}.{f.name}={v} is not a FORMATION_MODE") from None
             vals.append(int(v))
         else:
-            try:
-                v = float(v)
-            except (TypeError, ValueError):
-                raise EncodeError(f"{name}.{f.name}: not a number ({v!r})") from None
-            bad = _bad_float(v, f.kind)
-            if bad:
-                raise EncodeError(f"{name}.{f.name} is {bad} ({v!r})")
+            v = _finite_float(f"{name}.{f.name}", v, f.kind)
             if f.rule == _NONNEG and v < 0.0:
                 raise EncodeError(f"{name}.{f.name} must be >= 0 (got {v!r})")
             if f.rule == _POS and not v > 0.0:
