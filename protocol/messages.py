@@ -18,7 +18,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from enum import IntEnum
-from typing import ClassVar, Iterable, Union
+from typing import ClassVar, Iterable, Union, get_args
 
 # MAVLink constants used here (values from common.xml/minimal.xml; a test checks them
 # against the generated dialect so this module needs no pymavlink import).
@@ -257,16 +257,4 @@ Message = Union[
     Heartbeat,
 ]
 
-ALL_MESSAGES: tuple[type, ...] = (
-    Tick,
-    LandmarkBearing,
-    RelativeObservation,
-    UnicycleCommand,
-    PoseEstimate,
-    RelativeStateEstimate,
-    AgentStatus,
-    TruePose,
-    TruePoses,
-    Heartbeat,
-)
-
+ALL_MESSAGES: tuple[type, ...] = get_args(Message)
