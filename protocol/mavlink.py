@@ -11,8 +11,8 @@ Framing follows the MAVLink 2 spec exactly (so pymavlink, MAVProxy and QGroundCo
 parse our frames and we parse theirs); the per-message layout (field order, struct
 format, CRC_EXTRA) comes from the generated dialect ``protocol/dialect/formation.py``.
 The frame handling is written here rather than through ``pymavlink.MAVLink.parse_char``
-because it is about 2x faster, has no parser state to poison, and verifies the signature
-before it touches the anti-replay state (see :mod:`protocol.signing`).
+because it is faster (docs/protocol.md has the figures), has no parser state to poison, and
+verifies the signature before it touches the anti-replay state (see :mod:`protocol.signing`).
 
 :class:`FixedSigningMAVLink` is a pymavlink ``MAVLink`` subclass with the same HMAC-first
 fix, for code that must use pymavlink's own parser (e.g. a bridge to a ground station).
@@ -70,7 +70,7 @@ REJECT_REASONS = (
 class FrameHeader(NamedTuple):
     """What the frame says about itself. ``timestamp_10us``/``link_id`` are None if unsigned.
 
-    (A NamedTuple rather than a dataclass: built once per received frame, 3x cheaper.)
+    (A NamedTuple rather than a dataclass: it is built once per received frame and is cheaper to build.)
     """
 
     sysid: int
@@ -214,6 +214,18 @@ def _bad_float(v: float, kind: str) -> str | None:
     return None
 
 
+def _finite_float(label: str, x: Any, kind: str) -> float:
+    """``x`` as a float that fits ``kind`` ("f32" or "f64"), or EncodeError naming ``label``."""
+    try:
+        x = float(x)
+    except (TypeError, ValueError):
+        raise EncodeError(f"{label}: not a number ({x!r})") from None
+    bad = _bad_float(x, kind)
+    if bad:
+        raise EncodeError(f"{label} is {bad} ({x!r})")
+    return x
+
+
 def _flatten(lay: _Layout, msg: Any) -> list:
     """Validated wire-ordered values of ``msg``; raises EncodeError naming the field."""
     vals: list = []
@@ -236,13 +248,7 @@ def _flatten(lay: _Layout, msg: Any) -> list:
                     vals.append(int(x))
                 continue
             for j, x in enumerate(seq):
-                try:
-                    x = float(x)
-                except (TypeError, ValueError):
-                    raise EncodeError(f"{name}.{f.name}[{j}]: not a number ({x!r})") from None
-                bad = _bad_float(x, f.kind)
-                if bad:
-                    raise EncodeError(f"{name}.{f.name}[{j}] is {bad} ({x!r})")
+                x = _finite_float(f"{name}.{f.name}[{j}]", x, f.kind)
                 if j in _COV_DIAG and f.name == "covariance" and x < 0.0:
                     raise EncodeError(f"{name}.{f.name}[{j}] is a variance and must be >= 0 (got {x!r})")
                 vals.append(x)
@@ -265,13 +271,7 @@ def _flatten(lay: _Layout, msg: Any) -> list:
                     raise EncodeError(f"{name}.{f.name}={v} is not a FORMATION_MODE") from None
             vals.append(int(v))
         else:
-            try:
-                v = float(v)
-            except (TypeError, ValueError):
-                raise EncodeError(f"{name}.{f.name}: not a number ({v!r})") from None
-            bad = _bad_float(v, f.kind)
-            if bad:
-                raise EncodeError(f"{name}.{f.name} is {bad} ({v!r})")
+            v = _finite_float(f"{name}.{f.name}", v, f.kind)
             if f.rule == _NONNEG and v < 0.0:
                 raise EncodeError(f"{name}.{f.name} must be >= 0 (got {v!r})")
             if f.rule == _POS and not v > 0.0:
@@ -332,7 +332,7 @@ def _unflatten(lay: _Layout, flat: tuple) -> Any:
 # accepts the common case (exact Python types, finite values, in range), else a fall back
 # to the generic _flatten/_unflatten above, which convert or raise the error naming the
 # field. In a ping-pong the codec runs with cold caches, where fewer bytecodes matter
-# 4x more than in a tight loop (see docs/protocol.md).
+# more than in a tight loop (figures: docs/protocol.md).
 
 _MODES = tuple(m.FormationMode)
 

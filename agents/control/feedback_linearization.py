@@ -44,7 +44,8 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from agents.estimation.relative_model import RHO_FLOOR_M, wrap
+from agents.estimation.relative_model import RHO_FLOOR_M
+from protocol.angles import wrap, wrap_f
 from protocol.scenario import ControlParams
 
 FloatArray = NDArray[np.float64]
@@ -101,7 +102,7 @@ class FormationController:
         """Evaluate the law at estimate s = [rho, phi, alpha] (3,) with leader input u1 = (v1, w1).
 
         s and u1 may be arrays or tuples of floats (the follower core passes tuples)."""
-        # (np.shape costs ~1 us a call; tuples of the right length skip it)
+        # (np.shape would cost more than the law itself; tuples of the right length skip it)
         if not (type(s) is tuple and len(s) == 3) and np.shape(s) != (3,):
             raise ValueError(f"s must have shape (3,), got {np.shape(s)}")
         if not (type(u1) is tuple and len(u1) == 2) and np.shape(u1) != (2,):
@@ -113,7 +114,7 @@ class FormationController:
         v1 = float(u1[0])
         rho = rho if rho > RHO_FLOOR_M else RHO_FLOOR_M
         c1 = p.k1 * (self.rho_des - rho)
-        c2 = p.k2 * (((self.phi_des - phi) + math.pi) % (2.0 * math.pi) - math.pi)
+        c2 = p.k2 * wrap_f(self.phi_des - phi)
         d = phi - alpha
         cphi, sphi = math.cos(phi), math.sin(phi)
         cd, sd = math.cos(d), math.sin(d)
