@@ -36,6 +36,7 @@ __all__ = [
     "UKFParams",
     "ControlParams",
     "BusSpec",
+    "ExpectSpec",
     "Scenario",
     "load",
     "loads",
@@ -176,6 +177,30 @@ class BusSpec:
 
 
 @dataclass(frozen=True, slots=True)
+class ExpectSpec:
+    """What a run of this scenario must show to pass its verdict (deploy/verdict.py, docs/verdict.md).
+
+    Every key is optional; None means "derived from the scenario" as said per key."""
+
+    # Settling: every follower's true rho within settle_tol_m of its rho_des from settle_s to the
+    # end. 5 s is the project's goal; the paper scenario settles at 3.6-4.1 s (seeds 1-20).
+    settle_s: float = 5.0  # >= 0
+    settle_tol_m: float = 0.05  # > 0
+    # The same for the true bearing |wrap(phi - phi_des)|; None = not judged: with the paper's
+    # k2 = 0.15 (6.7 s time constant) R3 and R4, starting at the singularity, are still 0.2 rad
+    # off at 16 s although their range has settled.
+    settle_phi_tol_rad: float | None = None  # (0, pi] or None
+    # Minimum true distance between any two robots over the run; None = control.rho_min_m.
+    rho_min_m: float | None = None  # >= 0 or None
+    # Lowest commanded linear velocity of any robot; None = min(0, control.v_min_mps): forward
+    # only unless the scenario lets the controller reverse.
+    v_min_mps: float | None = None  # finite or None
+    # Recovery after each fault span: back within recover_tol_m of rho_des within recover_s.
+    recover_s: float = 5.0  # > 0
+    recover_tol_m: float = 0.05  # > 0
+
+
+@dataclass(frozen=True, slots=True)
 class Scenario:
     name: str
     seed: int = 0
@@ -190,6 +215,7 @@ class Scenario:
     ukf: UKFParams = field(default_factory=UKFParams)
     control: ControlParams = field(default_factory=ControlParams)
     bus: BusSpec = field(default_factory=BusSpec)
+    expect: ExpectSpec = field(default_factory=ExpectSpec)
 
     # ---- derived views -------------------------------------------------------------------------
     @property
@@ -365,6 +391,17 @@ def _validate(s: Scenario) -> Scenario:
         raise bad("control.v_max_mps must be >= control.v_min_mps")
     need(ct.w_max_radps > 0, "control.w_max_radps", ct.w_max_radps, "> 0")
     need(ct.rho_min_m >= 0, "control.rho_min_m", ct.rho_min_m, ">= 0")
+    # ---- expect (the verdict's limits)
+    ex = s.expect
+    need(ex.settle_s >= 0, "expect.settle_s", ex.settle_s, ">= 0")
+    need(ex.settle_tol_m > 0, "expect.settle_tol_m", ex.settle_tol_m, "> 0")
+    if ex.settle_phi_tol_rad is not None:
+        need(0 < ex.settle_phi_tol_rad <= math.pi, "expect.settle_phi_tol_rad", ex.settle_phi_tol_rad,
+             "(0, pi] or absent (not judged)")
+    if ex.rho_min_m is not None:
+        need(ex.rho_min_m >= 0, "expect.rho_min_m", ex.rho_min_m, ">= 0 or absent (control.rho_min_m)")
+    need(ex.recover_s > 0, "expect.recover_s", ex.recover_s, "> 0")
+    need(ex.recover_tol_m > 0, "expect.recover_tol_m", ex.recover_tol_m, "> 0")
     # ---- bus
     if not s.bus.swarm or any(c in s.bus.swarm for c in "/*$?#"):
         raise bad(f"bus.swarm must be a non-empty key chunk without / * $ ? #, got {s.bus.swarm!r}")

@@ -150,6 +150,12 @@ BAD = [
     ("control.rho_min_m", -0.15, "control.rho_min_m = -0.15 outside its range: >= 0"),
     ("bus.key_file", "", "bus.key_file = '' outside its range"),
     ("bus.swarm", "a/b", "bus.swarm must be a non-empty key chunk"),
+    ("expect.settle_s", -1.0, "expect.settle_s = -1.0 outside its range: >= 0"),
+    ("expect.settle_tol_m", 0.0, "expect.settle_tol_m = 0.0 outside its range: > 0"),
+    ("expect.settle_phi_tol_rad", 4.0, "expect.settle_phi_tol_rad = 4.0 outside its range: (0, pi]"),
+    ("expect.rho_min_m", -0.1, "expect.rho_min_m = -0.1 outside its range: >= 0"),
+    ("expect.recover_s", 0.0, "expect.recover_s = 0.0 outside its range: > 0"),
+    ("expect.recover_tol_m", -0.05, "expect.recover_tol_m = -0.05 outside its range: > 0"),
 ]
 
 
