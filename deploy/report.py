@@ -2,6 +2,9 @@
 
     python -m deploy.report run.mcap --out DIR
 
+Exit code: 0 if the run passes its verdict, 1 if it fails (the failed checks are named), 2 if the
+log file is missing.
+
 The run is rebuilt with :func:`deploy.logread.load_run` (the same RunResult the in-process runner
 returns), so :func:`deploy.metrics.run_metrics` and the paper figures (:mod:`deploy.figures`) give
 the same numbers as the in-process reproduction of the same seed. The report adds:
@@ -9,7 +12,10 @@ the same numbers as the in-process reproduction of the same seed. The report add
 - ``bus``: ticks, missed_deadlines (the world's last AGENT_STATUS), frames per key, lost (MAVLink
   sequence gaps), rejected (the recorder's decoder), recorder drops, tick->command latency
   p50/p99 from the recorder's receive times, liveliness events (:func:`deploy.logread.bus_health`);
-- ``log``: the file, whether it was finished (summary present), the run/versions metadata.
+- ``log``: the file, whether it was finished (summary present), the run/versions metadata;
+- ``verdict``: :func:`deploy.verdict.evaluate` of the run against its scenario's ``[expect]``
+  (docs/verdict.md); a log without a run fails it. ``python -m deploy.report`` exits 1 on a
+  failed verdict, naming the failed checks.
 
 Figures: ``paths.png``, ``leader_errors.png``, ``formation_errors.png``, ``estimation_errors.png``
 (follower rho/phi/alpha estimate minus truth), ``observability.png`` (POSE_ESTIMATE.observability_sv),
@@ -35,6 +41,7 @@ import numpy as np  # noqa: E402
 
 from deploy.logread import LogData, LogError, bus_health, load_log, run_from_log, sent_ns  # noqa: E402
 from deploy.sim import RunResult  # noqa: E402
+from deploy.verdict import Check, Series, Verdict, evaluate  # noqa: E402
 from protocol import keys  # noqa: E402
 
 log = logging.getLogger("report")
@@ -184,6 +191,13 @@ def fig_bus(logd: LogData, bus: dict[str, Any], out: Path, swarm: str) -> str:
 # --------------------------------------------------------------------------- report
 
 
+def _verdict(run: RunResult | None, bus: dict[str, Any], run_error: str | None) -> Verdict:
+    """The run judged against its scenario's [expect]; a log without a run cannot pass."""
+    if run is None:
+        return Verdict([Check("run_in_log", False, None, None, run_error or "no run in the log")])
+    return evaluate(Series.from_run(run, bus), run.scenario)
+
+
 def make_report(mcap_path: str | Path, out_dir: str | Path) -> dict[str, Any]:
     """Rebuild the run from ``mcap_path``, write the figures and ``metrics.json`` in ``out_dir``.
 
@@ -228,6 +242,7 @@ def make_report(mcap_path: str | Path, out_dir: str | Path) -> dict[str, Any]:
     except Exception as e:
         log.warning("bus figure failed: %s", e)
     metrics["bus"] = bus
+    metrics["verdict"] = _verdict(run, bus, metrics.get("run_error")).to_dict()
     md = logd.metadata
     metrics["log"] = {
         "path": str(mcap_path),
@@ -269,6 +284,11 @@ def main(argv: list[str] | None = None) -> int:
     print(f"bus: {b['frames_total']} frames, {b['ticks']} ticks, lost {b['lost']}, rejected {b['rejected']}, "
           f"missed deadlines {b['missed_deadlines']}, latency p50 {b['latency_tick_to_cmd_us']['p50']} us "
           f"p99 {b['latency_tick_to_cmd_us']['p99']} us")
+    v = Verdict.from_dict(m["verdict"])
+    print(v.format())
+    if not v.passed:
+        print(f"error: verdict failed: {', '.join(v.failed)}", file=sys.stderr)
+        return 1
     return 0
 
 

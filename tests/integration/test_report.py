@@ -73,7 +73,8 @@ def _upper6(c: np.ndarray) -> tuple[float, ...]:
     return tuple(float(c[i, j]) for i, j in ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2)))
 
 
-def _log_from_run(run: RunResult, path: Path, key: bytes, truth_per_robot: bool = False) -> None:
+def _log_from_run(run: RunResult, path: Path, key: bytes, truth_per_robot: bool = False,
+                  missed_deadlines: int = 3) -> None:
     """Write `run` as the recorder would have recorded the world's and robots' frames.
 
     ``truth_per_robot``: the truth as logs written before TRUE_POSES hold it (one TRUE_POSE per
@@ -130,7 +131,8 @@ def _log_from_run(run: RunResult, path: Path, key: bytes, truth_per_robot: bool 
                 x = run.follower_s[k, j]
                 put(robots[fid], keys.estimate(s, fid), RelativeStateEstimate(
                     k, sc.robot(fid).leader_id, float(x[0]), float(x[1]), float(x[2]), _upper6(run.follower_P[k, j])))
-        put(world, keys.status(s, keys.WORLD_ID), AgentStatus(FormationMode.STOPPED, 0, 0, 0, 0, 3, n - 1))
+        put(world, keys.status(s, keys.WORLD_ID), AgentStatus(FormationMode.STOPPED, 0, 0, 0, 0, missed_deadlines,
+                                                                  n - 1))
 
 
 def test_log_reader_rebuilds_an_in_process_run_exactly(tmp_path: Path) -> None:
@@ -249,3 +251,42 @@ def test_report_of_multi_process_run_equals_in_process(tmp_path: Path) -> None:
                        capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr
     assert json.loads((tmp_path / "cli" / "metrics.json").read_text())["leader"] == m["leader"]
+
+
+def _cli(path: Path, out: Path) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "deploy.report", str(path), "--out", str(out)],
+                          capture_output=True, text=True, timeout=120)
+
+
+def test_report_cli_exits_1_naming_the_failed_checks(tmp_path: Path) -> None:
+    """The verdict through the report's own path: the scenario (with its [expect]) comes out of the
+    log's metadata, the world's missed deadlines out of its last AGENT_STATUS."""
+    base = load("paper_2lm")
+    sc = base.replace(clock=dataclasses.replace(base.clock, duration_s=6.0),
+                      expect=dataclasses.replace(base.expect, rho_min_m=0.5))  # real minimum: 0.18 m
+    ref = run_in_process(sc)
+    path = tmp_path / "synthetic.mcap"
+    _log_from_run(ref, path, bytes(range(32)))  # its world status says 3 missed deadlines
+    r = _cli(path, tmp_path / "rep")
+    assert r.returncode == 1, r.stdout + r.stderr
+    assert "error: verdict failed: min_separation, robots_lost" in r.stderr
+    assert "FAIL min_separation   0.1803 vs limit 0.5" in r.stdout
+    assert "FAIL robots_lost      3 vs limit 0" in r.stdout and "PASS settle_rho" in r.stdout
+    v = json.loads((tmp_path / "rep" / "metrics.json").read_text())["verdict"]
+    assert v["passed"] is False and v["failed"] == ["min_separation", "robots_lost"]
+
+    # the same run, logged with no missed deadline and the default [expect]: passes, exit 0
+    sc = sc.replace(expect=base.expect)
+    ref = dataclasses.replace(ref, scenario=sc)
+    _log_from_run(ref, path, bytes(range(32)), missed_deadlines=0)
+    r = _cli(path, tmp_path / "rep2")
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "verdict: PASS" in r.stdout
+
+
+def test_report_of_a_log_without_a_run_fails_its_verdict(tmp_path: Path) -> None:
+    path = tmp_path / "empty.mcap"
+    with mcap_io.LogWriter(path):
+        pass
+    r = _cli(path, tmp_path / "rep")
+    assert r.returncode == 1 and "verdict failed: run_in_log" in r.stderr, r.stdout + r.stderr
