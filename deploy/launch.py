@@ -13,7 +13,9 @@ world's progress, and at the end writes to DIR:
     logs/*.log      each process's log
     swarm.key       the run's MAVLink signing key (generated)
 
-Exit code 0 only if every process exited cleanly and the report was written. Ctrl-C stops every
+Exit code 0 only if every process exited cleanly, the report was written and the run passed its
+verdict (the scenario's ``[expect]``, printed at the end; docs/verdict.md); 1 otherwise, naming the
+failed checks of a failed verdict; 2 for bad arguments or scenario; 130 on Ctrl-C. Ctrl-C stops every
 child and still leaves a readable log. A child that dies is named, with its exit code and the last
 lines of its log.
 """
@@ -119,7 +121,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "overflows), 10 with the realtime clock (the machine idles between ticks: "
                         "tick->command p99 2.4 -> 1.8-2.1 ms on 2 cores)")
     p.add_argument("--no-signing", action="store_true", help="unsigned frames (debugging only)")
-    p.add_argument("--no-report", action="store_true", help="skip the report at the end")
+    p.add_argument("--no-report", action="store_true", help="skip the report, and so the verdict, at the end")
     p.add_argument("--timeout", type=float, metavar="S", help="wall-clock limit for the run (default: generous)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"),
@@ -353,6 +355,14 @@ class Launcher:
             metrics["launch"]["world"] = json.loads(summary.read_text())
         (self.out / "metrics.json").write_text(json.dumps(metrics, indent=1, default=str))
         log.info("wrote %s", self.out / "metrics.json")
+        from deploy.verdict import Verdict
+
+        verdict = Verdict.from_dict(metrics["verdict"])
+        print(verdict.format(), flush=True)
+        if not verdict.passed:
+            log.error("verdict failed: %s (limits: the scenario's [expect]; output in %s)",
+                      ", ".join(verdict.failed), self.out)
+            return 1
         return 0
 
 

@@ -48,8 +48,30 @@ def test_launch_writes_log_metrics_and_figures(tmp_path):
     assert m["bus"]["rejected"] == 0 and m["bus"]["lost"] == 0
     assert m["formation"]["min_v_mps"] >= 0.0
     assert all(rc == 0 for rc in m["launch"]["processes"].values())
+    assert m["verdict"]["passed"] is True and "verdict: PASS" in stdout
+    assert {c["name"] for c in m["verdict"]["checks"]} == {"settle_rho", "min_separation", "never_backwards",
+                                                           "robots_lost"}
     assert _count_messages(out / "bus.mcap") > 600 * 10
     assert not no_orphans(str(out)), "processes left behind after a finished run"
+
+
+def test_a_failed_verdict_exits_1_naming_the_failed_check(tmp_path):
+    """A run whose processes all exit cleanly but that misses its [expect]: the real robots never
+    come closer than 0.18 m, the scenario file asks for 0.5 m."""
+    from protocol.scenario import shipped_path
+
+    sc_file = tmp_path / "too_far.toml"
+    sc_file.write_text(shipped_path("paper_2lm").read_text() + "\n[expect]\nrho_min_m = 0.5\n")
+    out = tmp_path / "run"
+    p = _launch(out, "--scenario", str(sc_file), "--duration", "2")
+    stdout, stderr = p.communicate(timeout=300)
+    assert p.returncode == 1, stderr[-4000:]
+    assert "verdict failed: min_separation" in stderr, stderr[-3000:]
+    assert "FAIL min_separation   0.1803 vs limit 0.5" in stdout and "SKIP settle_rho" in stdout, stdout
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["verdict"]["failed"] == ["min_separation"]
+    assert all(rc == 0 for rc in m["launch"]["processes"].values())
+    assert not no_orphans(str(out))
 
 
 def test_ctrl_c_stops_everything_and_keeps_a_readable_log(tmp_path):
