@@ -253,8 +253,8 @@ class Scenario:
     def with_overrides(self, *, duration_s: float | None = None, clock: str | None = None,
                        seed: int | None = None, deadline_s: float | None = None) -> Scenario:
         """This scenario with a run's command-line overrides (``--duration``, ``--clock``, ``--seed``,
-        ``--deadline``; None keeps the scenario's value). A bad value raises ScenarioError with a
-        one-line message naming the option."""
+        ``--deadline``; None keeps the scenario's value). A bad value, or a scenario the values make
+        invalid, raises ScenarioError with a one-line message naming the option or field."""
         c = self.clock
         if duration_s is not None:
             if not (duration_s > 0 and math.isfinite(duration_s)):
@@ -273,7 +273,7 @@ class Scenario:
             if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
                 raise ScenarioError(f"--seed must be a non-negative integer, got {seed!r}")
             s = dataclasses.replace(s, seed=seed)
-        return s
+        return s if s is self else _validate(s)  # e.g. a --duration shorter than one step
 
     def seed_sequence(self, stream: str, robot_id: int = 0) -> np.random.SeedSequence:
         """The one place random streams are derived: world process noise, world sensor noise and

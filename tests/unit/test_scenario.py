@@ -49,6 +49,8 @@ def test_run_overrides_apply_and_bad_values_are_named():
         with pytest.raises(S.ScenarioError, match=f"^{opt} must be") as e:
             sc.with_overrides(**kw)
         assert "\n" not in str(e.value)
+    with pytest.raises(S.ScenarioError, match="clock.duration_s = 0.004 outside its range"):
+        sc.with_overrides(duration_s=0.004)  # valid as a number, but less than one step
 
 
 def test_robot_ids_are_the_protocol_range():
