@@ -30,6 +30,7 @@ __all__ = [
     "Landmark",
     "Segment",
     "LeaderSpec",
+    "FailsafeSpec",
     "RobotSpec",
     "ClockSpec",
     "WorldNoise",
@@ -179,6 +180,30 @@ class BusSpec:
 
 
 @dataclass(frozen=True, slots=True)
+class FailsafeSpec:
+    """Every loss has a timeout and a safe action (docs/faults.md compares them with PX4's).
+
+    A robot never drives on data it no longer has: past a timeout it holds (v = w = 0), says so
+    in its status, heartbeat and log, and resumes when the data is back."""
+
+    # A follower whose leader's newest command is older than this (or whose leader's token
+    # vanished) holds. PX4's offboard-loss timeout COM_OF_LOSS_T is 1 s.
+    leader_timeout_s: float = 0.3  # (0, 0.5]
+    # Realtime: a robot that hears no sensing from the world for this long holds.
+    world_timeout_s: float = 0.3  # (0, 0.5]
+    # Realtime: the world stops a robot whose newest command is older than this.
+    command_timeout_s: float = 0.2  # (0, 0.3]
+    # Lockstep: a robot that misses this many command deadlines in a row is declared lost: the
+    # world stops it and steps on without waiting for it; its next command re-admits it.
+    lost_after_misses: int = 2  # >= 1
+    # What an orphan (a follower whose leader is lost) does: "hold" (stop) or "heal" (follow its
+    # lost leader's own leader at the lost robot's set point until the leader is back).
+    orphan_policy: Literal["hold", "heal"] = "hold"
+    # Separation guard: a follower stops closing in when rho_hat - sigmas * sd(rho_hat) < control.rho_min_m.
+    rho_sigmas: float = 2.0  # >= 0
+
+
+@dataclass(frozen=True, slots=True)
 class ExpectSpec:
     """What a run of this scenario must show to pass its verdict (deploy/verdict.py, docs/verdict.md).
 
@@ -217,6 +242,7 @@ class Scenario:
     ukf: UKFParams = field(default_factory=UKFParams)
     control: ControlParams = field(default_factory=ControlParams)
     bus: BusSpec = field(default_factory=BusSpec)
+    failsafe: FailsafeSpec = field(default_factory=FailsafeSpec)
     expect: ExpectSpec = field(default_factory=ExpectSpec)
 
     # ---- derived views -------------------------------------------------------------------------
@@ -418,6 +444,15 @@ def _validate(s: Scenario) -> Scenario:
         raise bad("control.v_max_mps must be >= control.v_min_mps")
     need(ct.w_max_radps > 0, "control.w_max_radps", ct.w_max_radps, "> 0")
     need(ct.rho_min_m >= 0, "control.rho_min_m", ct.rho_min_m, ">= 0")
+    # ---- failsafes
+    fs = s.failsafe
+    need(0 < fs.leader_timeout_s <= 0.5, "failsafe.leader_timeout_s", fs.leader_timeout_s, "(0, 0.5] s")
+    need(0 < fs.world_timeout_s <= 0.5, "failsafe.world_timeout_s", fs.world_timeout_s, "(0, 0.5] s")
+    need(0 < fs.command_timeout_s <= 0.3, "failsafe.command_timeout_s", fs.command_timeout_s, "(0, 0.3] s")
+    need(fs.lost_after_misses >= 1, "failsafe.lost_after_misses", fs.lost_after_misses, ">= 1")
+    need(fs.orphan_policy in ("hold", "heal"), "failsafe.orphan_policy", fs.orphan_policy, "'hold' or 'heal'")
+    need(fs.rho_sigmas >= 0, "failsafe.rho_sigmas", fs.rho_sigmas, ">= 0")
+
     # ---- expect (the verdict's limits)
     ex = s.expect
     need(ex.settle_s >= 0, "expect.settle_s", ex.settle_s, ">= 0")
