@@ -98,10 +98,12 @@ class FormationController:
             )
         self.side = 1.0 if cd > 0 else -1.0
 
-    def terms(self, s: FloatArray, u1: tuple[float, float]) -> ControlTerms:
+    def terms(self, s: FloatArray, u1: tuple[float, float], rho_margin_m: float = 0.0) -> ControlTerms:
         """Evaluate the law at estimate s = [rho, phi, alpha] (3,) with leader input u1 = (v1, w1).
 
-        s and u1 may be arrays or tuples of floats (the follower core passes tuples)."""
+        s and u1 may be arrays or tuples of floats (the follower core passes tuples).
+        ``rho_margin_m``: the range estimate's uncertainty (k standard deviations); the collision
+        guard acts when rho - rho_margin_m < rho_min_m, not on the mean alone."""
         # (np.shape would cost more than the law itself; tuples of the right length skip it)
         if not (type(s) is tuple and len(s) == 3) and np.shape(s) != (3,):
             raise ValueError(f"s must have shape (3,), got {np.shape(s)}")
@@ -125,7 +127,7 @@ class FormationController:
         v = min(max(v_unsat, p.v_min_mps), p.v_max_mps)
         sat = v != v_unsat
         hold = False
-        if rho < p.rho_min_m and cphi > 0.0 and v > 0.0:
+        if rho - rho_margin_m < p.rho_min_m and cphi > 0.0 and v > 0.0:
             v = max(0.0, p.v_min_mps)  # stop (or the slowest allowed forward speed)
             hold = True
         w_raw = (v * sphi - v1 * sd) / rho - c2
@@ -134,7 +136,7 @@ class FormationController:
         return ControlTerms(v_mps=v, w_radps=w, c=(c1, c2), v_unsat_mps=v_unsat, singular=singular,
                             saturated=sat, collision_hold=hold)
 
-    def command(self, s: FloatArray, u1: tuple[float, float]) -> tuple[float, float]:
+    def command(self, s: FloatArray, u1: tuple[float, float], rho_margin_m: float = 0.0) -> tuple[float, float]:
         """(v2, w2) in (m/s, rad/s) for estimate s (3,) and leader input u1 = (v1, w1)."""
-        t = self.terms(s, u1)
+        t = self.terms(s, u1, rho_margin_m)
         return t.v_mps, t.w_radps

@@ -3,12 +3,14 @@
 Used unchanged by the in-process run (deploy/sim.py) and by the follower process's shell. Step k:
 
     leader_cmd = leader's command of step k-1 (its broadcast, one tick late; (0, 0) at k = 0)
-    k == 0:  s^ = [rho0_guess, phi_meas, alpha_meas], P = diag(ukf.p0)   (phi, alpha from the
-             first measurement; if it is not valid, phi_des and 0 stand in)
-    k > 0:   UKF predict from k-1 to k with u1 = leader_cmd, u2 = own command of k-1, over dt
-             (a gap of n steps is n predictions with the same held inputs)
+    first step (0, or the step a restarted robot joins at), or after restart():
+             s^ = [rho_guess, phi_meas, alpha_meas], P = diag(ukf.p0)   (phi, alpha from the
+             measurement; if it is not valid, phi_des and 0 stand in; rho_guess is the scenario's
+             rho0_guess, or the last estimate before restart())
+    later:   UKF predict from the previous step to k with u1 = leader_cmd, u2 = own command of
+             the previous step, over dt (a gap of n steps is n predictions with the same inputs)
     if valid: UKF update with (phi, alpha)
-    command(k) = controller(s^, U1 = leader_cmd, rho_des, phi_des)
+    command(k) = controller(s^, P, U1 = leader_cmd, rho_des, phi_des), or (0, 0) when told to hold
 
 The leader's command of step k is not known at step k; the one of k-1 stands in (the profile is
 piecewise constant, so this is exact except on the step where the leader's input changes).
@@ -60,23 +62,37 @@ class FollowerCore:
         self.ukf: RelativeUKF | None = None
         self._last_step: int | None = None
         self._last_cmd: tuple[float, float] = (0.0, 0.0)
+        self._rho_guess = spec.rho0_guess_m
+        self.rho_sigmas = scenario.failsafe.rho_sigmas
+
+    def restart(self) -> None:
+        """Start the filter again at the next step from that step's measurement (after a gap too
+        long to predict across); the last range estimate is the new range guess."""
+        if self.ukf is not None:
+            self._rho_guess = max(float(self.ukf.x_tuple[0]), self.scenario.control.rho_min_m)
+        self.ukf = None
+
+    def hold(self) -> None:
+        """The robot was stopped (v = w = 0) outside :meth:`step`: predict with that from now on."""
+        self._last_cmd = (0.0, 0.0)
 
     def step(self, step: int, phi_rad: float, alpha_rad: float, valid: bool,
-             leader_cmd: tuple[float, float]) -> FollowerOutput:
+             leader_cmd: tuple[float, float], hold: bool = False) -> FollowerOutput:
         """Advance to step `step` with the measurement (phi_rad, alpha_rad, valid) of that step and
-        the leader's command of step-1; returns this step's command and estimate."""
+        the leader's command of step-1; returns this step's command and estimate. ``hold``: the
+        command is (0, 0) whatever the controller says (a failsafe), and the filter knows it."""
         if not (type(leader_cmd) is tuple and len(leader_cmd) == 2) and np.shape(leader_cmd) != (2,):
             raise ValueError(f"leader_cmd must have shape (2,) (v_mps, w_radps), got {np.shape(leader_cmd)}")
         u1 = (float(leader_cmd[0]), float(leader_cmd[1]))
         meas_ok = bool(valid) and math.isfinite(phi_rad) and math.isfinite(alpha_rad)
+        if step < 0:
+            raise ValueError(f"steps are >= 0, got {step}")
         if step == 0 or self.ukf is None:
-            if step != 0:
-                raise ValueError(f"the first step must be 0, got {step}")
             phi0 = phi_rad if meas_ok else self.spec.phi_des_rad
             alpha0 = alpha_rad if meas_ok else 0.0
             p = self.scenario.ukf
-            self.ukf = RelativeUKF(p, np.array([self.spec.rho0_guess_m, phi0, alpha0]),
-                                   np.diag(p.p0), model=self.model)
+            rho0 = self.spec.rho0_guess_m if step == 0 else self._rho_guess
+            self.ukf = RelativeUKF(p, np.array([rho0, phi0, alpha0]), np.diag(p.p0), model=self.model)
             self._last_cmd = (0.0, 0.0)
         else:
             assert self._last_step is not None
@@ -88,7 +104,13 @@ class FollowerCore:
         if meas_ok:
             self.ukf.update((float(phi_rad), float(alpha_rad)))
         s = self.ukf.x_tuple  # floats: no array round trip on the hot path
-        cmd = self.controller.command(s, u1)
+        P = self.ukf.P_tuple
+        cmd = (0.0, 0.0) if hold else self.controller.command(s, u1, self._rho_sd(P))
         self._last_cmd = cmd
         self._last_step = step
-        return FollowerOutput(command=cmd, s=np.array(s), P=np.array(self.ukf.P_tuple).reshape(3, 3))
+        return FollowerOutput(command=cmd, s=np.array(s), P=np.array(P).reshape(3, 3))
+
+    def _rho_sd(self, P: tuple[float, ...]) -> float:
+        """The separation guard's margin: failsafe.rho_sigmas standard deviations of rho_hat."""
+        var = P[0]
+        return self.rho_sigmas * math.sqrt(var) if var > 0.0 else 0.0

@@ -146,6 +146,10 @@ class LeaderCore:
         c0, c1 = self.scenario.leader_input(step * self.dt_s)
         return (float(c0), float(c1))
 
+    def hold(self) -> None:
+        """The robot was stopped (v = w = 0) outside :meth:`step`: predict with that next."""
+        self._last_command = (0.0, 0.0)
+
     def step(self, step: int, bearings: Sequence[tuple[int, float, bool]]) -> LeaderOutput:
         """Run step k: predict (k > 0) with the previous own command, update, command, index."""
         if step != self._next_step:

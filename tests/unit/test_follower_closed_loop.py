@@ -211,8 +211,8 @@ def test_core_rejects_bad_input():
     with pytest.raises(ValueError, match="not a follower"):
         FollowerCore(sc, 1)
     core = FollowerCore(sc, 3)
-    with pytest.raises(ValueError, match="first step must be 0"):
-        core.step(5, 0.0, 0.0, True, (0.0, 0.0))
+    with pytest.raises(ValueError, match="steps are >= 0"):
+        core.step(-1, 0.0, 0.0, True, (0.0, 0.0))
     core.step(0, 0.0, 0.0, True, (0.0, 0.0))
     with pytest.raises(ValueError, match=r"leader_cmd must have shape \(2,\)"):
         core.step(1, 0.0, 0.0, True, (0.0,))
@@ -220,6 +220,53 @@ def test_core_rejects_bad_input():
     with pytest.raises(ValueError, match="steps must increase"):
         core.step(1, 0.0, 0.0, True, (0.0, 0.0))
     assert core.step(0, 0.1, 0.0, True, (0.0, 0.0)).s[1] == pytest.approx(0.1, abs=1e-6)  # 0 restarts
+
+
+def test_a_joining_core_starts_from_the_step_it_joins_at():
+    """A restarted follower joins at the current step: the filter starts there from that step's
+    measurement (no prediction from step 0), and restart() keeps the last range as the guess."""
+    sc = load("paper_2lm")
+    spec = sc.robot(3)
+    core = FollowerCore(sc, 3)
+    o = core.step(700, 0.4, 0.1, True, (0.4, 0.0))
+    assert o.s[0] == pytest.approx(spec.rho0_guess_m, abs=0.05) and o.s[1] == pytest.approx(0.4, abs=0.05)
+    assert np.all(np.diag(o.P) <= np.array(sc.ukf.p0) + 1e-12)  # started, not predicted for 700 steps
+    for k in range(701, 720):
+        o = core.step(k, 0.4, 0.1, True, (0.4, 0.0))
+    rho = float(o.s[0])
+    core.restart()
+    o2 = core.step(900, -0.3, 0.0, True, (0.4, 0.0))
+    assert o2.s[0] == pytest.approx(max(rho, sc.control.rho_min_m), abs=0.05)
+    assert o2.s[1] == pytest.approx(-0.3, abs=0.05)
+
+
+def test_hold_commands_zero_and_the_filter_predicts_with_it():
+    sc = load("paper_2lm")
+    core = FollowerCore(sc, 2)
+    core.step(0, 0.5, 0.0, True, (0.0, 0.0))
+    o = core.step(1, 0.5, 0.0, True, (0.4, 0.3), hold=True)
+    assert o.command == (0.0, 0.0)
+    ref = FollowerCore(sc, 2)
+    ref.step(0, 0.5, 0.0, True, (0.0, 0.0))
+    moving = ref.step(1, 0.5, 0.0, True, (0.4, 0.3))
+    assert moving.command != (0.0, 0.0)
+    # the next prediction uses the held (0, 0), not what the controller would have said
+    a = core.step(2, float("nan"), float("nan"), False, (0.4, 0.3))
+    b = ref.step(2, float("nan"), float("nan"), False, (0.4, 0.3))
+    assert not np.allclose(a.s, b.s)
+
+
+def test_separation_guard_uses_the_range_uncertainty():
+    """Below rho_min + k sigma the follower stops closing in; with sigma 0 only the mean counts."""
+    import dataclasses
+    from agents.control.feedback_linearization import FormationController
+    sc = load("paper_2lm")
+    c = FormationController(sc.control, 0.16, 0.0)
+    s = (sc.control.rho_min_m + 0.05, 0.0, 0.0)  # leader straight ahead, just outside rho_min
+    assert c.command(s, (0.0, 0.0))[0] > 0.0  # farther than its set point of 0.16 m: closes in...
+    assert c.command(s, (0.0, 0.0), rho_margin_m=0.1)[0] == 0.0  # ...unless rho - margin < rho_min
+    core = FollowerCore(sc.replace(failsafe=dataclasses.replace(sc.failsafe, rho_sigmas=3.0)), 2)
+    assert core._rho_sd((0.01, 0, 0, 0, 0, 0, 0, 0, 0)) == pytest.approx(0.3)
 
 
 if __name__ == "__main__":
