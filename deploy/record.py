@@ -334,8 +334,9 @@ def _run(args: argparse.Namespace) -> int:
 
                 threading.Thread(target=fetch, name="scenario fetch", daemon=True).start()
             pub_status = bus.publisher(keys.status(swarm, keys.RECORDER_ID), block=False)
-            bus.start_heartbeat(keys.heartbeat(swarm, keys.RECORDER_ID), lambda: Heartbeat.ground(onboard=True))
+            hb = bus.start_heartbeat(keys.heartbeat(swarm, keys.RECORDER_ID), lambda: Heartbeat.ground(onboard=True))
             bus.alive(keys.alive(swarm, keys.RECORDER_ID))  # only now: every subscription is up
+            hb.beat()  # the world admits a process on its token and a signed frame
             log.info("recording swarm %s to %s", swarm, out)
             t0 = time.monotonic()
             last_status = 0.0

@@ -37,6 +37,9 @@ log = logging.getLogger(__name__)
 _monotonic = time.monotonic
 _tnew = tuple.__new__  # builds NamedTuples without a Python-level __new__ frame
 
+WARN_REASONS = frozenset({"bad_signature", "unsigned", "wrong_sender"})
+"""Rejects that name a misconfigured or forging sender: logged as WARNINGs (see Bus._log_reject)."""
+
 RAW_RING_FRAMES = 1 << 17
 """Default ring of :meth:`Bus.inbox_raw` (the recorder's), in frames."""
 
@@ -294,11 +297,16 @@ class HeartbeatThread:
 
     def _run(self) -> None:
         while not self._stop.is_set():
-            try:
-                self._pub.put(self._make())
-            except Exception as e:  # session closing, bad message: never kill the process
-                log.debug("heartbeat on %s failed: %s", self._pub.key, e)
+            self.beat()  # a failure (session closing, bad message) never kills the process
             self._stop.wait(self._period)
+
+    def beat(self) -> None:
+        """One heartbeat now (e.g. right after the liveliness token, so that whoever sees the token
+        can verify a signed frame from this process without waiting for the next period)."""
+        try:
+            self._pub.put(self._make())
+        except Exception as e:
+            log.debug("heartbeat on %s failed: %s", self._pub.key, e)
 
     def undeclare(self) -> None:
         self._stop.set()
@@ -321,7 +329,8 @@ class Bus:
         self._stats: dict[str, _LinkStats] = {}
         self._stats_lock = threading.Lock()
         self._closeables: list[Any] = []  # everything with undeclare() or close(), closed in reverse
-        self._last_log: dict[tuple[str, str], float] = {}
+        self._last_log: dict[tuple, float] = {}
+        self._warn_counts: dict[tuple, int] = {}
         self._closed = False
 
     @classmethod
@@ -343,8 +352,22 @@ class Bus:
                 st = self._stats[key] = _LinkStats()
             return st
 
-    def _rate_limited_debug(self, key: str, reason: str, text: str) -> None:
+    def _log_reject(self, key: str, sender: int, reason: str, text: str) -> None:
+        """A rejected frame: a WARNING for what a misconfigured or hostile sender causes (bad
+        signature, unsigned, wrong sender), at once and then at most every 5 s per sender and
+        reason with the count since; DEBUG at most once a second per key and reason for the rest
+        (garbage, loss-related and replay rejects)."""
         now = time.monotonic()
+        if reason in WARN_REASONS:
+            k: tuple = (sender, reason)
+            n = self._warn_counts.get(k, 0) + 1
+            self._warn_counts[k] = n
+            if now - self._last_log.get(k, -1e9) >= 5.0:
+                self._last_log[k] = now
+                self._warn_counts[k] = 0
+                log.warning("rejecting frames from sysid %d: %s (%d since the last warning; e.g. %s)",
+                            sender, reason, n, text)
+            return
         k = (key, reason)
         if now - self._last_log.get(k, -1e9) >= 1.0:
             self._last_log[k] = now
@@ -427,7 +450,7 @@ class Bus:
                     stats.rejected[e.reason] = stats.rejected.get(e.reason, 0) + 1
                     per = stats.by_sender.setdefault(sender, {})
                     per[e.reason] = per.get(e.reason, 0) + 1
-                self._rate_limited_debug(key, e.reason, f"{e} (key {k}, {len(data)} bytes)")
+                self._log_reject(key, sender, e.reason, f"{e} (key {k}, {len(data)} bytes)")
                 return None
             with stats.lock:
                 stats.rx += 1
