@@ -32,7 +32,7 @@ def _is_core(path: Path) -> bool:
     return (
         rel.startswith("agents/estimation/")
         or rel.startswith("agents/control/")
-        or rel in {"world/kinematics.py", "world/sensing.py", "world/core.py",
+        or rel in {"world/kinematics.py", "world/sensing.py", "world/core.py", "world/watchdog.py",
                    "agents/leader/core.py", "agents/follower/core.py"}
     )
 

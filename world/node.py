@@ -58,6 +58,7 @@ from protocol.messages import (
 from protocol.scenario import Scenario, ScenarioError, to_msgpack
 from protocol.signing import unix_ns_from_10us
 from world.core import WorldCore
+from world.watchdog import Watchdog
 
 log = logging.getLogger("world")
 
@@ -134,6 +135,14 @@ class WorldNode:
         bus.serve_bytes(keys.scenario(s), lambda: self.payload)
         self.cmd_sub = bus.inbox(keys.all_of_topic(s, keys.TOPIC_CMD), maxlen=4096, types=(UnicycleCommand,))
         self.alive_sub = bus.watch_alive(keys.all_alive(s))
+        # a process is admitted on its token AND a correctly signed frame (watchdog.py)
+        self.hb_sub = bus.subscribe(keys.all_of_topic(s, keys.TOPIC_HEARTBEAT), maxlen=256, types=(Heartbeat,))
+        fs = sc.failsafe
+        self.watch = Watchdog(tuple(self.robot_ids), fs.lost_after_misses,
+                              max(1, math.ceil(fs.command_timeout_s / sc.clock.dt_s - 1e-9)))
+        self.step_k = -1  # the step being collected (for the log)
+        self.stalls = 0
+        self.failsafe_events: list[dict] = []
         # tick and truth only when someone listens (a recorder, a leader without landmarks, a test):
         # the robots' clock is their own sensing. Always when a recorder is expected (--wait-for
         # 251, as the launcher says): Zenoh's matching status can lag its first frames.
@@ -147,7 +156,6 @@ class WorldNode:
         self.pub_bearing = {r.id: bus.publisher(keys.bearing(s, r.id), express=False) for r in sc.robots if r.role == "leader"}
         self.pub_relobs = {r.id: bus.publisher(keys.relobs(s, r.id), express=False) for r in sc.followers}
         self.pub_status = bus.publisher(keys.status(s, keys.WORLD_ID))
-        self.alive: set[int] = set()
         self.mode = FormationMode.WAITING
         self.held: dict[int, tuple[float, float]] = {r: (0.0, 0.0) for r in self.robot_ids}
         self.cmd_step: dict[int, int] = {r: -1 for r in self.robot_ids}
@@ -170,32 +178,52 @@ class WorldNode:
     def _heartbeat(self) -> Heartbeat:
         return Heartbeat.ground(onboard=True)
 
-    # ---- liveliness ----------------------------------------------------------------------------
+    # ---- liveliness and admission (world/watchdog.py) ------------------------------------------
+    @property
+    def alive(self) -> set[int]:
+        """The admitted processes: token up and a correctly signed frame seen."""
+        return self.watch.admitted
+
+    def _events(self, events) -> None:
+        for ev in events:
+            name = keys.role_name(ev.sysid)
+            self.failsafe_events.append({"kind": ev.kind, "sysid": ev.sysid, "step": ev.step, "detail": ev.detail})
+            if ev.kind == "admitted":
+                log.info("sees %s alive (now: %s)", name, keys.role_names(self.alive))
+            elif ev.kind == "back":
+                log.warning("failsafe cleared: %s is back at step %d: %s", name, ev.step, ev.detail)
+            else:
+                what = {"gone": "is gone", "lost": "is lost", "stopped": "is stopped"}[ev.kind]
+                log.warning("failsafe: %s %s at step %d (%s): v = w = 0%s", name, what, ev.step, ev.detail,
+                            "" if ev.kind == "gone" else ", not waited for" if self.sc.clock.mode == "lockstep" else "")
+            if ev.kind in ("gone", "lost", "stopped") and ev.sysid in self.held:
+                self.held[ev.sysid] = (0.0, 0.0)  # a robot without a working controller stops
+
     def _poll_alive(self) -> None:
-        if not self.alive_sub.ready():  # polled on every wake-up of the step loop
-            return
-        for ev in self.alive_sub.drain():
-            if ev.sysid is None:
-                continue
-            if ev.alive and ev.sysid not in self.alive:
-                self.alive.add(ev.sysid)
-                log.info("sees %s alive (now: %s)", keys.role_name(ev.sysid), keys.role_names(self.alive))
-            elif not ev.alive and ev.sysid in self.alive:
-                self.alive.discard(ev.sysid)
-                log.warning("%s is gone (now: %s)", keys.role_name(ev.sysid), keys.role_names(self.alive))
-                if ev.sysid in self.held:
-                    self.held[ev.sysid] = (0.0, 0.0)  # failsafe: a robot without a controller stops
+        # polled on every wake-up of the step loop: skip the locks when nothing happened
+        if self.alive_sub.ready():
+            for ev in self.alive_sub.drain():
+                if ev.sysid is not None:
+                    self._events(self.watch.token(ev.sysid, ev.alive, self.step_k))
+        if self.hb_sub.ready():
+            for rx in self.hb_sub.drain():
+                self._events(self.watch.verify(rx.header.sysid, self.step_k))
 
     def wait_for_everyone(self) -> None:
         need = set(self.robot_ids) | set(self.wait_for)
         deadline = time.monotonic() + self.start_timeout_s
         last_log = 0.0
+        t0 = time.monotonic()
         while True:
             self._poll_alive()
             missing = need - self.alive
             if not missing:
                 return
             now = time.monotonic()
+            unverified = self.watch.unverified() & missing
+            if unverified and now - t0 > 2.0 and now - last_log > 5.0:
+                log.warning("%s alive but no correctly signed frame from it yet: not admitted (a wrong key, or "
+                            "--no-signing? the rejected frames are logged by sender)", keys.role_names(unverified))
             if now > deadline:
                 die(f"start timeout: {keys.role_names(missing)} never came alive within {self.start_timeout_s:.0f} s",
                     code=4)
@@ -246,6 +274,9 @@ class WorldNode:
                 continue  # older than what we hold
             if not (math.isfinite(c.v_mps) and math.isfinite(c.w_radps)):
                 continue
+            self._events(self.watch.command(rid, c.step, k))
+            if not self.watch.moving(rid):
+                continue  # lost, or not yet admitted: stopped until it is back
             self.held[rid] = (c.v_mps, c.w_radps)
             self.cmd_step[rid] = c.step
             t_tick = self._tick_ns.get(c.step)
@@ -260,7 +291,7 @@ class WorldNode:
         while True:
             self._take_commands(k)
             self._poll_alive()
-            waiting = [r for r in self.robot_ids if r in self.alive and self.cmd_step[r] < k]
+            waiting = [r for r in self.robot_ids if self.watch.awaited(r) and self.cmd_step[r] < k]
             if not waiting:
                 return
             remaining = deadline - time.monotonic()
@@ -268,6 +299,7 @@ class WorldNode:
                 self.missed += len(waiting)
                 log.warning("step %d: no command from %s within %.3f s (holding last)", k, keys.role_names(waiting),
                             self.sc.clock.deadline_s)
+                self._events(self.watch.deadline_missed(waiting, k))
                 return
             # drained above, so each missing command adds one item: sleep until that many arrived
             self.cmd_sub.wait(min(remaining, 0.05), min_items=len(waiting))
@@ -280,7 +312,8 @@ class WorldNode:
             time.sleep(remaining)
         self._take_commands(k)
         self._poll_alive()
-        self.stale += sum(1 for r in self.robot_ids if r in self.alive and self.cmd_step[r] < k)
+        self.stale += sum(1 for r in self.robot_ids if self.watch.moving(r) and self.cmd_step[r] < k)
+        self._events(self.watch.check_age(self.cmd_step, k))
 
     # ---- publishing ----------------------------------------------------------------------------
     def _publish_truth(self, k: int) -> None:
@@ -329,11 +362,21 @@ class WorldNode:
         t_start = time.monotonic()
         last_status = t_start
         dt = sc.clock.dt_s
+        stall_s = max(0.1, 10 * dt)
         for k in range(n):
+            self.step_k = k
             t_tick = t_start + k * dt
             if sc.clock.mode == "realtime":
                 lag = time.monotonic() - t_tick
-                if lag > 0.2 * dt:
+                if lag > stall_s:
+                    # stopped (SIGSTOP, a debugger, a frozen VM): go on from here at the real-time
+                    # pace; running through the missed steps at full speed would replay stale time
+                    self.stalls += 1
+                    log.warning("world stalled %.2f s before step %d: resuming without replaying the missed steps",
+                                lag, k)
+                    t_start += lag
+                    t_tick += lag
+                elif lag > 0.2 * dt:
                     self.late_ticks += 1
             self._pace_recorder(k)
             self._publish_step(k)
@@ -362,7 +405,8 @@ class WorldNode:
             "latency_tick_to_cmd_us": {"p50": p(0.5), "p99": p(0.99), "max": lat[-1] / 1e3 if lat else float("nan"),
                                        "count": len(lat)},
             "recorder_window_steps": self.recorder_window, "recorder_waits": self.recorder_waits,
-            "recorder_wait_s": self.recorder_wait_s,
+            "recorder_wait_s": self.recorder_wait_s, "stalls": self.stalls,
+            "failsafe_events": self.failsafe_events,
             "codec": self.bus.counters()["codec"],
         }
         log.info(

@@ -14,7 +14,7 @@ from protocol import keys
 from protocol.bus import Bus
 from protocol.transport.zenoh_transport import free_tcp_endpoint
 from protocol.mavlink import Codec
-from protocol.messages import AgentStatus, FormationMode
+from protocol.messages import AgentStatus, FormationMode, Heartbeat
 from protocol.scenario import load
 from world.node import WorldNode, default_recorder_window, frames_per_step
 
@@ -35,7 +35,10 @@ def test_the_world_waits_for_a_lagging_recorder_and_not_for_a_gone_one() -> None
         node = WorldNode(sc, world_bus, wait_for=[keys.RECORDER_ID], start_timeout_s=1.0, recorder_window=20)
         pub = rec_bus.publisher(keys.status(s, keys.RECORDER_ID))
         token = rec_bus.alive(keys.alive(s, keys.RECORDER_ID))
-        assert until(lambda: (node._poll_alive(), keys.RECORDER_ID in node.alive)[1])
+        # admitted on its token and a signed frame (a heartbeat)
+        hb = Heartbeat.ground(onboard=True)
+        assert until(lambda: (rec_bus.put(keys.heartbeat(s, keys.RECORDER_ID), hb), node._poll_alive(),
+                              keys.RECORDER_ID in node.alive)[-1])
         assert until(lambda: (pub.put(_status(0)), node._recorder_progress(), node.recorder_step == 0)[-1])
 
         node._pace_recorder(20)  # within the window: no wait
