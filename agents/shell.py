@@ -40,7 +40,7 @@ from protocol.cli import (
     setup_logging,
     signing_key,
 )
-from protocol.messages import AgentStatus, FormationMode, Heartbeat
+from protocol.messages import AgentStatus, FormationMode, Heartbeat, UnicycleCommand
 from protocol.scenario import Scenario
 
 __all__ = ["RobotNode", "agent_parser", "run_agent", "upper6", "role_problem"]
@@ -79,6 +79,10 @@ def agent_parser(prog: str, description: str, epilog: str, id_required: bool) ->
     return p
 
 
+class DuplicateRobot(RuntimeError):
+    """Another live process already has this robot's id."""
+
+
 class RobotNode:
     """Bus plumbing around one robot's core. Subclasses supply :meth:`next_step`, :meth:`step`
     and :attr:`inputs_from`; :meth:`run` is the loop."""
@@ -106,16 +110,22 @@ class RobotNode:
         self.pub_est = bus.publisher(keys.estimate(s, robot_id), express=False, only_if_heard=True)
         self.pub_status = bus.publisher(keys.status(s, robot_id))
         self.mode = FormationMode.WAITING
+        self.realtime = sc.clock.mode == "realtime"
         self.missed = 0
         self.last_step = -1
+        self.last_sensing = time.monotonic()  # when this robot's sensing last arrived
+        self.world_hold = False  # holding because the world went silent (realtime)
         self.seen: set[int] = set()
+        self.gone: set[int] = set()  # seen, then their token vanished (until it is back)
         self.world_gone_since: float | None = None
         self.hb = bus.start_heartbeat(keys.heartbeat(s, robot_id), lambda: Heartbeat.robot(self.mode))
         self._last_status = 0.0
+        self._sent_mode = self.mode  # the mode of the last AGENT_STATUS sent
         self._restart_warned = False
 
     def declare_alive(self) -> None:
         self.token = self.bus.alive(keys.alive(self.swarm, self.id))
+        self.hb.beat()  # the world admits us on the token and a signed frame: give it one now
 
     def await_peers(self, ids: set[int], timeout_s: float = 120.0) -> None:
         """Before declaring our token, wait until the processes we take inputs from directly (a
@@ -159,6 +169,7 @@ class RobotNode:
                 continue
             if ev.alive and ev.sysid not in self.seen:
                 self.seen.add(ev.sysid)
+                self.gone.discard(ev.sysid)
                 self.log.info("sees %s (now: %s)", keys.role_names([ev.sysid]), keys.role_names(self.seen))
                 if ev.sysid == keys.WORLD_ID and self.world_gone_since is not None:
                     self.log.warning("world is back")
@@ -166,6 +177,7 @@ class RobotNode:
                     self.mode = FormationMode.WAITING
             elif not ev.alive and ev.sysid in self.seen:
                 self.seen.discard(ev.sysid)
+                self.gone.add(ev.sysid)
                 self.log.warning("lost %s (now: %s)", keys.role_names([ev.sysid]), keys.role_names(self.seen))
                 if ev.sysid == keys.WORLD_ID:
                     self.world_gone_since = time.monotonic()
@@ -180,42 +192,78 @@ class RobotNode:
         """Wait up to `timeout` s until this robot's sensing of some step has arrived; that step, or None."""
         raise NotImplementedError
 
-    def step(self, k: int, gap: bool) -> None:
-        """Compute and publish step `k` (gap: no fresh inputs, predict only)."""
+    def step(self, k: int, previous: int) -> None:
+        """Compute and publish step `k`; `previous` is the last step computed (-1: none). Steps in
+        between had no inputs: the core predicts across them, nothing is published for them."""
         raise NotImplementedError
+
+    def check_unique(self) -> None:
+        """Refuse to run beside a live process with this robot's id (its token is on the bus).
+        Best effort: two processes that start within one liveliness round trip both pass."""
+        if self.bus.alive_now(keys.alive(self.swarm, self.id), timeout_s=0.5):
+            raise DuplicateRobot(f"robot {self.id} is already running on swarm {self.swarm!r} (its liveliness "
+                                 f"token is on the bus): refusing to start a second process with id {self.id}")
+
+    def hold(self, k: int) -> None:
+        """The failsafe's safe action for this robot: v = w = 0 for step ``k``, and the core told so."""
+        self.pub_cmd.put(UnicycleCommand(k, self.id, 0.0, 0.0))
+        self.core.hold()
+
+    def _world_silent(self, now: float) -> None:
+        """Realtime: no sensing for ``failsafe.world_timeout_s``: hold until it comes back. (In
+        lockstep nothing moves while the world waits, so silence is not a hazard there.)"""
+        if (self.realtime and self.last_step >= 0 and not self.world_hold
+                and now - self.last_sensing > self.sc.failsafe.world_timeout_s):
+            self.world_hold = True
+            self.mode = FormationMode.FAILSAFE
+            self.pub_status.put(self.status())
+            self._sent_mode = self.mode
+            self.log.warning("failsafe: no sensing from the world for %.2f s after step %d: HOLD",
+                             now - self.last_sensing, self.last_step)
+            self.hold(self.last_step)
 
     def run(self) -> int:
         """Loop over steps until the world stops (0) or has been gone too long (3)."""
         step, next_step = self.step, self.next_step
         if self.inputs_from:
             self.await_peers(set(self.inputs_from))
+        self.check_unique()
         self.declare_alive()
         self.log.info("robot %d ready (%s clock, %d steps); waiting for the world",
                       self.id, self.sc.clock.mode, self.sc.n_steps)
         while True:
-            k = next_step(0.2)
+            k = next_step(0.05)
             self._poll_alive()
             if self._world_stopped():
                 self.mode = FormationMode.STOPPED
                 self.pub_status.put(self.status())
                 self.log.info("world stopped at step %d; %s", self.last_step, self._summary())
                 return 0
+            now = time.monotonic()
             if k is None:
-                if self.world_gone_since is not None and time.monotonic() - self.world_gone_since > self.world_timeout_s:
+                if self.world_gone_since is not None and now - self.world_gone_since > self.world_timeout_s:
                     self.log.error("world gone for %.0f s: giving up", self.world_timeout_s)
                     return 3
+                self._world_silent(now)
                 continue
             if not self.fresh(k):
                 continue
-            self.mode = FormationMode.OK
-            for j in range(self.last_step + 1, k):  # skipped steps: predict through them
-                step(j, True)
-            step(k, False)
+            if self.last_step < 0 and k > 0:
+                self.log.warning("joining a running swarm at step %d: the filter starts from this step's "
+                                 "measurements", k)
+            if self.world_hold:
+                self.log.warning("failsafe cleared: sensing again at step %d after %.2f s", k,
+                                 now - self.last_sensing)
+                self.world_hold = False
+            self.last_sensing = now
+            self.mode = FormationMode.OK  # a node's step sets FAILSAFE while a failsafe holds it
+            step(k, self.last_step)
             self.last_step = k
-            now = time.monotonic()
-            if now - self._last_status >= 1.0:
+            # 1 Hz, and at once when the mode changes (a failsafe is seen in the log when it acts)
+            if now - self._last_status >= 1.0 or self.mode != self._sent_mode:
                 self.pub_status.put(self.status())
                 self._last_status = now
+                self._sent_mode = self.mode
 
     def _summary(self) -> str:
         c = self.bus.counters()["codec"]
@@ -238,6 +286,8 @@ def run_agent(args: argparse.Namespace, name: str, node_cls: type[RobotNode]) ->
             if problem:
                 die(problem)
             return node_cls(sc, bus, args.id, log, args.world_timeout).run()
+    except DuplicateRobot as e:
+        die(str(e), code=5)
     except StopRequested as e:
         log.warning("stopped by %s", e)
         return 130

@@ -20,7 +20,7 @@ from agents.follower.core import FollowerCore
 from agents.shell import RobotNode, agent_parser, run_agent, upper6
 from protocol import keys
 from protocol.bus import Bus
-from protocol.messages import RelativeObservation, RelativeStateEstimate, UnicycleCommand
+from protocol.messages import FormationMode, RelativeObservation, RelativeStateEstimate, UnicycleCommand
 from protocol.scenario import Scenario
 
 __all__ = ["FollowerNode", "main"]
@@ -31,7 +31,13 @@ class FollowerNode(RobotNode):
 
     State: ``obs[k]`` the observation of step k; ``lead[k]`` the leader's command of step k
     (v, w); ``newest_lead_step`` / ``newest_lead_cmd`` the newest leader command seen (the
-    zero-order hold in realtime); the core (UKF and controller).
+    zero-order hold in realtime); ``lead_misses`` lockstep deadlines missed in a row;
+    ``orphan`` whether the leader-loss failsafe holds this robot; the core (UKF and controller).
+
+    Leader loss: the leader's token vanished, its newest command is older than
+    ``failsafe.leader_timeout_s``, or (lockstep) it missed ``failsafe.lost_after_misses``
+    deadlines in a row. Then this robot holds (v = w = 0, no spinning), reports FAILSAFE, stops
+    waiting for the leader, and resumes when a fresh command of the leader arrives.
     """
 
     role = "follower"
@@ -52,6 +58,13 @@ class FollowerNode(RobotNode):
         self.newest_lead_cmd = (0.0, 0.0)
         self.lockstep = sc.clock.mode == "lockstep"
         self.wait_s = sc.clock.deadline_s
+        fs = sc.failsafe
+        dt = sc.clock.dt_s
+        self.lead_timeout_steps = max(1, math.ceil(fs.leader_timeout_s / dt - 1e-9))
+        self.restart_after_steps = max(2, math.ceil(fs.world_timeout_s / dt - 1e-9))
+        self.lost_after_misses = fs.lost_after_misses
+        self.lead_misses = 0
+        self.orphan = False
 
     def _take(self) -> None:
         rid, lid = self.id, self.leader_id
@@ -64,6 +77,7 @@ class FollowerNode(RobotNode):
                 self.lead[c.step] = (c.v_mps, c.w_radps)
                 if c.step > self.newest_lead_step:
                     self.newest_lead_step, self.newest_lead_cmd = c.step, (c.v_mps, c.w_radps)
+                    self.lead_misses = 0
 
     def next_step(self, timeout: float) -> int | None:
         """The oldest step whose observation has arrived (waiting up to `timeout`), or None."""
@@ -71,7 +85,10 @@ class FollowerNode(RobotNode):
         if not self.obs:
             self.obs_in.wait(timeout)
             self._take()
-        return min(self.obs) if self.obs else None
+        if not self.obs:
+            return None
+        # lockstep: every step in turn; realtime: the newest (older ones are stale)
+        return min(self.obs) if self.lockstep else max(self.obs)
 
     def _await_leader(self, k: int) -> None:
         """Lockstep: wait up to the deadline for the leader's command of step k - 1."""
@@ -80,21 +97,51 @@ class FollowerNode(RobotNode):
             remaining = deadline - time.monotonic()
             if remaining <= 0:
                 self.missed += 1
-                self.log.warning("step %d: leader %d's command late", k, self.leader_id)
+                self.lead_misses += 1
+                self.log.warning("step %d: leader %d's command late (%d in a row)", k, self.leader_id,
+                                 self.lead_misses)
                 return
             self.lead_in.wait(remaining)
             self._take()
 
-    def step(self, k: int, gap: bool) -> None:
+    def leader_lost(self, k: int) -> str | None:
+        """Why the leader counts as lost at step ``k`` (None: it is not)."""
+        if k == 0:
+            return None
+        lid = self.leader_id
+        if lid in self.gone:
+            return f"leader {lid}'s liveliness token vanished"
+        if self.lead_misses >= self.lost_after_misses:
+            return f"leader {lid} missed {self.lead_misses} deadlines in a row"
+        age = k - 1 - self.newest_lead_step
+        if age > self.lead_timeout_steps:
+            return f"leader {lid}'s newest command is {age} steps old"
+        return None
+
+    def step(self, k: int, previous: int) -> None:
         self._take()
-        if not gap and self.lockstep and k > 0 and (k - 1) not in self.lead:
+        lost = self.leader_lost(k)
+        if not lost and self.lockstep and k > 0 and (k - 1) not in self.lead:
             self._await_leader(k)
-        u1 = (0.0, 0.0) if k == 0 else self.lead.get(k - 1, self.newest_lead_cmd)
-        o = None if gap else self.obs.get(k)
+            lost = self.leader_lost(k)
+        if lost and not self.orphan:
+            self.log.warning("failsafe: %s at step %d: HOLD", lost, k)
+        elif not lost and self.orphan:
+            self.log.warning("failsafe cleared: leader %d's commands again at step %d: resuming", self.leader_id, k)
+        self.orphan = lost is not None
+        if self.orphan:
+            self.mode = FormationMode.FAILSAFE
+        if previous >= 0 and k - previous > self.restart_after_steps:
+            self.log.warning("no input for %d steps (%d -> %d): the filter starts again from this step", k - previous,
+                             previous, k)
+            self.core.restart()
+        # the leader's command of k - 1 (held: the newest; lost: stopped, as the world stops it)
+        u1 = (0.0, 0.0) if k == 0 or self.orphan else self.lead.get(k - 1, self.newest_lead_cmd)
+        o = self.obs.get(k)
         if o is None:
-            out = self.core.step(k, float("nan"), float("nan"), False, u1)
+            out = self.core.step(k, float("nan"), float("nan"), False, u1, hold=self.orphan)
         else:
-            out = self.core.step(k, o.phi_rad, o.alpha_rad, bool(o.valid), u1)
+            out = self.core.step(k, o.phi_rad, o.alpha_rad, bool(o.valid), u1, hold=self.orphan)
         for old in [j for j in self.obs if j <= k]:
             del self.obs[old]
         for old in [j for j in self.lead if j < k - 1]:

@@ -73,11 +73,16 @@ class LeaderNode(RobotNode):
             have = max((len(v) for v in self.pending.values()), default=0)
             self.sensing.wait(timeout, min_items=max(1, self.n_lm - have))
             self._take()
-        return min(self.complete) if self.complete else None
+        if not self.complete:
+            return None
+        # lockstep: every step in turn; realtime: the newest (older ones are stale)
+        return max(self.complete) if self.realtime else min(self.complete)
 
-    def step(self, k: int, gap: bool) -> None:
+    def step(self, k: int, previous: int) -> None:
         rid, core = self.id, self.core
-        readings = [] if gap else sorted(self.pending.get(k, {}).values())
+        for j in range(previous + 1, k):  # steps without a complete set of bearings: predict only
+            core.step(j, [])
+        readings = sorted(self.pending.get(k, {}).values())
         for old in [j for j in self.pending if j <= k]:
             del self.pending[old]
         self.complete[:] = [j for j in self.complete if j > k]
