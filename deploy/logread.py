@@ -176,25 +176,20 @@ def run_from_log(log: LogData, scenario: Scenario | None = None) -> RunResult:
     n_full = sc.n_steps
     last = max(k for k, _ in truth)
     n = n_full if last >= n_full else last  # a cut log: the last step with a truth is the final state
-    K = len(sc.landmarks)
     lead_id = sc.leader_robot.id
     fids = tuple(chain_order(sc))
-    F = len(fids)
-    nan = np.nan
-    poses = np.full((n + 1, len(ids), 3), nan)
+    res = RunResult.allocate(sc, ids, fids, n)
+    poses, commands, lbear = res.poses, res.commands, res.leader_bearings
+    lmean, lcov, neff, osv = res.leader_mean, res.leader_cov, res.leader_n_eff, res.leader_obs_sv
+    fs, fP, ftrue, fmeas = res.follower_s, res.follower_P, res.follower_true, res.follower_meas
     for (k, rid), p in truth.items():
         if k <= n:
             poses[k, col[rid]] = p
-    commands = np.full((n, len(ids), 2), nan)
     for rid in ids:
         for f in log.frames.get(keys.cmd(s, rid), ()):
             c = f.msg
             if isinstance(c, m.UnicycleCommand) and c.target_system == rid and f.header.sysid == rid and 0 <= c.step < n:
                 commands[c.step, col[rid]] = (c.v_mps, c.w_radps)
-    lmean = np.full((n, 3), nan)
-    lcov = np.full((n, 3, 3), nan)
-    neff = np.full(n, nan)
-    osv = np.full(n, nan)
     for f in log.frames.get(keys.estimate(s, lead_id), ()):
         e = f.msg
         if isinstance(e, m.PoseEstimate) and 0 <= e.step < n:
@@ -202,16 +197,11 @@ def run_from_log(log: LogData, scenario: Scenario | None = None) -> RunResult:
             lcov[e.step] = _cov3(e.covariance)
             neff[e.step] = e.n_eff
             osv[e.step] = e.observability_sv
-    lbear = np.full((n, K), nan)
     lm_col = {lm.id: j for j, lm in enumerate(sorted(sc.landmarks, key=lambda l: l.id))}
     for f in log.frames.get(keys.bearing(s, lead_id), ()):
         b = f.msg
         if isinstance(b, m.LandmarkBearing) and 0 <= b.step < n and b.landmark_id in lm_col and b.valid:
             lbear[b.step, lm_col[b.landmark_id]] = b.bearing_rad
-    fs = np.full((n, F, 3), nan)
-    fP = np.full((n, F, 3, 3), nan)
-    fmeas = np.full((n, F, 2), nan)
-    ftrue = np.full((n, F, 3), nan)
     for j, fid in enumerate(fids):
         for f in log.frames.get(keys.estimate(s, fid), ()):
             e = f.msg
@@ -227,24 +217,7 @@ def run_from_log(log: LogData, scenario: Scenario | None = None) -> RunResult:
             pf, pl = poses[k, col[fid]], poses[k, col[lid]]
             if np.all(np.isfinite(pf)) and np.all(np.isfinite(pl)):
                 ftrue[k, j] = relative_observation(pf, pl)
-    return RunResult(
-        scenario=sc,
-        t_s=np.arange(n) * sc.clock.dt_s,
-        ids=ids,
-        poses=poses,
-        commands=commands,
-        leader_mean=lmean,
-        leader_cov=lcov,
-        leader_n_eff=neff,
-        leader_obs_sv=osv,
-        leader_bearings=lbear,
-        follower_ids=fids,
-        follower_s=fs,
-        follower_P=fP,
-        follower_true=ftrue,
-        follower_meas=fmeas,
-        filter_time_s=float("nan"),
-    )
+    return res
 
 
 def load_run(path: str | Path) -> RunResult:

@@ -52,6 +52,19 @@ class RunResult:
     follower_meas: FloatArray  # (n, F, 2) measured [phi, alpha]
     filter_time_s: float  # CPU time spent in the leader filter over the run
 
+    @classmethod
+    def allocate(cls, scenario: Scenario, ids: tuple[int, ...], follower_ids: tuple[int, ...], n: int) -> "RunResult":
+        """A result of ``n`` steps whose arrays are all NaN, for a runner or a log reader to fill."""
+        nan, R, F, K = np.nan, len(ids), len(follower_ids), len(scenario.landmarks)
+        return cls(
+            scenario=scenario, t_s=np.arange(n) * scenario.clock.dt_s, ids=ids,
+            poses=np.full((n + 1, R, 3), nan), commands=np.full((n, R, 2), nan),
+            leader_mean=np.full((n, 3), nan), leader_cov=np.full((n, 3, 3), nan), leader_n_eff=np.full(n, nan),
+            leader_obs_sv=np.full(n, nan), leader_bearings=np.full((n, K), nan), follower_ids=follower_ids,
+            follower_s=np.full((n, F, 3), nan), follower_P=np.full((n, F, 3, 3), nan),
+            follower_true=np.full((n, F, 3), nan), follower_meas=np.full((n, F, 2), nan), filter_time_s=nan,
+        )
+
     def true_bearings(self) -> FloatArray:
         """(n, K) noise-free landmark bearings of the true leader pose."""
         lm = np.array([[l.x_m, l.y_m] for l in sorted(self.scenario.landmarks, key=lambda l: l.id)])
@@ -91,20 +104,11 @@ def run_in_process(
     leader = LeaderCore(scenario, lead_id, scenario.rng("agent", lead_id))
     fids = tuple(chain_order(scenario))
     followers = {fid: FollowerCore(scenario, fid) for fid in fids}
-    K = len(scenario.landmarks)
-    F = len(fids)
 
-    poses = np.empty((n + 1, len(ids), 3))
-    commands = np.empty((n, len(ids), 2))
-    lmean = np.empty((n, 3))
-    lcov = np.empty((n, 3, 3))
-    neff = np.empty(n)
-    osv = np.empty(n)
-    lbear = np.full((n, K), np.nan)
-    fs = np.empty((n, F, 3))
-    fP = np.empty((n, F, 3, 3))
-    ftrue = np.empty((n, F, 3))
-    fmeas = np.empty((n, F, 2))
+    res = RunResult.allocate(scenario, ids, fids, n)
+    poses, commands, lbear = res.poses, res.commands, res.leader_bearings
+    lmean, lcov, neff, osv = res.leader_mean, res.leader_cov, res.leader_n_eff, res.leader_obs_sv
+    fs, fP, ftrue, fmeas = res.follower_s, res.follower_P, res.follower_true, res.follower_meas
     prev = {rid: (0.0, 0.0) for rid in ids}
     filter_time = 0.0
 
@@ -134,21 +138,5 @@ def run_in_process(
         if progress is not None:
             progress(1)
     poses[n] = world.poses
-    return RunResult(
-        scenario=scenario,
-        t_s=np.arange(n) * scenario.clock.dt_s,
-        ids=ids,
-        poses=poses,
-        commands=commands,
-        leader_mean=lmean,
-        leader_cov=lcov,
-        leader_n_eff=neff,
-        leader_obs_sv=osv,
-        leader_bearings=lbear,
-        follower_ids=fids,
-        follower_s=fs,
-        follower_P=fP,
-        follower_true=ftrue,
-        follower_meas=fmeas,
-        filter_time_s=filter_time,
-    )
+    res.filter_time_s = filter_time
+    return res
