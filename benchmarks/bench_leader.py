@@ -36,8 +36,7 @@ import numpy as np
 from filterpy.monte_carlo import systematic_resample as fp_systematic
 
 from agents.estimation import leader_model as lmod
-from agents.estimation.ekf import BearingEIF, BearingEKF
-from agents.estimation.particle_filter import BearingParticleFilter
+from agents.estimation.registry import make_leader_filter
 from agents.estimation.resampling import systematic_indices
 from agents.leader.core import LeaderCore
 from deploy.experiments_leader import PAPER_TABLES, leader_accuracy_mc, table_runtime_and_errors
@@ -115,11 +114,16 @@ def _median_step_us(make, steps: int, reps: int, dt: float = 0.01) -> float:
     return statistics.median(_step_us(make(r), zs, dt) for r in range(reps))
 
 
+def _pf_today(params, landmarks_xy, rng, *, n_particles=None, **options):
+    """Today's PF from the filter registry, called like BearingParticleFilter (as the baseline is)."""
+    return make_leader_filter("pf", params, landmarks_xy, rng, n_particles=n_particles, pf_options=options)
+
+
 def bench_pf(reps: int, baseline: str | None = None) -> dict:
     """Every variant is timed once per repetition, interleaved, so load from other work hits all alike.
     With `baseline`, the default (gaussian_sum) PF as of that git revision is timed in the same loop."""
     sc = load("accuracy_2lm")
-    variants = {name: (BearingParticleFilter, opts) for name, opts in VARIANTS.items()}
+    variants = {name: (_pf_today, opts) for name, opts in VARIANTS.items()}
     if baseline:
         variants[f"gs@{baseline}"[:14]] = (load_baseline(baseline), VARIANTS["gaussian_sum"])
     res: dict = {"_names": list(variants)}
@@ -161,10 +165,10 @@ def bench_resampling(reps: int) -> dict:
 
 def bench_kf(reps: int) -> dict:
     sc = load("table_2lm")
-    return {
-        "ekf": _median_step_us(lambda r: BearingEKF.from_pf_params(sc.pf, LM2), 2000, reps),
-        "eif": _median_step_us(lambda r: BearingEIF.from_pf_params(sc.pf, LM2), 2000, reps),
-    }
+    def make(kind: str):
+        return lambda r: make_leader_filter(kind, sc.pf, LM2, np.random.default_rng(r))
+
+    return {kind: _median_step_us(make(kind), 2000, reps) for kind in ("ekf", "eif")}
 
 
 _EVICT_BYTES = 4 * 1024 * 1024

@@ -19,9 +19,8 @@ from typing import Callable
 import numpy as np
 
 from agents.estimation.bounds import pcrb_averaged, pcrb_trajectory, rmse_bound_theta, rmse_bound_xy
-from agents.estimation.ekf import BearingEIF, BearingEKF
 from agents.estimation.leader_model import bearings_many, wrap
-from agents.estimation.particle_filter import BearingParticleFilter
+from agents.estimation.registry import make_leader_filter
 from agents.leader.core import LeaderCore
 from protocol.scenario import Pose2D, Scenario
 from world.core import WorldCore
@@ -145,16 +144,6 @@ def leader_accuracy_mc(
     return out
 
 
-def _make_filter(kind: str, sc: Scenario, lm_xy: np.ndarray, pf_options: dict | None):
-    if kind == "pf":
-        return BearingParticleFilter(sc.pf, lm_xy, sc.rng("agent", sc.leader_robot.id), **(pf_options or {}))
-    if kind == "eif":
-        return BearingEIF.from_pf_params(sc.pf, lm_xy)
-    if kind == "ekf":
-        return BearingEKF.from_pf_params(sc.pf, lm_xy)
-    raise ValueError(f"unknown filter {kind!r}")
-
-
 def table_runtime_and_errors(
     scenario_table: Scenario,
     n_runs: int,
@@ -198,7 +187,7 @@ def table_runtime_and_errors(
                 us[s] = sc.leader_input(s * sc.clock.dt_s)
                 world.advance({lid: tuple(us[s])})
             for f in filters:
-                flt = _make_filter(f, sc, lm_xy, pf_options)
+                flt = make_leader_filter(f, sc.pf, lm_xy, sc.rng("agent", lid), pf_options=pf_options)
                 est = np.empty((t_n, 3))
                 t0 = time.perf_counter()
                 for s in range(t_n):

@@ -16,14 +16,13 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Literal, Sequence
+from typing import Sequence
 
 import numpy as np
 from numpy.typing import NDArray
 
-from agents.estimation.ekf import BearingEIF, BearingEKF
 from agents.estimation.leader_model import wrap
-from agents.estimation.particle_filter import BearingParticleFilter
+from agents.estimation.registry import LeaderFilterName, make_leader_filter
 from agents.observability import windowed_observability_sv
 from protocol.scenario import Scenario
 
@@ -79,11 +78,12 @@ class LeaderCore:
         scenario: the typed scenario (landmarks, pf params, clock, leader mode/waypoints, control).
         robot_id: the leader's id.
         rng: the filter's generator, normally scenario.rng('agent', robot_id).
-        filter_kind: "pf" (default, the paper's choice), "ekf" or "eif".
+        filter_kind: a name of agents/estimation/registry.py: "pf" (default, the paper's choice),
+            "ekf" or "eif".
         n_particles: overrides scenario.pf.n_particles.
         obs_window: steps in the online observability window (default 0.5 s worth); the index is
             re-evaluated every 0.1 s of steps and held in between.
-        pf_options: keyword options for BearingParticleFilter (proposal, jitter_bandwidth).
+        pf_options: keyword options for BearingParticleFilter (proposal, jitter_bandwidth, ...).
     """
 
     def __init__(
@@ -92,7 +92,7 @@ class LeaderCore:
         robot_id: int,
         rng: np.random.Generator,
         *,
-        filter_kind: Literal["pf", "ekf", "eif"] = "pf",
+        filter_kind: LeaderFilterName = "pf",
         n_particles: int | None = None,
         obs_window: int | None = None,
         pf_options: dict | None = None,
@@ -106,15 +106,8 @@ class LeaderCore:
         self._k = len(self.landmark_ids)
         self.landmarks_xy = np.array([[lm.x_m, lm.y_m] for lm in lms], dtype=np.float64).reshape(-1, 2)
         self.filter_kind = filter_kind
-        if filter_kind == "pf":
-            self.filter = BearingParticleFilter(scenario.pf, self.landmarks_xy, rng, n_particles=n_particles,
-                                                **(pf_options or {}))
-        elif filter_kind == "ekf":
-            self.filter = BearingEKF.from_pf_params(scenario.pf, self.landmarks_xy)
-        elif filter_kind == "eif":
-            self.filter = BearingEIF.from_pf_params(scenario.pf, self.landmarks_xy)
-        else:
-            raise ValueError(f"filter_kind must be 'pf', 'ekf' or 'eif', got {filter_kind!r}")
+        self.filter = make_leader_filter(filter_kind, scenario.pf, self.landmarks_xy, rng, n_particles=n_particles,
+                                         pf_options=pf_options)
         self._last_command: tuple[float, float] = (0.0, 0.0)
         self._last_step: int | None = None
         self._next_step = 0
@@ -130,7 +123,8 @@ class LeaderCore:
         self._obs_sv: float | None = None
         # ring read-out order (oldest first) once the ring is full, per write position
         self._ring_order = [np.roll(np.arange(win), -(s + 1)) for s in range(win)]
-        self._lists_update = filter_kind == "pf"  # the PF takes validated lists (its _update)
+        # a filter with update_lists (the PF) takes the validated Python lists directly
+        self._lists_update = hasattr(self.filter, "update_lists")
 
     @property
     def waypoint_index(self) -> int:

@@ -117,7 +117,7 @@ def test_errors():
     core.step(0, [(1, 0.7, True), (2, -0.4, False)])
     with pytest.raises(ValueError, match="expected step 1, got 3"):
         core.step(3, [])
-    with pytest.raises(ValueError, match="filter_kind"):
+    with pytest.raises(ValueError, match="unknown leader filter 'ukf'; known: 'pf', 'ekf', 'eif'"):
         LeaderCore(sc, 1, sc.rng("agent", 1), filter_kind="ukf")  # type: ignore[arg-type]
     with pytest.raises(ValueError, match=r"\(landmark_id, bearing_rad, valid\)"):
         core.step(1, [(1, 0.1)])  # type: ignore[list-item]
