@@ -24,7 +24,7 @@ def test_every_registered_name_builds_its_filter(name, cls):
     mean, cov = f.estimate()
     assert mean.shape == (3,) and cov.shape == (3, 3)
     if name == "pf":
-        assert f.n == 50
+        assert f.n == 50 and f.proposal.name == "bootstrap"
 
 
 def test_the_registry_lists_exactly_the_leader_filters():

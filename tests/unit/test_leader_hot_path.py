@@ -31,16 +31,16 @@ def _warm_filter(seed: int = 3, steps: int = 30, w: float = 0.2) -> BearingParti
 
 
 def test_kernel2_equals_the_general_kernel_bit_for_bit():
-    """The K = 2 update (_kernel2) runs the general block kernel's arithmetic in the same order."""
+    """The K = 2 update (kernel2) runs the general block kernel's arithmetic in the same order."""
     a = _warm_filter()
     a.predict(0.4, 0.2, 0.01)
     b = copy.deepcopy(a)
     zl = [0.83, -0.47]
-    ll_a = a._kernel2(zl, a.landmarks_xy, a._lm_list).copy()
-    ll_b = b._kernel_update(zl, b.landmarks_xy, b._lm_list).copy()
+    ll_a = a.proposal.kernel2(zl, a.landmarks_xy, a._lm_list).copy()
+    ll_b = b.proposal.kernel_update(zl, b.landmarks_xy, b._lm_list).copy()
     assert np.array_equal(ll_a, ll_b)
     assert np.array_equal(a.particles, b.particles)
-    assert a._p6 == b._p6
+    assert a.proposal.p6 == b.proposal.p6
 
 
 @pytest.mark.parametrize("w", [0.0, 0.3, -0.6])
@@ -49,7 +49,7 @@ def test_predict_turning_the_stored_trig_matches_fresh_sin_cos(w):
     sin/cos passes: the same cloud, kernel covariance and mean to rounding (straight: identical cloud)."""
     a = _warm_filter()
     b = copy.deepcopy(a)
-    b._mean_cache = b._mean_cache[:3] + (None, None)  # no stored sums: the fresh sin/cos path
+    b.particle_set.mean_cache = b.particle_set.mean_cache[:3] + (None, None)  # no stored sums: fresh sin/cos
     a.predict(0.4, w, 0.01)
     b.predict(0.4, w, 0.01)
     if w == 0.0:

@@ -201,7 +201,7 @@ def test_gaussian_sum_blocked_update_equals_one_block(lm):
     the same numbers as one block, with masked bearings too."""
     a = BearingParticleFilter(PARAMS, lm, np.random.default_rng(7))
     b = BearingParticleFilter(PARAMS, lm, np.random.default_rng(7))
-    b._BLOCK = 64  # 300 particles = 4 blocks of 64 + 44
+    b.proposal.block = 64  # 300 particles = 4 blocks of 64 + 44
     g = np.random.default_rng(8)
     for k in range(200):
         if k:
