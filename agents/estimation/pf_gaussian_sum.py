@@ -62,12 +62,11 @@ class GaussianSum(Proposal):
         self.P = np.diag((1.0 - prior_split) * np.asarray(params.init_std, dtype=np.float64) ** 2)
         self._bufs: dict = {}  # work arrays of the general update (see _work)
         self._lmT = np.ascontiguousarray(landmarks_xy.T)[:, :, None]  # (2, K, 1)
-        self._PD = np.empty((3, 3))  # P diag(1, -1, 1) for the update
-        self._plan2_cache = None  # work arrays and views of the K = 2 update (_plan2)
+        self._k2 = None  # the K = 2 kernel (_kernel2_for), made at its first use
 
     def __getstate__(self) -> dict:
         state = self.__dict__.copy()
-        state["_plan2_cache"] = None  # views of the particle store: a copy makes its own
+        state["_k2"] = None  # holds views of the particle store: a copy makes its own
         return state
 
     def predict(self, chord: float, dth: float) -> None:
@@ -146,33 +145,6 @@ class GaussianSum(Proposal):
             }
         return b
 
-    def _plan2(self) -> tuple:
-        """Work arrays for the K = 2 Gaussian-sum update over all N particles at once, and every view
-        of them (and of the particle store, which never moves) that the update uses, made once.
-        Every array the update's ufuncs see is contiguous and of the same shape as the others (or a
-        scalar): numpy then runs its plain loop, not the general broadcasting iterator, which costs
-        several times more per call at this size."""
-        pl = self._plan2_cache
-        if pl is None:
-            n = self.ps.n
-            X = self.ps.X
-            D, T2, r2 = np.empty((2, 2, n)), np.empty((2, 2, n)), np.empty((2, n))  # D = [dx; dy] (2, K, N)
-            H = np.empty((3, 2, n))
-            H[2] = -1.0  # the heading column of every H_ij, never overwritten
-            G = np.empty((3, 2, n))
-            nu, t, Sd, c = np.empty((2, n)), np.empty((2, n)), np.empty((2, n)), np.empty((2, n))
-            s01, det, ll = np.empty(n), np.empty(n), np.empty(n)
-            (l0x, l0y), (l1x, l1y) = self.landmarks_xy.tolist() if self.k == 2 else ((0.0, 0.0), (0.0, 0.0))
-            c0d = [np.array(v) for v in (l0x, l0y, l1x, l1y, TWO_PI, INV_TWO_PI, self.r_var, -0.5)]
-            pl = self._plan2_cache = (
-                X[0], X[1], X[2], D, D[0], D[1], D[0, 0], D[0, 1], D[1, 0], D[1, 1], T2, T2[0], T2[1], r2,
-                H[0], H[1], H[0, 0], H[1, 0], H.reshape(3, 2 * n),
-                G.reshape(3, 2 * n), G[0], G[1], G[2], G[0, 0], G[0, 1], G[1, 0], G[1, 1], G[2, 0], G[2, 1],
-                nu, nu[0], nu[1], t, t[0], t[1], Sd, Sd[0], Sd[1], s01, det, c, c[0], c[1], ll,
-                self._PD, *c0d,
-            )
-        return pl
-
     def kernel_update(self, zl: list, lm: FloatArray, lml: list) -> FloatArray:
         """Gaussian-sum update (the general case; K = 2 in one block goes to kernel2): EKF step of
         every kernel mean with the shared P.
@@ -206,77 +178,14 @@ class GaussianSum(Proposal):
         return ll
 
     def kernel2(self, zl: list, lm: FloatArray, lml: list) -> FloatArray:
-        """kernel_update for K = 2 and one block: the same arithmetic in the same order as
-        _kernel_block, written as per-row ufunc calls on the contiguous views of _plan2 (no
-        broadcasting, no strides), constants as 0-d arrays (cheaper operands than Python floats)."""
-        (x, y, th, D, DX, DY, dx0, dx1, dy0, dy1, T2, T2x, T2y, r2, H0, H1, H00, H10, Hf,
-         Gf, G0, G1, G2, G00, G01, G10, G11, G20, G21,
-         nu, nu0, nu1, t, t0, t1, Sd, Sd0, Sd1, s01, det, c, c0, c1, ll,
-         PD, l0x, l0y, l1x, l1y, two_pi, inv_two_pi, r_var, m_half) = self._plan2()
-        if lml is not self.lm_list:
-            (l0x, l0y), (l1x, l1y) = lml
-        z0, z1 = zl
+        """kernel_update for K = 2 bearings and one block (see _kernel2_for)."""
+        kernel = self._k2
+        if kernel is None:
+            kernel = self._k2 = _kernel2_for(self.ps.X, self.landmarks_xy if self.k == 2 else None,
+                                             self.lm_list, self.r_var)
         ps = self.ps
         mc = ps.mean_cache if ps.mean_cache is not None else ps.mean3()
-        p00, p01, p02, p11, p12, p22 = self.p6
-        # PD = P diag(1, -1, 1) maps H, stored as [dy, dx] / r^2 (no negation), to P H^T. Nine scalar
-        # stores: cheaper than any sequence-to-array path, cold or hot.
-        PD[0, 0], PD[0, 1], PD[0, 2] = p00, -p01, p02
-        PD[1, 0], PD[1, 1], PD[1, 2] = p01, -p11, p12
-        PD[2, 0], PD[2, 1], PD[2, 2] = p02, -p12, p22
-        # ufuncs with a positional out (kwargs cost more per call); in-place a -= b as sub(a, b, a)
-        _subtract(l0x, x, dx0)  # (dx, dy) = landmark - particle
-        _subtract(l1x, x, dx1)
-        _subtract(l0y, y, dy0)
-        _subtract(l1y, y, dy1)
-        _multiply(D, D, T2)
-        _add(T2x, T2y, r2)
-        _divide(DY, r2, H0)  # H is stored as (dy, dx) / r^2
-        _divide(DX, r2, H1)
-        _arctan2(DY, DX, nu)
-        _subtract(z0, nu0, nu0)
-        _subtract(z1, nu1, nu1)
-        _add(nu0, th, nu0)
-        _add(nu1, th, nu1)
-        _multiply(nu, inv_two_pi, t)  # wrap with one rint
-        _rint(t, t)
-        _multiply(t, two_pi, t)
-        _subtract(nu, t, nu)
-        _matmul(PD, Hf, Gf)  # G = P H^T
-        _multiply(H0, G0, Sd)  # S_jj = a G_0 + b G_1 - G_2 + R  (H[1] holds -b)
-        _multiply(H1, G1, t)
-        _subtract(Sd, t, Sd)
-        _subtract(Sd, G2, Sd)
-        _add(Sd, r_var, Sd)
-        _multiply(H00, G01, s01)  # S_01
-        _multiply(H10, G11, t0)
-        _subtract(s01, t0, s01)
-        _subtract(s01, G21, s01)
-        _multiply(Sd0, Sd1, det)
-        _multiply(s01, s01, t0)
-        _subtract(det, t0, det)
-        _multiply(Sd1, nu0, c0)  # c = S^-1 nu = (s11 nu0 - s01 nu1, s00 nu1 - s01 nu0) / det
-        _multiply(s01, nu1, t0)
-        _subtract(c0, t0, c0)
-        _multiply(Sd0, nu1, c1)
-        _multiply(s01, nu0, t1)
-        _subtract(c1, t1, c1)
-        _divide(c0, det, c0)
-        _divide(c1, det, c1)
-        _log(det, det)
-        _multiply(G0, c, G0)  # x_i += sum_j G_ij c_ij
-        _multiply(G1, c, G1)
-        _multiply(G2, c, G2)
-        _add(x, G00, x)
-        _add(x, G01, x)
-        _add(y, G10, y)
-        _add(y, G11, y)
-        _add(th, G20, th)
-        _add(th, G21, th)
-        _multiply(nu, c, t)  # log-likelihood -0.5 (nu^T S^-1 nu + log det S)
-        _add(t0, t1, ll)
-        _add(ll, det, ll)
-        _multiply(ll, m_half, ll)
+        ll = kernel(zl, lml, self.p6)
         self._shared_update(mc[0], mc[1], lm, lml)
         return ll
 
@@ -376,3 +285,114 @@ class GaussianSum(Proposal):
         Si = 1.0 / Sm if kk == 1 else np.linalg.inv(Sm)
         Pn = P - PHt @ Si @ PHt.T
         self.P = 0.5 * (Pn + Pn.T)
+
+
+
+def _kernel2_for(X: FloatArray, landmarks_xy: FloatArray | None, lm_list: list, r_var: float):
+    """The K = 2 Gaussian-sum kernel update over all N particles X (3, N) (a view of the particle
+    store, moved in place): a function kernel(zl, lml, p6) -> log-likelihoods (N,) up to a constant,
+    for bearings zl (2 floats) of landmarks lml ((2, 2) lists; `lm_list`, the filter's own, selects
+    the precomputed constants of `landmarks_xy` (2, 2), None unless the filter has K = 2) and the
+    shared kernel covariance p6 = (p00, p01, p02, p11, p12, p22).
+
+    The arithmetic of GaussianSum._kernel_block in the same order (bit for bit, tested), written as
+    per-row ufunc calls: every array a call sees is contiguous and of the same shape as the others,
+    or a scalar, so numpy runs its plain loop, not the broadcasting iterator (which costs several
+    times more per call at this size); the work arrays and every view of them are made here, once,
+    and the kernel reads them as closure variables (as cheap as locals); constants are 0-d arrays
+    (cheaper operands than Python floats); ufuncs take a positional out (kwargs cost more per call),
+    in-place a -= b as sub(a, b, a).
+    """
+    n = X.shape[1]
+    x, y, th = X[0], X[1], X[2]
+    D = np.empty((2, 2, n))  # landmark - particle: D[0] = dx, D[1] = dy, (2 landmarks, N) each
+    DX, DY = D[0], D[1]
+    dx0, dx1, dy0, dy1 = D[0, 0], D[0, 1], D[1, 0], D[1, 1]
+    T2 = np.empty((2, 2, n))  # dx^2, dy^2
+    T2x, T2y = T2[0], T2[1]
+    r2 = np.empty((2, n))  # squared range per landmark
+    H = np.empty((3, 2, n))  # H_ij stored as (dy, dx) / r^2, -1 (the sign of row 1 goes into PD)
+    H[2] = -1.0  # the heading column of every H_ij, never overwritten
+    H0, H1, H00, H10 = H[0], H[1], H[0, 0], H[1, 0]
+    Hf = H.reshape(3, 2 * n)
+    G = np.empty((3, 2, n))  # G_ij = P H_ij^T, then G_ij c_ij
+    Gf = G.reshape(3, 2 * n)
+    G0, G1, G2 = G[0], G[1], G[2]
+    G00, G01, G10, G11, G20, G21 = G[0, 0], G[0, 1], G[1, 0], G[1, 1], G[2, 0], G[2, 1]
+    nu, t, Sd, c = np.empty((2, n)), np.empty((2, n)), np.empty((2, n)), np.empty((2, n))
+    nu0, nu1 = nu  # innovations
+    t0, t1 = t  # scratch
+    Sd0, Sd1 = Sd  # S_00, S_11
+    c0, c1 = c  # S^-1 nu
+    s01, det, ll = np.empty(n), np.empty(n), np.empty(n)  # S_01, det S then log det S, log-likelihood
+    PD = np.empty((3, 3))  # P diag(1, -1, 1): maps H as stored to P H^T
+    two_pi, inv_two_pi, r_var0, m_half = (np.array(v) for v in (TWO_PI, INV_TWO_PI, r_var, -0.5))
+    (a0, b0), (a1, b1) = landmarks_xy.tolist() if landmarks_xy is not None else ((0.0, 0.0), (0.0, 0.0))
+    L0x, L0y, L1x, L1y = (np.array(v) for v in (a0, b0, a1, b1))  # the filter's own landmarks
+
+    def kernel(zl: list, lml: list, p6: tuple) -> FloatArray:
+        if lml is lm_list:
+            l0x, l0y, l1x, l1y = L0x, L0y, L1x, L1y
+        else:
+            (l0x, l0y), (l1x, l1y) = lml
+        z0, z1 = zl
+        p00, p01, p02, p11, p12, p22 = p6
+        # Nine scalar stores: cheaper than any sequence-to-array path, cold or hot.
+        PD[0, 0], PD[0, 1], PD[0, 2] = p00, -p01, p02
+        PD[1, 0], PD[1, 1], PD[1, 2] = p01, -p11, p12
+        PD[2, 0], PD[2, 1], PD[2, 2] = p02, -p12, p22
+        _subtract(l0x, x, dx0)  # (dx, dy) = landmark - particle
+        _subtract(l1x, x, dx1)
+        _subtract(l0y, y, dy0)
+        _subtract(l1y, y, dy1)
+        _multiply(D, D, T2)
+        _add(T2x, T2y, r2)
+        _divide(DY, r2, H0)  # H is stored as (dy, dx) / r^2
+        _divide(DX, r2, H1)
+        _arctan2(DY, DX, nu)
+        _subtract(z0, nu0, nu0)
+        _subtract(z1, nu1, nu1)
+        _add(nu0, th, nu0)
+        _add(nu1, th, nu1)
+        _multiply(nu, inv_two_pi, t)  # wrap with one rint
+        _rint(t, t)
+        _multiply(t, two_pi, t)
+        _subtract(nu, t, nu)
+        _matmul(PD, Hf, Gf)  # G = P H^T
+        _multiply(H0, G0, Sd)  # S_jj = a G_0 + b G_1 - G_2 + R  (H[1] holds -b)
+        _multiply(H1, G1, t)
+        _subtract(Sd, t, Sd)
+        _subtract(Sd, G2, Sd)
+        _add(Sd, r_var0, Sd)
+        _multiply(H00, G01, s01)  # S_01
+        _multiply(H10, G11, t0)
+        _subtract(s01, t0, s01)
+        _subtract(s01, G21, s01)
+        _multiply(Sd0, Sd1, det)
+        _multiply(s01, s01, t0)
+        _subtract(det, t0, det)
+        _multiply(Sd1, nu0, c0)  # c = S^-1 nu = (s11 nu0 - s01 nu1, s00 nu1 - s01 nu0) / det
+        _multiply(s01, nu1, t0)
+        _subtract(c0, t0, c0)
+        _multiply(Sd0, nu1, c1)
+        _multiply(s01, nu0, t1)
+        _subtract(c1, t1, c1)
+        _divide(c0, det, c0)
+        _divide(c1, det, c1)
+        _log(det, det)
+        _multiply(G0, c, G0)  # x_i += sum_j G_ij c_ij
+        _multiply(G1, c, G1)
+        _multiply(G2, c, G2)
+        _add(x, G00, x)
+        _add(x, G01, x)
+        _add(y, G10, y)
+        _add(y, G11, y)
+        _add(th, G20, th)
+        _add(th, G21, th)
+        _multiply(nu, c, t)  # log-likelihood -0.5 (nu^T S^-1 nu + log det S)
+        _add(t0, t1, ll)
+        _add(ll, det, ll)
+        _multiply(ll, m_half, ll)
+        return ll
+
+    return kernel
