@@ -1,4 +1,4 @@
-"""Resampling for particle filters: systematic (numpy searchsorted) and the effective sample size.
+"""Resampling for particle filters: systematic (numpy searchsorted).
 
 Systematic resampling (Kitagawa 1996; filterpy.monte_carlo.systematic_resample): with one uniform
 offset u ~ U[0, 1), positions p_i = (u + i) / N, i = 0..N-1, and index_i = the first j with
@@ -16,7 +16,7 @@ from numpy.typing import NDArray
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.intp]
 
-__all__ = ["systematic_indices", "systematic_resample", "effective_sample_size"]
+__all__ = ["systematic_indices", "systematic_resample"]
 
 
 def systematic_indices(weights: FloatArray, offset: float) -> IntArray:
@@ -41,8 +41,3 @@ def systematic_resample(weights: FloatArray, rng: np.random.Generator) -> IntArr
     """Systematic resampling indices (N,) with the offset drawn from `rng` (one uniform)."""
     return systematic_indices(weights, float(rng.random()))
 
-
-def effective_sample_size(weights: FloatArray) -> float:
-    """N_eff = 1 / sum(w_i^2) for normalised weights (N,)."""
-    w = np.asarray(weights, dtype=np.float64)
-    return float(1.0 / np.dot(w, w))

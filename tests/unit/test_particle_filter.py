@@ -11,7 +11,7 @@ from filterpy.monte_carlo import resampling as fp_resampling
 
 from agents.estimation import leader_model as lmod
 from agents.estimation.particle_filter import BearingParticleFilter
-from agents.estimation.resampling import effective_sample_size, systematic_indices, systematic_resample
+from agents.estimation.resampling import systematic_indices, systematic_resample
 from protocol.scenario import PFParams, load
 from world.kinematics import step_exact_many
 from world.sensing import bearings_to_landmarks
@@ -70,7 +70,6 @@ def test_systematic_resampling_edges():
     assert np.array_equal(systematic_indices(np.full(4, 0.25), 0.999999), [0, 1, 2, 3])
     idx = systematic_resample(np.full(10, 0.1), np.random.default_rng(0))
     assert np.array_equal(idx, np.arange(10))
-    assert effective_sample_size(np.full(8, 0.125)) == pytest.approx(8.0)
     with pytest.raises(ValueError, match=r"\(N,\)"):
         systematic_indices(np.ones((2, 2)) / 4, 0.5)
     with pytest.raises(ValueError, match="offset"):
