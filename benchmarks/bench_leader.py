@@ -4,7 +4,8 @@
     .venv/bin/python benchmarks/bench_leader.py              # timings (medians of --reps repetitions)
     .venv/bin/python benchmarks/bench_leader.py --accuracy 150   # + PF/EKF vs the bound, 150 runs
     .venv/bin/python benchmarks/bench_leader.py --baseline REV   # + the default PF and LeaderCore as
-                                                                 #   of git REV, timed interleaved
+                                                                 #   of git REV (its whole agents/),
+                                                                 #   timed interleaved
     .venv/bin/python benchmarks/bench_leader.py --core-only [--baseline REV] [--cold-steps 1000]
                                                                  # only LeaderCore.step, hot and cold
 
@@ -24,12 +25,18 @@ side in the same repetition loop.
 from __future__ import annotations
 
 import argparse
-import importlib.util
+import atexit
+import functools
+import importlib
+import io
 import json
 import pathlib
+import shutil
 import statistics
 import subprocess
 import sys
+import tarfile
+import tempfile
 import time
 
 import numpy as np
@@ -52,39 +59,43 @@ VARIANTS = {
 }
 
 
-def load_baseline(rev: str):
-    """BearingParticleFilter from agents/estimation/particle_filter.py as of git `rev` (git show into a
-    temporary module; it imports today's leader_model/resampling), for side-by-side timing."""
+@functools.lru_cache(maxsize=None)
+def _agents_at(rev: str):
+    """(particle_filter, leader.core) modules of agents/ as of git `rev`: `git archive` of agents/
+    into a temporary folder, imported as a separate copy of the package (today's protocol/), so
+    the filter and the core of `rev` run with all of that revision's agents/ modules, whatever
+    its layout. Today's agents modules are set aside in sys.modules meanwhile and put back."""
     root = pathlib.Path(__file__).resolve().parents[1]
-    src = subprocess.run(["git", "show", f"{rev}:agents/estimation/particle_filter.py"], cwd=root, check=True,
-                         capture_output=True, text=True).stdout
-    spec = importlib.util.spec_from_loader(f"_pf_baseline_{rev}", loader=None)
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = mod
-    exec(compile(src, f"{rev}:particle_filter.py", "exec"), mod.__dict__)
-    return mod.BearingParticleFilter
+    tmp = tempfile.mkdtemp(prefix=f"bench_leader-{rev}-")
+    atexit.register(shutil.rmtree, tmp, True)
+    tar = subprocess.run(["git", "archive", rev, "agents"], cwd=root, check=True, capture_output=True).stdout
+    with tarfile.open(fileobj=io.BytesIO(tar)) as t:
+        t.extractall(tmp)
+
+    def agents_modules() -> list[str]:
+        return [k for k in sys.modules if k == "agents" or k.startswith("agents.")]
+
+    today = {k: sys.modules.pop(k) for k in agents_modules()}
+    sys.path.insert(0, tmp)
+    try:
+        pf = importlib.import_module("agents.estimation.particle_filter")
+        core = importlib.import_module("agents.leader.core")
+    finally:
+        sys.path.remove(tmp)
+        for k in agents_modules():
+            del sys.modules[k]
+        sys.modules.update(today)
+    return pf, core
+
+
+def load_baseline(rev: str):
+    """BearingParticleFilter as of git `rev` (see _agents_at), for side-by-side timing."""
+    return _agents_at(rev)[0].BearingParticleFilter
 
 
 def load_baseline_core(rev: str):
-    """LeaderCore as of git `rev`: agents/leader/core.py, agents/estimation/particle_filter.py and
-    agents/observability.py from `git show` into temporary modules (the core wired to that
-    revision's PF and observability index; everything else is today's), for side-by-side timing."""
-    root = pathlib.Path(__file__).resolve().parents[1]
-
-    def module(path: str, name: str):
-        src = subprocess.run(["git", "show", f"{rev}:{path}"], cwd=root, check=True, capture_output=True,
-                             text=True).stdout
-        mod = importlib.util.module_from_spec(importlib.util.spec_from_loader(f"_{name}_baseline_{rev}", loader=None))
-        sys.modules[mod.__name__] = mod
-        exec(compile(src, f"{rev}:{path}", "exec"), mod.__dict__)
-        return mod
-
-    pf = module("agents/estimation/particle_filter.py", "pf")
-    obs = module("agents/observability.py", "obs")
-    core = module("agents/leader/core.py", "core")
-    core.BearingParticleFilter = pf.BearingParticleFilter
-    core.windowed_observability_sv = obs.windowed_observability_sv
-    return core.LeaderCore
+    """LeaderCore as of git `rev` (see _agents_at), for side-by-side timing."""
+    return _agents_at(rev)[1].LeaderCore
 
 
 def _measurements(steps: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
