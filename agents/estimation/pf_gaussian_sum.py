@@ -22,8 +22,8 @@ where every step starts with cold caches, so the number of distinct numpy calls 
   update: cos/sin of the arc's mid-heading are the stored ones turned by dth / 2 (angle addition:
   two multiplies instead of sin and cos passes; straight steps use them as they are), and the new
   mean is the old one plus chord times the turned sums. P is six Python floats.
-* The K = 2 update (``kernel2``) runs the arithmetic of ``_kernel_block`` in the same order, but
-  every ufunc call sees same-shape contiguous rows or scalars (numpy's plain loop; the broadcasting
+* The K = 2 update (``_kernel2_for``) runs the arithmetic of ``_kernel_block`` in the same order,
+  but every ufunc call sees same-shape contiguous rows or scalars (numpy's plain loop; the broadcasting
   iterator costs several times more per call at N = 500), on work arrays and views made once; the
   (3, 3) P diag(1, -1, 1) is filled by nine scalar stores.
 * Large N runs the general update in blocks of ``block`` particles (every step is elementwise in i).
@@ -123,9 +123,18 @@ class GaussianSum(Proposal):
         ps.mean_vec = None
 
     def update(self, zl: list, lm: FloatArray, lml: list) -> FloatArray:
-        if len(lml) == 2 and self.ps.n <= self.block:
-            return self.kernel2(zl, lm, lml)
-        return self.kernel_update(zl, lm, lml)
+        """K = 2 bearings and N <= block: the K = 2 kernel (_kernel2_for), else kernel_update."""
+        ps = self.ps
+        if len(lml) != 2 or ps.n > self.block:
+            return self.kernel_update(zl, lm, lml)
+        kernel = self._k2
+        if kernel is None:
+            kernel = self._k2 = _kernel2_for(ps.X, self.landmarks_xy if self.k == 2 else None, self.lm_list,
+                                             self.r_var)
+        mc = ps.mean_cache if ps.mean_cache is not None else ps.mean3()
+        ll = kernel(zl, lml, self.p6)
+        self._shared_update(mc[0], mc[1], lm, lml)
+        return ll
 
     # Above this many particles the Gaussian-sum update runs over blocks of particles, so that its
     # ~25 elementwise passes stay in cache (at N = 50,000 the full-width work arrays are ~15 MB).
@@ -146,8 +155,8 @@ class GaussianSum(Proposal):
         return b
 
     def kernel_update(self, zl: list, lm: FloatArray, lml: list) -> FloatArray:
-        """Gaussian-sum update (the general case; K = 2 in one block goes to kernel2): EKF step of
-        every kernel mean with the shared P.
+        """Gaussian-sum update, the general case (``update`` sends K = 2 in one block to the K = 2
+        kernel, which gives the same numbers): EKF step of every kernel mean with the shared P.
 
         Per particle i and landmark j: H_ij = [a, b, -1] = [dy / r^2, -dx / r^2, -1], G_ij = P H_ij^T
         (one matmul for all i, j), S_i = [H_ij . G_il] + R, x_i += sum_j G_ij (S_i^-1 nu_i)_j.
@@ -175,18 +184,6 @@ class GaussianSum(Proposal):
                 bl = b if i1 - i0 == m else self._work(kk, i1 - i0)  # the last block may be shorter
                 self._kernel_block(ps.X[:, i0:i1], zc, lmT, PD, bl, ll[i0:i1])
         self._shared_update(mx, my, lm, lml)
-        return ll
-
-    def kernel2(self, zl: list, lm: FloatArray, lml: list) -> FloatArray:
-        """kernel_update for K = 2 bearings and one block (see _kernel2_for)."""
-        kernel = self._k2
-        if kernel is None:
-            kernel = self._k2 = _kernel2_for(self.ps.X, self.landmarks_xy if self.k == 2 else None,
-                                             self.lm_list, self.r_var)
-        ps = self.ps
-        mc = ps.mean_cache if ps.mean_cache is not None else ps.mean3()
-        ll = kernel(zl, lml, self.p6)
-        self._shared_update(mc[0], mc[1], lm, lml)
         return ll
 
     def _kernel_block(self, X: FloatArray, zc: FloatArray, lmT: FloatArray, PD: FloatArray, b: dict,

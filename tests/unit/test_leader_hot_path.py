@@ -31,16 +31,17 @@ def _warm_filter(seed: int = 3, steps: int = 30, w: float = 0.2) -> BearingParti
 
 
 def test_kernel2_equals_the_general_kernel_bit_for_bit():
-    """The K = 2 update (kernel2) runs the general block kernel's arithmetic in the same order."""
+    """The K = 2 kernel runs the general block kernel's arithmetic in the same order."""
     a = _warm_filter()
     a.predict(0.4, 0.2, 0.01)
     b = copy.deepcopy(a)
     zl = [0.83, -0.47]
-    ll_a = a.proposal.kernel2(zl, a.landmarks_xy, a._lm_list).copy()
+    ll_a = a.proposal.update(zl, a.landmarks_xy, a._lm_list).copy()  # K = 2, N <= block: the K = 2 kernel
     ll_b = b.proposal.kernel_update(zl, b.landmarks_xy, b._lm_list).copy()
     assert np.array_equal(ll_a, ll_b)
     assert np.array_equal(a.particles, b.particles)
     assert a.proposal.p6 == b.proposal.p6
+    assert a.proposal._k2 is not None and b.proposal._k2 is None  # each took its own path
 
 
 @pytest.mark.parametrize("w", [0.0, 0.3, -0.6])
