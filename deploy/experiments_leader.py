@@ -19,7 +19,8 @@ from typing import Callable
 import numpy as np
 
 from agents.estimation.bounds import pcrb_averaged, pcrb_trajectory, rmse_bound_theta, rmse_bound_xy
-from agents.estimation.leader_model import bearings_many, wrap
+from agents.estimation.leader_model import bearings_many
+from protocol.angles import wrap
 from agents.estimation.registry import make_leader_filter
 from agents.leader.core import LeaderCore
 from protocol.scenario import Pose2D, Scenario

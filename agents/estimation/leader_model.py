@@ -33,12 +33,11 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
-from protocol.angles import wrap  # re-exported for particle_filter, leader/core, experiments_leader
+from protocol.angles import wrap
 
 FloatArray = NDArray[np.float64]
 
 __all__ = [
-    "wrap",
     "circular_mean",
     "step_many",
     "step",

@@ -21,7 +21,7 @@ from typing import Sequence
 import numpy as np
 from numpy.typing import NDArray
 
-from agents.estimation.leader_model import wrap
+from protocol.angles import wrap
 from agents.estimation.registry import LeaderFilterName, make_leader_filter
 from agents.observability import windowed_observability_sv
 from protocol.scenario import Scenario

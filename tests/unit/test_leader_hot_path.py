@@ -7,6 +7,8 @@ import copy
 import math
 
 import numpy as np
+
+from protocol.angles import wrap
 import pytest
 
 from agents.estimation import leader_model as lmod
@@ -85,7 +87,7 @@ def test_read_out_is_the_weighted_mean_and_covariance():
     X, w = pf.particles, pf.weights
     m = np.array([w @ X[:, 0], w @ X[:, 1], math.atan2(w @ np.sin(X[:, 2]), w @ np.cos(X[:, 2]))])
     d = X - m
-    d[:, 2] = lmod.wrap(d[:, 2])
+    d[:, 2] = wrap(d[:, 2])
     assert np.allclose(mean, m, rtol=0, atol=1e-14)
     assert np.allclose(cov, (d * w[:, None]).T @ d + pf.P, rtol=1e-12, atol=0)
     assert pf.n_eff == pytest.approx(1.0 / (w @ w), rel=1e-12)
@@ -126,7 +128,7 @@ def test_an_outlier_for_every_particle_still_gives_normalised_weights():
     mean, _ = pf.estimate()
     z_true = lmod.bearings(mean, LM2)
     pf.predict(0.4, 0.2, 0.01)
-    pf.update(lmod.wrap(z_true + np.array([math.pi / 2, -math.pi / 2])))
+    pf.update(wrap(z_true + np.array([math.pi / 2, -math.pi / 2])))
     w = pf.weights
     assert np.all(np.isfinite(w)) and w.sum() == pytest.approx(1.0, abs=1e-12) and 1.0 <= pf.n_eff <= pf.n
     assert not np.array_equal(w, before)

@@ -6,6 +6,8 @@ import dataclasses
 import math
 
 import numpy as np
+
+from protocol.angles import wrap
 import pytest
 from filterpy.monte_carlo import resampling as fp_resampling
 
@@ -27,7 +29,7 @@ def test_agent_model_matches_world_kinematics_and_sensing():
         a = lmod.step_many(poses, v, w, 0.2)
         b = step_exact_many(poses, np.full(200, v), np.full(200, w), 0.2)
         assert np.allclose(a[:, :2], b[:, :2], atol=1e-12)
-        assert np.allclose(lmod.wrap(a[:, 2] - b[:, 2]), 0.0, atol=1e-12)
+        assert np.allclose(wrap(a[:, 2] - b[:, 2]), 0.0, atol=1e-12)
     for p in poses[:20]:
         assert np.allclose(lmod.bearings(p, LM2), bearings_to_landmarks(p, LM2), atol=1e-12)
 
@@ -44,9 +46,9 @@ def test_jacobians_match_finite_differences():
             d = np.zeros(3)
             d[j] = e
             fd = (lmod.step(x + d, v, w, dt) - lmod.step(x - d, v, w, dt)) / (2 * e)
-            fd[2] = lmod.wrap(fd[2] * 2 * e) / (2 * e)
+            fd[2] = wrap(fd[2] * 2 * e) / (2 * e)
             assert np.allclose(F[:, j], fd, atol=1e-7)
-            hd = lmod.wrap(lmod.bearings(x + d, LM2) - lmod.bearings(x - d, LM2)) / (2 * e)
+            hd = wrap(lmod.bearings(x + d, LM2) - lmod.bearings(x - d, LM2)) / (2 * e)
             assert np.allclose(H[:, j], hd, atol=1e-6)
 
 
@@ -86,7 +88,7 @@ def _run(pf: BearingParticleFilter, steps: int, seed: int = 0, lm=LM2, v=0.4, w=
         if k > 0:
             x = lmod.step(x, v, w, dt) + qstd * g.standard_normal(3)
             pf.predict(v, w, dt)
-        z = lmod.wrap(lmod.bearings(x, lm) + 0.05 * g.standard_normal(lm.shape[0])) if lm.size else np.zeros(0)
+        z = wrap(lmod.bearings(x, lm) + 0.05 * g.standard_normal(lm.shape[0])) if lm.size else np.zeros(0)
         pf.update(z)
         xs.append(x.copy())
         ms.append(pf.estimate()[0])
@@ -121,7 +123,7 @@ def test_filter_tracks_with_two_or_three_landmarks(proposal, lm):
     xs, ms = _run(pf, 600, seed=2, lm=lm)
     err = np.hypot(*(ms[:, :2] - xs[:, :2]).T)
     assert err[-100:].mean() < 0.3
-    assert np.abs(lmod.wrap(ms[:, 2] - xs[:, 2]))[-100:].mean() < 0.06
+    assert np.abs(wrap(ms[:, 2] - xs[:, 2]))[-100:].mean() < 0.06
     mean, cov = pf.estimate()
     assert mean.shape == (3,) and cov.shape == (3, 3)
     assert np.allclose(cov, cov.T) and np.all(np.linalg.eigvalsh(cov) > 0)
@@ -163,10 +165,10 @@ def test_invalid_bearings_are_ignored():
 def test_circular_mean_and_wrapped_covariance_near_pi():
     pf = BearingParticleFilter(PARAMS, LM2, np.random.default_rng(0), proposal="bootstrap")
     g = np.random.default_rng(1)
-    pf.particles = np.column_stack((np.zeros(300), np.zeros(300), lmod.wrap(math.pi + 0.01 * g.standard_normal(300))))
+    pf.particles = np.column_stack((np.zeros(300), np.zeros(300), wrap(math.pi + 0.01 * g.standard_normal(300))))
     pf.weights = np.full(300, 1 / 300)
     mean, cov = pf.estimate()
-    assert abs(lmod.wrap(mean[2] - math.pi)) < 0.003
+    assert abs(wrap(mean[2] - math.pi)) < 0.003
     assert math.sqrt(cov[2, 2]) == pytest.approx(0.01, rel=0.15)  # not ~pi: residuals are wrapped
 
 

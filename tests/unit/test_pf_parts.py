@@ -7,6 +7,8 @@ import copy
 import math
 
 import numpy as np
+
+from protocol.angles import wrap
 import pytest
 
 from agents.estimation import leader_model as lmod
@@ -102,14 +104,14 @@ def test_bootstrap_moves_by_f_then_draws_q_at_the_update():
     moved = lmod.step_many(x0, 0.4, 0.3, 0.1)
     assert prop.noise_pending
     assert np.allclose(f.particles[:, :2], moved[:, :2], rtol=0, atol=1e-15)
-    assert np.allclose(lmod.wrap(f.particles[:, 2] - moved[:, 2]), 0.0, rtol=0, atol=1e-15)
+    assert np.allclose(wrap(f.particles[:, 2] - moved[:, 2]), 0.0, rtol=0, atol=1e-15)
     g = copy.deepcopy(f.rng)  # the next draw is the process noise
     before = f.particles.copy()
     z = [0.6, -0.4]
     ll = prop.update(z, f.landmarks_xy, f._lm_list)
     q = g.standard_normal((3, f.n)).T * np.asarray(PARAMS.process_std)
     assert not prop.noise_pending and np.allclose(f.particles, before + q, rtol=0, atol=1e-15)
-    nu = lmod.wrap(np.array(z)[None, :] - lmod.bearings_many(f.particles, f.landmarks_xy))
+    nu = wrap(np.array(z)[None, :] - lmod.bearings_many(f.particles, f.landmarks_xy))
     assert np.allclose(ll, -0.5 * (nu**2).sum(axis=1) / PARAMS.bearing_std_rad**2, rtol=1e-12, atol=0)
 
 
@@ -119,7 +121,7 @@ def test_linearized_samples_the_linearised_optimal_proposal(k):
     f.predict(0.4, 0.3, 0.1)
     m = f.particles.copy()  # f(x_i): the proposal's linearisation points
     g = copy.deepcopy(f.rng)  # its next draws: q (3, N), then r (K, N)
-    z = lmod.wrap(lmod.bearings(np.array(PARAMS.init_mean), LM3[:k]) + 0.05)
+    z = wrap(lmod.bearings(np.array(PARAMS.init_mean), LM3[:k]) + 0.05)
     ll = f.proposal.update(z.tolist(), f.landmarks_xy, f._lm_list)
     q = g.standard_normal((3, f.n)) * np.asarray(PARAMS.process_std)[:, None]
     r = PARAMS.bearing_std_rad * g.standard_normal((k, f.n))
@@ -128,7 +130,7 @@ def test_linearized_samples_the_linearised_optimal_proposal(k):
         H = lmod.bearing_jacobian(m[i], LM3[:k])
         S = H @ Q @ H.T + R
         G = Q @ H.T @ np.linalg.inv(S)
-        nu = lmod.wrap(z - lmod.bearings(m[i], LM3[:k]))
+        nu = wrap(z - lmod.bearings(m[i], LM3[:k]))
         x = m[i] + q[:, i] + G @ (nu - H @ q[:, i] - r[:, i])
         assert np.allclose(f.particles[i], x, rtol=0, atol=1e-12)
         assert ll[i] == pytest.approx(-0.5 * (nu @ np.linalg.solve(S, nu) + np.linalg.slogdet(S)[1]), rel=1e-10)
@@ -147,13 +149,13 @@ def test_gaussian_sum_takes_an_ekf_step_per_kernel_and_for_p(k):
     assert np.allclose(f.P, F @ P0 @ F.T + np.diag(np.asarray(PARAMS.process_std) ** 2), rtol=1e-12, atol=1e-15)
     assert not f.proposal.noise_pending  # no sampling: the process noise is in P
     m, P = f.particles.copy(), f.P.copy()
-    z = lmod.wrap(lmod.bearings(np.array(PARAMS.init_mean), LM3[:k]) + 0.05)
+    z = wrap(lmod.bearings(np.array(PARAMS.init_mean), LM3[:k]) + 0.05)
     ll = f.proposal.update(z.tolist(), f.landmarks_xy, f._lm_list)
     R = PARAMS.bearing_std_rad**2 * np.eye(k)
     for i in range(f.n):
         H = lmod.bearing_jacobian(m[i], LM3[:k])
         S = H @ P @ H.T + R
-        nu = lmod.wrap(z - lmod.bearings(m[i], LM3[:k]))
+        nu = wrap(z - lmod.bearings(m[i], LM3[:k]))
         assert np.allclose(f.particles[i], m[i] + P @ H.T @ np.linalg.solve(S, nu), rtol=0, atol=1e-12)
         assert ll[i] == pytest.approx(-0.5 * (nu @ np.linalg.solve(S, nu) + np.linalg.slogdet(S)[1]), rel=1e-10)
     Hm = lmod.bearing_jacobian(mean, LM3[:k])
