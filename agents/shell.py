@@ -115,6 +115,7 @@ class RobotNode:
         self.last_step = -1
         self.last_sensing = time.monotonic()  # when this robot's sensing last arrived
         self.world_hold = False  # holding because the world went silent (realtime)
+        self._stop = False
         self.seen: set[int] = set()
         self.gone: set[int] = set()  # seen, then their token vanished (until it is back)
         self.world_gone_since: float | None = None
@@ -222,8 +223,12 @@ class RobotNode:
                              now - self.last_sensing, self.last_step)
             self.hold(self.last_step)
 
+    def stop(self) -> None:
+        """Make :meth:`run` return (4) at its next wake-up (within 0.05 s), from any thread."""
+        self._stop = True
+
     def run(self) -> int:
-        """Loop over steps until the world stops (0) or has been gone too long (3)."""
+        """Loop over steps until the world stops (0), has been gone too long (3) or :meth:`stop` (4)."""
         step, next_step = self.step, self.next_step
         if self.inputs_from:
             self.await_peers(set(self.inputs_from))
@@ -231,7 +236,7 @@ class RobotNode:
         self.declare_alive()
         self.log.info("robot %d ready (%s clock, %d steps); waiting for the world",
                       self.id, self.sc.clock.mode, self.sc.n_steps)
-        while True:
+        while not self._stop:
             k = next_step(0.05)
             self._poll_alive()
             if self._world_stopped():
@@ -264,6 +269,7 @@ class RobotNode:
                 self.pub_status.put(self.status())
                 self._last_status = now
                 self._sent_mode = self.mode
+        return 4
 
     def _summary(self) -> str:
         c = self.bus.counters()["codec"]

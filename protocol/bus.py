@@ -9,7 +9,8 @@ the memory hub within one), and does not know which it has:
   :class:`~protocol.channel.Channel`; :meth:`Bus.inbox` decodes on the consumer's thread from the
   transport's own ring (the hot inputs of a step loop). Both are :class:`~protocol.channel.Mailbox`
   es. Rejected frames (bad signature, wrong sender, garbage) are counted per key, reason and
-  sender, logged at debug level (rate-limited) and never raised into the loop;
+  sender and never raised into the loop; what a misconfigured sender causes is a WARNING naming
+  it, the rest is logged at debug level (both rate-limited);
 * liveliness tokens and watchers, queried blobs (the msgpack scenario), raw bytes for the
   recorder and replay, the 1 Hz HEARTBEAT, and the link counters.
 

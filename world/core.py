@@ -99,6 +99,19 @@ class WorldCore:
         self._zeros = [0.0] * len(self.ids)
         self._proc_std_f: tuple[float, float, float] = tuple(self._proc_std.tolist())  # type: ignore[assignment]
 
+    def sensed_leader(self, follower_id: int) -> int:
+        """Whose bearing and relative orientation ``follower_id``'s sensor reports now."""
+        return next(lid for rid, _, _, lid in self._plan if rid == follower_id)
+
+    def retarget(self, follower_id: int, leader_id: int) -> None:
+        """Point ``follower_id``'s relative sensor at ``leader_id`` from the next observe() on (the
+        heal failsafe: an orphan tracks its lost leader's own leader). Same random draws."""
+        if self.scenario.robot(follower_id).role != "follower" or leader_id not in self._index or \
+                leader_id == follower_id:
+            raise ValueError(f"cannot point robot {follower_id}'s sensor at robot {leader_id}")
+        self._plan = tuple((rid, i, self._index[leader_id], leader_id) if rid == follower_id else e
+                           for e in self._plan for rid, i, _, _ in (e,))
+
     @property
     def time_s(self) -> float:
         return self.step * self.dt_s

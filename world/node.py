@@ -141,6 +141,7 @@ class WorldNode:
         self.watch = Watchdog(tuple(self.robot_ids), fs.lost_after_misses,
                               max(1, math.ceil(fs.command_timeout_s / sc.clock.dt_s - 1e-9)))
         self.step_k = -1  # the step being collected (for the log)
+        self.heal = fs.orphan_policy == "heal"
         self.stalls = 0
         self.failsafe_events: list[dict] = []
         # tick and truth only when someone listens (a recorder, a leader without landmarks, a test):
@@ -184,7 +185,7 @@ class WorldNode:
         """The admitted processes: token up and a correctly signed frame seen."""
         return self.watch.admitted
 
-    def _events(self, events) -> None:
+    def _events(self, events: list) -> None:
         for ev in events:
             name = keys.role_name(ev.sysid)
             self.failsafe_events.append({"kind": ev.kind, "sysid": ev.sysid, "step": ev.step, "detail": ev.detail})
@@ -198,6 +199,24 @@ class WorldNode:
                             "" if ev.kind == "gone" else ", not waited for" if self.sc.clock.mode == "lockstep" else "")
             if ev.kind in ("gone", "lost", "stopped") and ev.sysid in self.held:
                 self.held[ev.sysid] = (0.0, 0.0)  # a robot without a working controller stops
+        if events and self.heal and self.mode == FormationMode.OK:
+            self._heal()
+
+    def _heal(self) -> None:
+        """orphan_policy = "heal": point each follower's sensor at its nearest ancestor that still
+        moves (its own leader when that one does), so an orphan can follow its lost leader's leader."""
+        for f in self.sc.followers:
+            target = f.leader_id
+            while not self.watch.moving(target) and self.sc.robot(target).role == "follower":
+                target = self.sc.robot(target).leader_id
+            if not self.watch.moving(target):
+                target = f.leader_id  # nobody above it moves: nothing to heal towards
+            if target != self.core.sensed_leader(f.id):
+                self.core.retarget(f.id, target)
+                log.warning("failsafe (heal): robot %d's sensor now tracks %s%s", f.id, keys.role_name(target),
+                            "" if target == f.leader_id else f" (its leader {f.leader_id} is lost)")
+                self.failsafe_events.append({"kind": "retarget", "sysid": f.id, "step": self.step_k,
+                                             "detail": f"leader {target}"})
 
     def _poll_alive(self) -> None:
         # polled on every wake-up of the step loop: skip the locks when nothing happened

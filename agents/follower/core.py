@@ -63,6 +63,7 @@ class FollowerCore:
         self._last_step: int | None = None
         self._last_cmd: tuple[float, float] = (0.0, 0.0)
         self._rho_guess = spec.rho0_guess_m
+        self.phi_des_rad = spec.phi_des_rad  # the set point's bearing (another after retarget())
         self.rho_sigmas = scenario.failsafe.rho_sigmas
 
     def restart(self) -> None:
@@ -71,6 +72,26 @@ class FollowerCore:
         if self.ukf is not None:
             self._rho_guess = max(float(self.ukf.x_tuple[0]), self.scenario.control.rho_min_m)
         self.ukf = None
+
+    def retarget(self, rho_des_m: float, phi_des_rad: float,
+                 via: tuple[tuple[float, float], ...] | None = None) -> None:
+        """Follow another leader at set point (rho_des_m, phi_des_rad) (the heal failsafe): a new
+        controller, and the filter starts again at the next step (its state was relative to the
+        old leader). The range guess: with ``via`` (the set points (rho_des, phi_des) of the robots
+        from the old leader up to just below the new one), the current estimate composed with them,
+        headings along the chain taken as equal (a formation in step); else the new set point's."""
+        guess = float(rho_des_m)
+        if via is not None and self.ukf is not None:
+            rho, phi, alpha = self.ukf.x_tuple
+            x, y = rho * math.cos(phi), rho * math.sin(phi)
+            for r, ph in via:
+                x += r * math.cos(alpha + ph)
+                y += r * math.sin(alpha + ph)
+            guess = max(math.hypot(x, y), self.scenario.control.rho_min_m)
+        self.controller = FormationController(self.scenario.control, rho_des_m, phi_des_rad)
+        self.phi_des_rad = float(phi_des_rad)
+        self.ukf = None
+        self._rho_guess = guess
 
     def hold(self) -> None:
         """The robot was stopped (v = w = 0) outside :meth:`step`: predict with that from now on."""
@@ -88,7 +109,7 @@ class FollowerCore:
         if step < 0:
             raise ValueError(f"steps are >= 0, got {step}")
         if step == 0 or self.ukf is None:
-            phi0 = phi_rad if meas_ok else self.spec.phi_des_rad
+            phi0 = phi_rad if meas_ok else self.phi_des_rad
             alpha0 = alpha_rad if meas_ok else 0.0
             p = self.scenario.ukf
             rho0 = self.spec.rho0_guess_m if step == 0 else self._rho_guess

@@ -52,6 +52,8 @@ class FollowerNode(RobotNode):
         s = sc.bus.swarm
         self.obs_in = bus.inbox(keys.relobs(s, robot_id), maxlen=256, types=(RelativeObservation,))
         self.lead_in = bus.inbox(keys.cmd(s, lid), maxlen=256, types=(UnicycleCommand,))
+        self._lead_inboxes = {lid: self.lead_in}  # per leader followed so far (heal)
+        self.no_wait_until = 0  # lockstep: after a retarget, the new leader's older commands never come
         self.obs: dict[int, RelativeObservation] = {}
         self.lead: dict[int, tuple[float, float]] = {}
         self.newest_lead_step = -1
@@ -65,12 +67,17 @@ class FollowerNode(RobotNode):
         self.lost_after_misses = fs.lost_after_misses
         self.lead_misses = 0
         self.orphan = False
+        self.newest_obs_step = -1
 
     def _take(self) -> None:
         rid, lid = self.id, self.leader_id
         for rx in self.obs_in.drain():
             if rx.msg.target_system == rid and self.fresh(rx.msg.step):
                 self.obs[rx.msg.step] = rx.msg
+                if rx.msg.leader_id != lid and rx.msg.step >= self.newest_obs_step:
+                    self._retarget(rx.msg.leader_id, rx.msg.step)
+                    lid = self.leader_id
+                self.newest_obs_step = max(self.newest_obs_step, rx.msg.step)
         for rx in self.lead_in.drain():
             c = rx.msg
             if c.target_system == lid and math.isfinite(c.v_mps) and math.isfinite(c.w_radps):
@@ -104,6 +111,38 @@ class FollowerNode(RobotNode):
             self.lead_in.wait(remaining)
             self._take()
 
+    def _retarget(self, new_leader: int, k: int) -> None:
+        """The world's sensor now reports ``new_leader`` (the heal failsafe, or back to our own
+        leader): follow it at the set point of the robot whose place we take, i.e. of the robot
+        just below ``new_leader`` on the chain from us to it (our own set point for our leader)."""
+        sc = self.sc
+        chain, r = [self.id], sc.robot(self.id).leader_id
+        while r != new_leader and sc.robot(r).role == "follower":
+            chain.append(r)
+            r = sc.robot(r).leader_id
+        if r != new_leader:
+            self.log.error("sensor reports robot %d, which is not above robot %d: ignored", new_leader, self.id)
+            return
+        place = sc.robot(chain[-1])
+        # moving up from our current leader: the robots between it and the new leader
+        up = chain[chain.index(self.leader_id):] if self.leader_id in chain else None
+        self.log.warning("failsafe (heal): following %s at robot %d's set point (rho %.2f m, phi %.2f rad)",
+                         keys.role_name(new_leader), place.id, place.rho_des_m, place.phi_des_rad)
+        self.leader_id = new_leader
+        via = None if up is None else tuple((sc.robot(r).rho_des_m, sc.robot(r).phi_des_rad) for r in up)
+        self.core.retarget(place.rho_des_m, place.phi_des_rad, via)
+        ib = self._lead_inboxes.get(new_leader)
+        if ib is None:
+            ib = self._lead_inboxes[new_leader] = self.bus.inbox(keys.cmd(self.swarm, new_leader), maxlen=256,
+                                                                types=(UnicycleCommand,))
+        ib.drain()
+        self.lead_in = ib
+        self.lead.clear()
+        # the new leader's command is not known yet: (0, 0) stands in until it arrives
+        self.newest_lead_step, self.newest_lead_cmd = k - 1, (0.0, 0.0)
+        self.lead_misses = 0
+        self.no_wait_until = k + 2
+
     def leader_lost(self, k: int) -> str | None:
         """Why the leader counts as lost at step ``k`` (None: it is not)."""
         if k == 0:
@@ -121,7 +160,7 @@ class FollowerNode(RobotNode):
     def step(self, k: int, previous: int) -> None:
         self._take()
         lost = self.leader_lost(k)
-        if not lost and self.lockstep and k > 0 and (k - 1) not in self.lead:
+        if not lost and self.lockstep and k >= self.no_wait_until and k > 0 and (k - 1) not in self.lead:
             self._await_leader(k)
             lost = self.leader_lost(k)
         if lost and not self.orphan:

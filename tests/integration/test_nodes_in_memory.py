@@ -25,7 +25,9 @@ from world.node import WorldNode
 KEY = bytes(range(32))
 
 
-def _run_on_hub(sc):
+def _run_on_hub(sc, kill: tuple[int, int] | None = None):
+    """Run ``sc`` on one hub; ``kill = (robot_id, step)``: that robot dies as by SIGKILL (its node
+    stops, its session closes and its token vanishes) once the world's truth reaches ``step``."""
     hub = MemoryHub()
     tap = Bus(Codec(keys.LAUNCHER_ID, 9, KEY), hub.session())
     s = sc.bus.swarm
@@ -43,12 +45,26 @@ def _run_on_hub(sc):
             results[name] = e
 
     threads = []
+    nodes = {}
     for r in sc.robots:
         bus = Bus(Codec(r.id, 1, KEY), hub.session())
         buses.append(bus)
         cls = LeaderNode if r.role == "leader" else FollowerNode
-        node = cls(sc, bus, r.id, logging.getLogger(f"{r.role}{r.id}"))
+        node = nodes[r.id] = cls(sc, bus, r.id, logging.getLogger(f"{r.role}{r.id}"))
         threads.append(threading.Thread(target=run, args=(f"robot{r.id}", node.run), daemon=True))
+    if kill is not None:
+        victim, at_step = kill
+        seen = tap.subscribe(keys.tick(s), maxlen=1_000_000)
+
+        def killer() -> None:
+            while True:
+                rx = seen.get(timeout=30.0)
+                if rx is None or rx.msg.step >= at_step:
+                    break
+            nodes[victim].stop()
+            nodes[victim].bus.close()
+
+        threads.append(threading.Thread(target=killer, daemon=True))
     threads.append(threading.Thread(target=run, args=("world", world.run), daemon=True))
     for t in threads:
         t.start()
@@ -66,14 +82,14 @@ def _run_on_hub(sc):
         commands[c.step, ids.index(c.target_system)] = (c.v_mps, c.w_radps)
     for b in buses:
         b.close()
-    return results, alive, poses, commands, world
+    return results, alive, poses, commands, world, nodes
 
 
 @pytest.mark.parametrize("name", ["paper_2lm", "paper_0lm"])
 def test_nodes_on_the_memory_hub_match_in_process_bit_for_bit(name: str) -> None:
     sc = load(name)
     sc = sc.replace(clock=dataclasses.replace(sc.clock, duration_s=2.0, mode="lockstep"))
-    results, alive, poses, commands, world = _run_on_hub(sc)
+    results, alive, poses, commands, world, _ = _run_on_hub(sc)
     assert not alive, f"threads still running: {alive}"
     assert all(v == 0 for v in results.values()), results
     ref = run_in_process(sc)
@@ -81,3 +97,41 @@ def test_nodes_on_the_memory_hub_match_in_process_bit_for_bit(name: str) -> None
     assert np.array_equal(poses, ref.poses), f"max difference {np.abs(poses - ref.poses).max()}"
     assert np.array_equal(commands, ref.commands), f"max difference {np.nanmax(np.abs(commands - ref.commands))}"
     assert world.missed == 0
+
+
+def _rho(poses: np.ndarray, ids: tuple[int, ...], a: int, b: int) -> np.ndarray:
+    pa, pb = poses[:, ids.index(a), :2], poses[:, ids.index(b), :2]
+    return np.hypot(*(pa - pb).T)
+
+
+@pytest.mark.parametrize("policy", ["hold", "heal"])
+def test_a_dead_leader_orphans_its_follower_who_holds_or_heals(policy: str) -> None:
+    """Robot 2 dies at 4 s (lockstep). hold: robot 3 stops within leader_timeout_s + one step
+    and stays stopped; heal: the world points robot 3's sensor at robot 1 and robot 3 takes
+    robot 2's place behind robot 1 (within 5 cm of robot 2's rho_des within 5 s)."""
+    sc = load("paper_2lm")
+    sc = sc.replace(clock=dataclasses.replace(sc.clock, duration_s=12.0, mode="lockstep"),
+                    failsafe=dataclasses.replace(sc.failsafe, orphan_policy=policy))
+    k_kill = 400
+    results, alive, poses, commands, world, nodes = _run_on_hub(sc, kill=(2, k_kill))
+    assert not alive and results["world"] == 0, results
+    ids = tuple(sorted(r.id for r in sc.robots))
+    c3 = commands[:, ids.index(3)]
+    dt = sc.clock.dt_s
+    k_dead = next(e["step"] for e in world.failsafe_events if e["kind"] == "gone" and e["sysid"] == 2)
+    assert k_kill <= k_dead <= k_kill + 5
+    assert world.missed == 0  # nobody waited for the dead robot
+    if policy == "hold":
+        held = np.all(c3[k_dead + 2:] == 0.0, axis=1)
+        assert held.all(), f"robot 3 moved after its leader died (first at step {k_dead + 2 + np.argmin(held)})"
+        assert nodes[3].orphan  # still holding at the end: its leader never came back
+    else:
+        assert any(e["kind"] == "retarget" and e["sysid"] == 3 for e in world.failsafe_events)
+        assert nodes[3].leader_id == 1
+        rho31 = _rho(poses[:-1], ids, 3, 1)
+        err = np.abs(rho31 - sc.robot(2).rho_des_m)
+        k5 = k_dead + int(5.0 / dt)
+        assert err[k5:].max() < 0.05, f"robot 3 not within 5 cm of robot 2's place 5 s after: {err[k5:].max():.3f} m"
+    # nobody ran into anybody (the dead robot 2 stands where it stopped)
+    for a, b in ((1, 3), (2, 3), (3, 4), (2, 4)):
+        assert _rho(poses, ids, a, b).min() >= sc.control.rho_min_m, (a, b)
