@@ -106,6 +106,11 @@ def effective_scenario(args: argparse.Namespace) -> Scenario:
         die(str(e))
 
 
+UNVERIFIED_GRACE_S = 3.0
+"""How long the world waits, at the start, for a signed frame from a process whose token is up
+(heartbeats come every second) before it starts without it."""
+
+
 def frames_per_step(sc: Scenario) -> int:
     """Frames the bus carries per step of ``sc`` (what a recorder logs): bearings, observations,
     tick, truth, and every robot's command and estimate."""
@@ -232,7 +237,7 @@ class WorldNode:
         need = set(self.robot_ids) | set(self.wait_for)
         deadline = time.monotonic() + self.start_timeout_s
         last_log = 0.0
-        t0 = time.monotonic()
+        first_unverified: dict[int, float] = {}
         while True:
             self._poll_alive()
             missing = need - self.alive
@@ -240,9 +245,14 @@ class WorldNode:
                 return
             now = time.monotonic()
             unverified = self.watch.unverified() & missing
-            if unverified and now - t0 > 2.0 and now - last_log > 5.0:
-                log.warning("%s alive but no correctly signed frame from it yet: not admitted (a wrong key, or "
-                            "--no-signing? the rejected frames are logged by sender)", keys.role_names(unverified))
+            for u in unverified:
+                first_unverified.setdefault(u, now)
+            if unverified == missing and all(now - first_unverified[u] > UNVERIFIED_GRACE_S for u in unverified):
+                # everyone else is here; these have a token but none of their frames verifies
+                log.warning("starting without %s: alive (token) for %.0f s but no correctly signed frame from it "
+                            "(a wrong key, or --no-signing? its rejected frames are logged by sender); it is "
+                            "admitted if a signed frame comes", keys.role_names(unverified), UNVERIFIED_GRACE_S)
+                return
             if now > deadline:
                 die(f"start timeout: {keys.role_names(missing)} never came alive within {self.start_timeout_s:.0f} s",
                     code=4)
