@@ -388,7 +388,7 @@ class WorldNode:
             self._poll_alive()
         self.mode = FormationMode.OK
         log.info("everyone is alive: starting")
-        t_start = time.monotonic()
+        t_start = t_run = time.monotonic()  # t_start moves on past a stall; t_run does not
         last_status = t_start
         dt = sc.clock.dt_s
         stall_s = max(0.1, 10 * dt)
@@ -419,7 +419,7 @@ class WorldNode:
                 self.pub_status.put(self.status(FormationMode.OK))
                 last_status = now
         self._publish_truth(n)
-        wall = time.monotonic() - t_start
+        wall = time.monotonic() - t_run
         self.mode = FormationMode.STOPPED
         for _ in range(3):
             self.pub_status.put(self.status(FormationMode.STOPPED))
