@@ -338,7 +338,7 @@ def test_peek_header() -> None:
 def test_fast_path_and_generic_path_agree() -> None:
     """numpy scalars, ints for floats and plain ints for enums take the generic path;
     the bytes must be the ones the fast path makes for the equivalent Python values."""
-    from protocol.mavlink import LAYOUTS, _flatten
+    from protocol.mavlink_layout import LAYOUTS, _flatten
 
     rng = np.random.default_rng(11)
     for _ in range(200):
