@@ -11,6 +11,7 @@ All angles are radians, distances metres, times seconds, velocities m/s and rad/
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 import tomllib
 import types
@@ -40,6 +41,10 @@ __all__ = [
     "ControlParams",
     "BusSpec",
     "ExpectSpec",
+    "FaultSpec",
+    "FAULT_ACTIONS",
+    "PROCESS_FAULT_ACTIONS",
+    "LINK_FAULT_ACTIONS",
     "Scenario",
     "load",
     "loads",
@@ -47,6 +52,8 @@ __all__ = [
     "to_dict",
     "to_msgpack",
     "from_msgpack",
+    "to_toml",
+    "load_fault_plan",
     "shipped",
     "shipped_path",
     "SCENARIO_DIR",
@@ -227,6 +234,98 @@ class ExpectSpec:
     recover_tol_m: float = 0.05  # > 0
 
 
+PROCESS_FAULT_ACTIONS = ("kill", "term", "stop", "restart", "clone", "misconfigure")
+"""Fault actions on processes, executed by the launcher (deploy/launch.py)."""
+LINK_FAULT_ACTIONS = ("drop", "delay", "duplicate", "reorder", "corrupt", "partition")
+"""Fault actions on links, applied by each process's transport (protocol/transport/faulty.py)."""
+FAULT_ACTIONS = PROCESS_FAULT_ACTIONS + LINK_FAULT_ACTIONS
+
+# Which process faults each kind of target takes. A restarted world would start again from step
+# 0, which the robots ignore; a restarted recorder would overwrite the log; the world and the
+# recorder refuse nothing, so a clone or a wrong key means nothing there.
+_TARGET_ACTIONS = {
+    "robot": PROCESS_FAULT_ACTIONS,
+    "world": ("kill", "term", "stop"),
+    "recorder": ("kill", "term", "stop"),
+    "router": ("kill", "term", "stop", "restart"),
+}
+
+
+@dataclass(frozen=True, slots=True)
+class FaultSpec:
+    """One ``[[faults]]`` entry: a process fault (the launcher executes it) or a link fault (every
+    process's transport applies it; protocol/transport/faulty.py's LinkFault, same field names,
+    ``src``/``dst`` for its ``from``/``to``). Times are simulation seconds. docs/faults.md."""
+
+    at_s: float
+    action: str  # FAULT_ACTIONS
+    # Process faults: "world", "leader", "robot:N", "robots:2-4" or "robots:2,4", "recorder",
+    # "router". Link faults: "" (they select frames with key/src/dst, or cut groups).
+    target: str = ""
+    # stop, restart: > 0 (how long the process is stopped / down); misconfigure: 0 = for good,
+    # > 0 = restarted with the right key after it; a link fault: > 0, the window it is active.
+    duration_s: float = 0.0
+    key: str | None = None  # link: key expression of the frames it selects (None: all)
+    src: tuple[int, ...] | None = None  # link: senders' system ids (TOML also `from`)
+    dst: tuple[int, ...] | None = None  # link: receiving processes' system ids (TOML also `to`)
+    p: float = 1.0  # link: probability per selected frame
+    delay_s: float = 0.0  # link, delay: wall seconds
+    jitter_s: float = 0.0  # link, delay: +- uniform wall seconds, <= delay_s
+    groups: tuple[tuple[int, ...], ...] = ()  # link, partition: disjoint groups of system ids
+
+    @property
+    def is_link(self) -> bool:
+        return self.action in LINK_FAULT_ACTIONS
+
+    @property
+    def end_s(self) -> float:
+        """When the fault ends (at_s for an instantaneous one: kill, term, clone, misconfigure for good)."""
+        return self.at_s + self.duration_s
+
+    def target_kind(self) -> str:
+        """"robot", "world", "recorder", "router" or "link"."""
+        if self.is_link:
+            return "link"
+        return "robot" if self.target == "leader" or self.target.startswith(("robot:", "robots:")) else self.target
+
+    def robot_ids(self, sc: "Scenario") -> tuple[int, ...]:
+        """The robots a process fault targets, in order (empty for world, recorder, router, links)."""
+        t = self.target
+        if t == "leader":
+            return (sc.leader_robot.id,)
+        if t.startswith("robot:"):
+            return (_int_id(t[len("robot:"):], t),)
+        if t.startswith("robots:"):
+            body = t[len("robots:"):]
+            if "-" in body and "," not in body:
+                lo, hi = (_int_id(x, t) for x in body.split("-", 1))
+                if hi < lo:
+                    raise ValueError(f"range {lo}-{hi} is empty")
+                return tuple(range(lo, hi + 1))
+            ids = tuple(_int_id(x, t) for x in body.split(","))
+            if len(set(ids)) != len(ids):
+                raise ValueError(f"{t!r} names a robot twice")
+            return ids
+        return ()
+
+    def link_fault(self) -> Any:
+        """This link fault as a :class:`protocol.transport.faulty.LinkFault` (ValueError if invalid)."""
+        from protocol.transport.faulty import LinkFault
+
+        return LinkFault(
+            action=self.action, at_s=self.at_s, duration_s=self.duration_s, key=self.key,
+            src=None if self.src is None else frozenset(self.src),
+            dst=None if self.dst is None else frozenset(self.dst), p=self.p, delay_s=self.delay_s,
+            jitter_s=self.jitter_s, groups=tuple(frozenset(g) for g in self.groups))
+
+
+def _int_id(text: str, target: str) -> int:
+    text = text.strip()
+    if not text.isdigit():
+        raise ValueError(f"{text!r} in target {target!r} is not a robot id")
+    return int(text)
+
+
 @dataclass(frozen=True, slots=True)
 class Scenario:
     name: str
@@ -244,6 +343,7 @@ class Scenario:
     bus: BusSpec = field(default_factory=BusSpec)
     failsafe: FailsafeSpec = field(default_factory=FailsafeSpec)
     expect: ExpectSpec = field(default_factory=ExpectSpec)
+    faults: tuple[FaultSpec, ...] = ()  # the fault plan ([[faults]], docs/faults.md)
 
     # ---- derived views -------------------------------------------------------------------------
     @property
@@ -301,6 +401,28 @@ class Scenario:
             s = dataclasses.replace(s, seed=seed)
         return s if s is self else _validate(s)  # e.g. a --duration shorter than one step
 
+    def with_faults(self, plan: dict[str, Any], source: str = "the fault plan") -> Scenario:
+        """This scenario with a fault plan's ``[[faults]]`` appended to its own, and the plan's
+        ``seed`` (if any) as its seed: the same plan and seed give the same faults. ``plan`` is a
+        parsed TOML table with only ``faults`` and ``seed``; anything else, or an invalid entry,
+        raises a one-line ScenarioError naming ``source`` and the key."""
+        if not isinstance(plan, dict):
+            raise ScenarioError(f"{source}: expected a table, got {type(plan).__name__}")
+        unknown = sorted(set(plan) - {"faults", "seed"})
+        if unknown:
+            raise ScenarioError(f"{source}: unknown key {unknown[0]} (a fault plan has only [[faults]] and seed)")
+        base = to_dict(self)
+        entries = plan.get("faults", [])
+        if not isinstance(entries, list):
+            raise ScenarioError(f"{source}: faults must be an array of tables ([[faults]])")
+        base["faults"] = base["faults"] + list(entries)
+        if "seed" in plan:
+            base["seed"] = plan["seed"]
+        try:
+            return from_dict(base)
+        except ScenarioError as e:
+            raise ScenarioError(f"{source}: {e}") from None
+
     def seed_sequence(self, stream: str, robot_id: int = 0) -> np.random.SeedSequence:
         """The one place random streams are derived: world process noise, world sensor noise and
         each agent's own filter get independent, reproducible streams from `seed`."""
@@ -312,7 +434,7 @@ class Scenario:
         return np.random.Generator(np.random.PCG64(self.seed_sequence(stream, robot_id)))
 
 
-_STREAMS = {"world.process": 1, "world.sensor": 2, "agent": 3, "agent.init": 4}
+_STREAMS = {"world.process": 1, "world.sensor": 2, "agent": 3, "agent.init": 4, "faults": 5}
 
 
 # ---- validation ---------------------------------------------------------------------------------
@@ -464,12 +586,55 @@ def _validate(s: Scenario) -> Scenario:
         need(ex.rho_min_m >= 0, "expect.rho_min_m", ex.rho_min_m, ">= 0 or absent (control.rho_min_m)")
     need(ex.recover_s > 0, "expect.recover_s", ex.recover_s, "> 0")
     need(ex.recover_tol_m > 0, "expect.recover_tol_m", ex.recover_tol_m, "> 0")
+    # ---- fault plan
+    for i, f in enumerate(s.faults):
+        _validate_fault(s, i, f, bad, need)
     # ---- bus
     if not s.bus.swarm or any(c in s.bus.swarm for c in "/*$?#"):
         raise bad(f"bus.swarm must be a non-empty key chunk without / * $ ? #, got {s.bus.swarm!r}")
     if s.bus.key_file is not None:
         need(bool(s.bus.key_file), "bus.key_file", s.bus.key_file, "a non-empty path or absent")
     return s
+
+
+_LINK_ONLY = ("key", "src", "dst", "p", "delay_s", "jitter_s", "groups")
+
+
+def _validate_fault(s: Scenario, i: int, f: FaultSpec, bad: Any, need: Any) -> None:
+    where = f"faults[{i}]"
+    need(f.action in FAULT_ACTIONS, f"{where}.action", f.action, "one of " + ", ".join(FAULT_ACTIONS))
+    need(f.at_s >= 0, f"{where}.at_s", f.at_s, ">= 0 (simulation seconds)")
+    if f.is_link:
+        need(f.target == "", f"{where}.target", f.target,
+             "empty for a link fault (it selects frames with key, from/src, to/dst, or groups)")
+        try:
+            f.link_fault()
+        except ValueError as e:
+            raise bad(f"{where}: {e}") from None
+        return
+    defaults = FaultSpec(0.0, "kill")
+    for name in _LINK_ONLY:
+        if getattr(f, name) != getattr(defaults, name):
+            raise bad(f"{where}.{name} applies to link faults only (action {f.action!r})")
+    kind = f.target_kind()
+    allowed = _TARGET_ACTIONS.get(kind)
+    if allowed is None:
+        raise bad(f"{where}.target = {f.target!r} outside its range: world, leader, robot:N, robots:A-B, "
+                  "robots:A,B,..., recorder or router")
+    try:
+        ids = f.robot_ids(s)
+    except ValueError as e:
+        raise bad(f"{where}.target = {f.target!r}: {e}") from None
+    known = {r.id for r in s.robots}
+    for rid in ids:
+        need(rid in known, f"{where}.target", f.target, f"robots of the scenario (ids {sorted(known)})")
+    need(f.action in allowed, f"{where}.action", f.action, f"for target {kind}: one of {', '.join(allowed)}")
+    if f.action in ("stop", "restart"):
+        need(f.duration_s > 0, f"{where}.duration_s", f.duration_s, f"> 0 (how long {f.action} lasts)")
+    elif f.action == "misconfigure":
+        need(f.duration_s >= 0, f"{where}.duration_s", f.duration_s, ">= 0 (0: for good; > 0: the right key back after it)")
+    else:
+        need(f.duration_s == 0, f"{where}.duration_s", f.duration_s, f"0 ({f.action} is instantaneous)")
 
 
 # ---- dict <-> dataclass -------------------------------------------------------------------------
@@ -550,9 +715,29 @@ def _build(cls: type, data: Any, path: str) -> Any:
     return cls(**kwargs)
 
 
+def _fault_aliases(data: Any) -> Any:
+    """``[[faults]]`` as docs/faults.md writes them: ``from``/``to`` for ``src``/``dst`` (Python
+    keywords cannot be field names), and a single system id for a list of one."""
+    if not isinstance(data, dict) or not isinstance(data.get("faults"), list):
+        return data
+    entries = []
+    for i, e in enumerate(data["faults"]):
+        if isinstance(e, dict):
+            e = dict(e)
+            for alias, name in (("from", "src"), ("to", "dst")):
+                if alias in e:
+                    if name in e:
+                        raise ScenarioError(f"faults[{i}]: both {alias} and {name} (the same key)")
+                    e[name] = e.pop(alias)
+                if isinstance(e.get(name), int) and not isinstance(e.get(name), bool):
+                    e[name] = [e[name]]
+        entries.append(e)
+    return {**data, "faults": entries}
+
+
 def from_dict(data: dict[str, Any]) -> Scenario:
     """Build and validate a Scenario from plain data (as parsed from TOML or msgpack)."""
-    return _validate(_build(Scenario, data, ""))
+    return _validate(_build(Scenario, _fault_aliases(data), ""))
 
 
 def to_dict(s: Scenario) -> dict[str, Any]:
@@ -609,3 +794,54 @@ def from_msgpack(payload: bytes) -> Scenario:
     except Exception as e:  # msgpack raises several unrelated types
         raise ScenarioError(f"scenario payload is not valid msgpack: {e}") from None
     return from_dict(data)
+
+
+def load_fault_plan(path: str | Path) -> dict[str, Any]:
+    """A ``--faults FILE``: its parsed TOML (``[[faults]]`` and optionally ``seed``), for
+    :meth:`Scenario.with_faults`. ScenarioError if the file is missing or not TOML."""
+    p = Path(path)
+    if not p.is_file():
+        raise ScenarioError(f"fault plan not found: {path}")
+    try:
+        return tomllib.loads(p.read_text(encoding="utf-8"))
+    except tomllib.TOMLDecodeError as e:
+        raise ScenarioError(f"{path}: not valid TOML: {e}") from None
+    except (OSError, UnicodeDecodeError) as e:
+        raise ScenarioError(f"{path}: cannot read: {e}") from None
+
+
+def _toml_value(v: Any) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, int):
+        return str(v)
+    if isinstance(v, float):
+        return repr(v)  # finite (the loader refuses the rest); repr reads back bit for bit
+    if isinstance(v, str):
+        return json.dumps(v)  # a JSON string is a TOML basic string
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    if isinstance(v, dict):
+        return "{" + ", ".join(f"{k} = {_toml_value(x)}" for k, x in v.items() if x is not None) + "}"
+    raise TypeError(f"no TOML form for {v!r}")  # pragma: no cover
+
+
+def to_toml(s: Scenario) -> str:
+    """The scenario as a TOML file that :func:`loads` reads back to an equal Scenario (absent =
+    None). The launcher writes the scenario with its overrides and fault plan this way, for the
+    world to serve."""
+    d = to_dict(s)
+    top, tables, arrays = [], [], []
+    for k, v in d.items():
+        if v is None:
+            continue
+        if isinstance(v, dict):
+            tables.append(f"\n[{k}]")
+            tables += [f"{kk} = {_toml_value(vv)}" for kk, vv in v.items() if vv is not None]
+        elif isinstance(v, list) and v and all(isinstance(x, dict) for x in v):
+            for x in v:
+                arrays.append(f"\n[[{k}]]")
+                arrays += [f"{kk} = {_toml_value(vv)}" for kk, vv in x.items() if vv is not None]
+        else:
+            top.append(f"{k} = {_toml_value(v)}")
+    return "\n".join(top + tables + arrays) + "\n"
