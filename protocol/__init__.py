@@ -5,7 +5,7 @@ Modules (import what you need; importing the package itself loads nothing heavy)
 
 * :mod:`protocol.messages` — frozen dataclasses (Tick, LandmarkBearing, RelativeObservation,
   UnicycleCommand, PoseEstimate, RelativeStateEstimate, AgentStatus, TruePose, TruePoses,
-  Heartbeat); stdlib only, safe for cores.
+  FaultEvent, Heartbeat); stdlib only, safe for cores.
 * :mod:`protocol.keys` — every Zenoh key expression.
 * :mod:`protocol.mavlink` — :class:`~protocol.mavlink.Codec`: messages <-> signed MAVLink 2 frames.
 * :mod:`protocol.signing` — swarm keys, anti-replay rules.

@@ -14,6 +14,7 @@ key                                    payload             published by (sender)
 ``swarm/<s>/<id>/estimate``            POSE_/REL_STATE_E.  robot <id>                recorder
 ``swarm/<s>/<id>/status``              AGENT_STATUS        robot <id>                launcher, rec.
 ``swarm/<s>/<id>/heartbeat``           HEARTBEAT           every process <id>        everyone
+``swarm/<s>/252/fault``                FAULT_EVENT         launcher (252)            recorder/report
 ``swarm/<s>/truth/<id>``               TRUE_POSES (**)     world (250)               recorder/report
 ``swarm/<s>/alive/<id>``               liveliness token    process <id>              launcher, world
 ``swarm/<s>/scenario``                 queryable (msgpack) world / launcher          agents at start
@@ -48,7 +49,9 @@ TOPIC_CMD = "cmd"
 TOPIC_ESTIMATE = "estimate"
 TOPIC_STATUS = "status"
 TOPIC_HEARTBEAT = "heartbeat"
-TOPICS = (TOPIC_TICK, TOPIC_BEARING, TOPIC_RELOBS, TOPIC_CMD, TOPIC_ESTIMATE, TOPIC_STATUS, TOPIC_HEARTBEAT)
+TOPIC_FAULT = "fault"
+TOPICS = (TOPIC_TICK, TOPIC_BEARING, TOPIC_RELOBS, TOPIC_CMD, TOPIC_ESTIMATE, TOPIC_STATUS, TOPIC_HEARTBEAT,
+          TOPIC_FAULT)
 SEG_TRUTH = "truth"
 SEG_ALIVE = "alive"
 SEG_SCENARIO = "scenario"
@@ -134,6 +137,11 @@ def heartbeat(swarm: str, sysid: int) -> str:
     return topic(swarm, sysid, TOPIC_HEARTBEAT)
 
 
+def fault(swarm: str) -> str:
+    """The fault plan's events as the launcher executes them: ``swarm/<s>/252/fault``."""
+    return topic(swarm, LAUNCHER_ID, TOPIC_FAULT)
+
+
 def truth(swarm: str, robot_id: int) -> str:
     """Truth key ``swarm/<s>/truth/<id>`` (recorder/report only): TRUE_POSES of the group of up to
     10 robots whose first robot is ``robot_id`` (TRUE_POSE of that one robot in older logs)."""
@@ -203,12 +211,14 @@ def parse(key: str) -> ParsedKey:
 def expected_sender(key: str) -> int | None:
     """System id whose frames are legitimate on ``key`` (None: any sender, e.g. heartbeats of ...).
 
-    tick/bearing/relobs/truth are sent by the world; cmd/estimate/status/heartbeat by
-    the system named in the key.
+    tick/bearing/relobs/truth are sent by the world; fault by the launcher; cmd/estimate/
+    status/heartbeat by the system named in the key.
     """
     p = parse(key)
     if p.kind in (TOPIC_TICK, TOPIC_BEARING, TOPIC_RELOBS, SEG_TRUTH):
         return WORLD_ID
+    if p.kind == TOPIC_FAULT:
+        return LAUNCHER_ID
     if p.kind in (TOPIC_CMD, TOPIC_ESTIMATE, TOPIC_STATUS, TOPIC_HEARTBEAT):
         return p.sysid
     return None

@@ -104,6 +104,7 @@ _CONSTRAINTS: dict[type, dict[str, str]] = {
     m.PoseEstimate: {"n_eff": _NONNEG, "observability_sv": _NONNEG},
     m.AgentStatus: {"mode": _ENUM},
     m.TruePoses: {"count": _COUNT},
+    m.FaultEvent: {"sim_time_s": _NONNEG, "at_s": _NONNEG},
 }
 _COV_DIAG = (0, 3, 5)  # xx, yy, tt in the upper-triangle layout
 
@@ -192,6 +193,7 @@ _GEN_CLASSES = {
     m.AgentStatus: _Gen(_GEN_LAYOUTS["AGENT_STATUS"]),
     m.TruePose: _Gen(_GEN_LAYOUTS["TRUE_POSE"]),
     m.TruePoses: _Gen(_GEN_LAYOUTS["TRUE_POSES"]),
+    m.FaultEvent: _Gen(_GEN_LAYOUTS["FAULT_EVENT"]),
     m.Heartbeat: _Gen(_GEN_LAYOUTS["HEARTBEAT"]),
 }
 LAYOUTS: dict[type, _Layout] = {cls: _Layout(cls, gen) for cls, gen in _GEN_CLASSES.items()}

@@ -57,6 +57,40 @@ class FormationMode(IntEnum):
     STOPPED = 4
 
 
+class FaultAction(IntEnum):
+    """FAULT_ACTION enum of the dialect (FAULT_EVENT.action), in protocol.scenario.FAULT_ACTIONS order."""
+
+    KILL = 0
+    TERM = 1
+    STOP = 2
+    RESTART = 3
+    CLONE = 4
+    MISCONFIGURE = 5
+    DROP = 6
+    DELAY = 7
+    DUPLICATE = 8
+    REORDER = 9
+    CORRUPT = 10
+    PARTITION = 11
+
+
+class FaultPhase(IntEnum):
+    """FAULT_PHASE enum of the dialect (FAULT_EVENT.phase)."""
+
+    START = 0
+    END = 1
+
+
+class FaultTarget(IntEnum):
+    """FAULT_TARGET enum of the dialect (FAULT_EVENT.target_kind)."""
+
+    ROBOT = 0
+    WORLD = 1
+    RECORDER = 2
+    ROUTER = 3
+    LINK = 4
+
+
 @dataclass(frozen=True, slots=True)
 class Tick:
     """FORMATION_TICK (59000): world clock, sent after the measurements of step ``step``."""
@@ -219,6 +253,24 @@ class TruePoses:
 
 
 @dataclass(frozen=True, slots=True)
+class FaultEvent:
+    """FAULT_EVENT (59009): one event of the fault plan as the launcher executed it, sent by the
+    launcher (252) so the recorder logs it. ``action``, ``phase``, ``target_kind`` are the ints of
+    :class:`FaultAction`, :class:`FaultPhase`, :class:`FaultTarget`; ``target_system`` the robot
+    (0 for another target); ``fault_index`` the entry of ``Scenario.faults``."""
+
+    MSG_ID: ClassVar[int] = 59009
+    step: int
+    sim_time_s: float
+    at_s: float
+    fault_index: int
+    action: int
+    phase: int
+    target_kind: int
+    target_system: int
+
+
+@dataclass(frozen=True, slots=True)
 class Heartbeat:
     """Standard MAVLink HEARTBEAT (0), sent at 1 Hz by every process.
 
@@ -254,6 +306,7 @@ Message = Union[
     AgentStatus,
     TruePose,
     TruePoses,
+    FaultEvent,
     Heartbeat,
 ]
 

@@ -374,6 +374,62 @@ enums["FORMATION_MODE"][4] = EnumEntry("FORMATION_MODE_STOPPED", """Stopped (end
 FORMATION_MODE_ENUM_END = 5
 enums["FORMATION_MODE"][5] = EnumEntry("FORMATION_MODE_ENUM_END", """""")
 
+# FAULT_ACTION
+enums["FAULT_ACTION"] = Enum()
+enums["FAULT_ACTION"].bitmask = False
+FAULT_ACTION_KILL = 0
+enums["FAULT_ACTION"][0] = EnumEntry("FAULT_ACTION_KILL", """SIGKILL the target process.""")
+FAULT_ACTION_TERM = 1
+enums["FAULT_ACTION"][1] = EnumEntry("FAULT_ACTION_TERM", """SIGTERM the target process.""")
+FAULT_ACTION_STOP = 2
+enums["FAULT_ACTION"][2] = EnumEntry("FAULT_ACTION_STOP", """SIGSTOP the target, SIGCONT at the end.""")
+FAULT_ACTION_RESTART = 3
+enums["FAULT_ACTION"][3] = EnumEntry("FAULT_ACTION_RESTART", """SIGKILL the target, start it again at the end.""")
+FAULT_ACTION_CLONE = 4
+enums["FAULT_ACTION"][4] = EnumEntry("FAULT_ACTION_CLONE", """Start a second process with the target's id.""")
+FAULT_ACTION_MISCONFIGURE = 5
+enums["FAULT_ACTION"][5] = EnumEntry("FAULT_ACTION_MISCONFIGURE", """Restart the target with a wrong signing key (the right one back at the end, if it has one).""")
+FAULT_ACTION_DROP = 6
+enums["FAULT_ACTION"][6] = EnumEntry("FAULT_ACTION_DROP", """Link: frames not delivered.""")
+FAULT_ACTION_DELAY = 7
+enums["FAULT_ACTION"][7] = EnumEntry("FAULT_ACTION_DELAY", """Link: frames delivered later.""")
+FAULT_ACTION_DUPLICATE = 8
+enums["FAULT_ACTION"][8] = EnumEntry("FAULT_ACTION_DUPLICATE", """Link: frames delivered twice.""")
+FAULT_ACTION_REORDER = 9
+enums["FAULT_ACTION"][9] = EnumEntry("FAULT_ACTION_REORDER", """Link: frames delivered after the next one.""")
+FAULT_ACTION_CORRUPT = 10
+enums["FAULT_ACTION"][10] = EnumEntry("FAULT_ACTION_CORRUPT", """Link: one byte of the frame flipped.""")
+FAULT_ACTION_PARTITION = 11
+enums["FAULT_ACTION"][11] = EnumEntry("FAULT_ACTION_PARTITION", """Link: groups of processes cannot hear each other.""")
+FAULT_ACTION_ENUM_END = 12
+enums["FAULT_ACTION"][12] = EnumEntry("FAULT_ACTION_ENUM_END", """""")
+
+# FAULT_PHASE
+enums["FAULT_PHASE"] = Enum()
+enums["FAULT_PHASE"].bitmask = False
+FAULT_PHASE_START = 0
+enums["FAULT_PHASE"][0] = EnumEntry("FAULT_PHASE_START", """The fault starts (an instantaneous one only has this).""")
+FAULT_PHASE_END = 1
+enums["FAULT_PHASE"][1] = EnumEntry("FAULT_PHASE_END", """The fault ends (SIGCONT, the restart, the right key back, the link healed).""")
+FAULT_PHASE_ENUM_END = 2
+enums["FAULT_PHASE"][2] = EnumEntry("FAULT_PHASE_ENUM_END", """""")
+
+# FAULT_TARGET
+enums["FAULT_TARGET"] = Enum()
+enums["FAULT_TARGET"].bitmask = False
+FAULT_TARGET_ROBOT = 0
+enums["FAULT_TARGET"][0] = EnumEntry("FAULT_TARGET_ROBOT", """The robot target_system.""")
+FAULT_TARGET_WORLD = 1
+enums["FAULT_TARGET"][1] = EnumEntry("FAULT_TARGET_WORLD", """The world.""")
+FAULT_TARGET_RECORDER = 2
+enums["FAULT_TARGET"][2] = EnumEntry("FAULT_TARGET_RECORDER", """The recorder.""")
+FAULT_TARGET_ROUTER = 3
+enums["FAULT_TARGET"][3] = EnumEntry("FAULT_TARGET_ROUTER", """The Zenoh router.""")
+FAULT_TARGET_LINK = 4
+enums["FAULT_TARGET"][4] = EnumEntry("FAULT_TARGET_LINK", """The links, as the plan's entry selects them (applied by every process's transport).""")
+FAULT_TARGET_ENUM_END = 5
+enums["FAULT_TARGET"][5] = EnumEntry("FAULT_TARGET_ENUM_END", """""")
+
 # HL_FAILURE_FLAG
 enums["HL_FAILURE_FLAG"] = Enum()
 enums["HL_FAILURE_FLAG"].bitmask = True
@@ -6341,6 +6397,7 @@ MAVLINK_MSG_ID_RELATIVE_STATE_ESTIMATE = 59005
 MAVLINK_MSG_ID_AGENT_STATUS = 59006
 MAVLINK_MSG_ID_TRUE_POSE = 59007
 MAVLINK_MSG_ID_TRUE_POSES = 59008
+MAVLINK_MSG_ID_FAULT_EVENT = 59009
 MAVLINK_MSG_ID_SYS_STATUS = 1
 MAVLINK_MSG_ID_SYSTEM_TIME = 2
 MAVLINK_MSG_ID_PING = 4
@@ -6949,6 +7006,54 @@ class MAVLink_true_poses_message(MAVLink_message):
 # Define name on the class for backwards compatibility (it is now msgname).
 # Done with setattr to hide the class variable from mypy.
 setattr(MAVLink_true_poses_message, "name", mavlink_msg_deprecated_name_property())
+
+
+class MAVLink_fault_event_message(MAVLink_message):
+    """
+    A fault plan's event as the launcher executed it (a process fault)
+    or saw it begin or end (a link fault, applied by the processes
+    themselves), at the world's step it saw. One per robot of a group
+    target. For the log and the report; never read by a robot.
+    """
+
+    id = MAVLINK_MSG_ID_FAULT_EVENT
+    msgname = "FAULT_EVENT"
+    fieldnames = ["step", "sim_time_s", "at_s", "fault_index", "action", "phase", "target_kind", "target_system"]
+    ordered_fieldnames = ["sim_time_s", "at_s", "step", "fault_index", "action", "phase", "target_kind", "target_system"]
+    fieldtypes = ["uint32_t", "double", "double", "uint16_t", "uint8_t", "uint8_t", "uint8_t", "uint8_t"]
+    fielddisplays_by_name: Dict[str, str] = {}
+    fieldenums_by_name: Dict[str, str] = {"action": "FAULT_ACTION", "phase": "FAULT_PHASE", "target_kind": "FAULT_TARGET"}
+    fieldunits_by_name: Dict[str, str] = {"sim_time_s": "s", "at_s": "s"}
+    native_format = bytearray(b"<ddIHBBBB")
+    orders = [2, 0, 1, 3, 4, 5, 6, 7]
+    lengths = [1, 1, 1, 1, 1, 1, 1, 1]
+    array_lengths = [0, 0, 0, 0, 0, 0, 0, 0]
+    crc_extra = 207
+    unpacker = struct.Struct("<ddIHBBBB")
+    instance_field = None
+    instance_offset = -1
+
+    def __init__(self, step: int, sim_time_s: float, at_s: float, fault_index: int, action: int, phase: int, target_kind: int, target_system: int):
+        MAVLink_message.__init__(self, MAVLink_fault_event_message.id, MAVLink_fault_event_message.msgname)
+        self._fieldnames = MAVLink_fault_event_message.fieldnames
+        self._instance_field = MAVLink_fault_event_message.instance_field
+        self._instance_offset = MAVLink_fault_event_message.instance_offset
+        self.step = step
+        self.sim_time_s = sim_time_s
+        self.at_s = at_s
+        self.fault_index = fault_index
+        self.action = action
+        self.phase = phase
+        self.target_kind = target_kind
+        self.target_system = target_system
+
+    def pack(self, mav: "MAVLink", force_mavlink1: bool = False) -> bytes:
+        return self._pack(mav, self.crc_extra, self.unpacker.pack(self.sim_time_s, self.at_s, self.step, self.fault_index, self.action, self.phase, self.target_kind, self.target_system), force_mavlink1=force_mavlink1)
+
+
+# Define name on the class for backwards compatibility (it is now msgname).
+# Done with setattr to hide the class variable from mypy.
+setattr(MAVLink_fault_event_message, "name", mavlink_msg_deprecated_name_property())
 
 
 class MAVLink_sys_status_message(MAVLink_message):
@@ -17033,6 +17138,7 @@ mavlink_map: Dict[int, Type[MAVLink_message]] = {
     MAVLINK_MSG_ID_AGENT_STATUS: MAVLink_agent_status_message,
     MAVLINK_MSG_ID_TRUE_POSE: MAVLink_true_pose_message,
     MAVLINK_MSG_ID_TRUE_POSES: MAVLink_true_poses_message,
+    MAVLINK_MSG_ID_FAULT_EVENT: MAVLink_fault_event_message,
     MAVLINK_MSG_ID_SYS_STATUS: MAVLink_sys_status_message,
     MAVLINK_MSG_ID_SYSTEM_TIME: MAVLink_system_time_message,
     MAVLINK_MSG_ID_PING: MAVLink_ping_message,
@@ -17914,6 +18020,46 @@ class MAVLink(object):
 
         """
         self.send(self.true_poses_encode(step, count, robot_id, x_m, y_m, theta_rad), force_mavlink1=force_mavlink1)
+
+    def fault_event_encode(self, step: int, sim_time_s: float, at_s: float, fault_index: int, action: int, phase: int, target_kind: int, target_system: int) -> MAVLink_fault_event_message:
+        """
+        A fault plan's event as the launcher executed it (a process fault) or
+        saw it begin or end (a link fault, applied by the processes
+        themselves), at the world's step it saw. One per robot of a
+        group target. For the log and the report; never read by a
+        robot.
+
+        step                      : The world's newest step when the launcher executed the event. (type:uint32_t)
+        sim_time_s                : Simulation time of that step, seconds. [s] (type:double)
+        at_s                      : The time the plan set for this event (at_s, or at_s + duration_s for an end), seconds. [s] (type:double)
+        fault_index               : Index of the entry in the scenario's fault plan. (type:uint16_t)
+        action                    : What the fault does. (type:uint8_t, values:FAULT_ACTION)
+        phase                     : Start or end. (type:uint8_t, values:FAULT_PHASE)
+        target_kind               : The kind of process it acts on. (type:uint8_t, values:FAULT_TARGET)
+        target_system             : System id of the robot it acts on; 0 for any other target. (type:uint8_t)
+
+        """
+        return MAVLink_fault_event_message(step, sim_time_s, at_s, fault_index, action, phase, target_kind, target_system)
+
+    def fault_event_send(self, step: int, sim_time_s: float, at_s: float, fault_index: int, action: int, phase: int, target_kind: int, target_system: int, force_mavlink1: bool = False) -> None:
+        """
+        A fault plan's event as the launcher executed it (a process fault) or
+        saw it begin or end (a link fault, applied by the processes
+        themselves), at the world's step it saw. One per robot of a
+        group target. For the log and the report; never read by a
+        robot.
+
+        step                      : The world's newest step when the launcher executed the event. (type:uint32_t)
+        sim_time_s                : Simulation time of that step, seconds. [s] (type:double)
+        at_s                      : The time the plan set for this event (at_s, or at_s + duration_s for an end), seconds. [s] (type:double)
+        fault_index               : Index of the entry in the scenario's fault plan. (type:uint16_t)
+        action                    : What the fault does. (type:uint8_t, values:FAULT_ACTION)
+        phase                     : Start or end. (type:uint8_t, values:FAULT_PHASE)
+        target_kind               : The kind of process it acts on. (type:uint8_t, values:FAULT_TARGET)
+        target_system             : System id of the robot it acts on; 0 for any other target. (type:uint8_t)
+
+        """
+        self.send(self.fault_event_encode(step, sim_time_s, at_s, fault_index, action, phase, target_kind, target_system), force_mavlink1=force_mavlink1)
 
     def sys_status_encode(self, onboard_control_sensors_present: int, onboard_control_sensors_enabled: int, onboard_control_sensors_health: int, load: int, voltage_battery: int, current_battery: int, battery_remaining: int, drop_rate_comm: int, errors_comm: int, errors_count1: int, errors_count2: int, errors_count3: int, errors_count4: int, onboard_control_sensors_present_extended: int = 0, onboard_control_sensors_enabled_extended: int = 0, onboard_control_sensors_health_extended: int = 0) -> MAVLink_sys_status_message:
         """

@@ -29,6 +29,34 @@
         <description>Stopped (end of run or operator request).</description>
       </entry>
     </enum>
+    <enum name="FAULT_ACTION">
+      <description>What a fault plan's event does (FAULT_EVENT.action; docs/faults.md).</description>
+      <entry value="0" name="FAULT_ACTION_KILL"><description>SIGKILL the target process.</description></entry>
+      <entry value="1" name="FAULT_ACTION_TERM"><description>SIGTERM the target process.</description></entry>
+      <entry value="2" name="FAULT_ACTION_STOP"><description>SIGSTOP the target, SIGCONT at the end.</description></entry>
+      <entry value="3" name="FAULT_ACTION_RESTART"><description>SIGKILL the target, start it again at the end.</description></entry>
+      <entry value="4" name="FAULT_ACTION_CLONE"><description>Start a second process with the target's id.</description></entry>
+      <entry value="5" name="FAULT_ACTION_MISCONFIGURE"><description>Restart the target with a wrong signing key (the right one back at the end, if it has one).</description></entry>
+      <entry value="6" name="FAULT_ACTION_DROP"><description>Link: frames not delivered.</description></entry>
+      <entry value="7" name="FAULT_ACTION_DELAY"><description>Link: frames delivered later.</description></entry>
+      <entry value="8" name="FAULT_ACTION_DUPLICATE"><description>Link: frames delivered twice.</description></entry>
+      <entry value="9" name="FAULT_ACTION_REORDER"><description>Link: frames delivered after the next one.</description></entry>
+      <entry value="10" name="FAULT_ACTION_CORRUPT"><description>Link: one byte of the frame flipped.</description></entry>
+      <entry value="11" name="FAULT_ACTION_PARTITION"><description>Link: groups of processes cannot hear each other.</description></entry>
+    </enum>
+    <enum name="FAULT_PHASE">
+      <description>Whether a FAULT_EVENT marks the start or the end of a fault.</description>
+      <entry value="0" name="FAULT_PHASE_START"><description>The fault starts (an instantaneous one only has this).</description></entry>
+      <entry value="1" name="FAULT_PHASE_END"><description>The fault ends (SIGCONT, the restart, the right key back, the link healed).</description></entry>
+    </enum>
+    <enum name="FAULT_TARGET">
+      <description>The kind of process a FAULT_EVENT acts on.</description>
+      <entry value="0" name="FAULT_TARGET_ROBOT"><description>The robot target_system.</description></entry>
+      <entry value="1" name="FAULT_TARGET_WORLD"><description>The world.</description></entry>
+      <entry value="2" name="FAULT_TARGET_RECORDER"><description>The recorder.</description></entry>
+      <entry value="3" name="FAULT_TARGET_ROUTER"><description>The Zenoh router.</description></entry>
+      <entry value="4" name="FAULT_TARGET_LINK"><description>The links, as the plan's entry selects them (applied by every process's transport).</description></entry>
+    </enum>
   </enums>
   <messages>
     <message id="59000" name="FORMATION_TICK">
@@ -109,6 +137,17 @@
       <field type="double[10]" name="x_m" units="m">True x of each entry, metres.</field>
       <field type="double[10]" name="y_m" units="m">True y of each entry, metres.</field>
       <field type="double[10]" name="theta_rad" units="rad">True heading of each entry, radians.</field>
+    </message>
+    <message id="59009" name="FAULT_EVENT">
+      <description>A fault plan's event as the launcher executed it (a process fault) or saw it begin or end (a link fault, applied by the processes themselves), at the world's step it saw. One per robot of a group target. For the log and the report; never read by a robot.</description>
+      <field type="uint32_t" name="step">The world's newest step when the launcher executed the event.</field>
+      <field type="double" name="sim_time_s" units="s">Simulation time of that step, seconds.</field>
+      <field type="double" name="at_s" units="s">The time the plan set for this event (at_s, or at_s + duration_s for an end), seconds.</field>
+      <field type="uint16_t" name="fault_index">Index of the entry in the scenario's fault plan.</field>
+      <field type="uint8_t" name="action" enum="FAULT_ACTION">What the fault does.</field>
+      <field type="uint8_t" name="phase" enum="FAULT_PHASE">Start or end.</field>
+      <field type="uint8_t" name="target_kind" enum="FAULT_TARGET">The kind of process it acts on.</field>
+      <field type="uint8_t" name="target_system">System id of the robot it acts on; 0 for any other target.</field>
     </message>
   </messages>
 </mavlink>

@@ -52,6 +52,9 @@ def random_message(rng: np.random.Generator, cls: type | None = None) -> m.Messa
     if cls is m.TruePoses:
         n = int(rng.integers(0, m.TRUE_POSES_MAX + 1))
         return m.TruePoses.of(_u32(rng), [(_u8(rng), _f(rng), _f(rng), _f(rng, 3)) for _ in range(n)])
+    if cls is m.FaultEvent:
+        return m.FaultEvent(_u32(rng), abs(_f(rng, 1e3)), abs(_f(rng, 1e3)), int(rng.integers(0, 2**16)),
+                            int(rng.integers(0, 12)), int(rng.integers(0, 2)), int(rng.integers(0, 5)), _u8(rng))
     if cls is m.Heartbeat:
         return m.Heartbeat(_u8(rng), _u8(rng), _u8(rng), _u32(rng), _u8(rng), _u8(rng))
     raise TypeError(cls)

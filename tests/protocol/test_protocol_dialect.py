@@ -20,7 +20,7 @@ def test_generation_is_wire_protocol_2() -> None:
 
 def test_project_ids_in_reserved_range_and_match_dataclasses() -> None:
     ours = {k: v for k, v in d.mavlink_map.items() if 59000 <= k <= 59099}
-    assert sorted(ours) == list(range(59000, 59009))
+    assert sorted(ours) == list(range(59000, 59010))
     for cls in m.ALL_MESSAGES:
         assert cls.MSG_ID in d.mavlink_map, cls
     # no project message outside the range
@@ -28,6 +28,7 @@ def test_project_ids_in_reserved_range_and_match_dataclasses() -> None:
     assert names == {
         "FORMATION_TICK", "LANDMARK_BEARING", "RELATIVE_OBSERVATION", "UNICYCLE_COMMAND",
         "POSE_ESTIMATE", "RELATIVE_STATE_ESTIMATE", "AGENT_STATUS", "TRUE_POSE", "TRUE_POSES",
+        "FAULT_EVENT",
     }
 
 
@@ -52,6 +53,9 @@ def test_messages_constants_match_dialect() -> None:
     assert m.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED == d.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
     for mode in m.FormationMode:
         assert getattr(d, f"FORMATION_MODE_{mode.name}") == mode.value
+    for enum, prefix in ((m.FaultAction, "FAULT_ACTION"), (m.FaultPhase, "FAULT_PHASE"), (m.FaultTarget, "FAULT_TARGET")):
+        assert {e.name: e.value for e in enum} == {k[len(prefix) + 1:]: v for k, v in vars(d).items()
+                                                   if k.startswith(prefix + "_") and not k.endswith("_ENUM_END")}
 
 
 def test_regenerated_layout_table_equals_committed(tmp_path: Path) -> None:

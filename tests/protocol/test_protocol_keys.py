@@ -12,7 +12,7 @@ SWARM = "alpha-1"
 
 
 def _all_concrete(s: str = SWARM) -> list[str]:
-    out = [keys.tick(s), keys.scenario(s)]
+    out = [keys.tick(s), keys.scenario(s), keys.fault(s)]
     for rid in (1, 2, 17, keys.MAX_ROBOT_ID):
         out += [keys.bearing(s, rid), keys.relobs(s, rid), keys.cmd(s, rid), keys.estimate(s, rid), keys.truth(s, rid)]
     for sid in (1, 3, keys.WORLD_ID, keys.RECORDER_ID, keys.LAUNCHER_ID, 255):
@@ -83,6 +83,8 @@ def test_parse_roundtrip_and_expected_sender() -> None:
     assert keys.expected_sender(keys.tick(SWARM)) == keys.WORLD_ID
     assert keys.expected_sender(keys.truth(SWARM, 3)) == keys.WORLD_ID
     assert keys.expected_sender(keys.heartbeat(SWARM, 251)) == 251
+    assert keys.fault(SWARM) == f"swarm/{SWARM}/252/fault"
+    assert keys.expected_sender(keys.fault(SWARM)) == keys.LAUNCHER_ID
     with pytest.raises(ValueError):
         keys.parse("swarm/x/3/unknown")
     with pytest.raises(ValueError):
