@@ -32,7 +32,7 @@ frame, counter-clockwise from its heading: docs/conventions.md, reading 1).
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -44,7 +44,7 @@ from protocol.scenario import Scenario
 
 FloatArray = NDArray[np.float64]
 
-__all__ = ["Check", "Verdict", "Series", "evaluate", "recovery_times", "relative_range_bearing", "V_TOL_MPS"]
+__all__ = ["Check", "Verdict", "Series", "evaluate", "outage_ends", "FaultOutcome", "faults_from_events", "recovery_times", "relative_range_bearing", "V_TOL_MPS"]
 
 # Commands are clipped to exactly control.v_min_mps; this only absorbs rounding of a limit the
 # expectation states in other units or arithmetic.
@@ -203,45 +203,142 @@ def recovery_times(t_s: FloatArray, err: FloatArray, spans: Sequence[tuple[float
     return out
 
 
+def outage_ends(series: Series, outages: Mapping[int, Sequence[tuple[float, float]]]) -> dict[int, list[tuple[float, float]]]:
+    """Per robot, each outage (start_s, end_s) of the plan as (start_s, back_s): back_s is the time
+    of the robot's first command at or after end_s (a restarted process takes a while to join,
+    and in lockstep the world does not wait for it); inf if it never comes back."""
+    t = series.t_s
+    col = {rid: i for i, rid in enumerate(series.ids)}
+    out: dict[int, list[tuple[float, float]]] = {}
+    for rid, spans in outages.items():
+        if rid not in col:
+            continue
+        have = ~np.isnan(series.commands[:, col[rid], 0])
+        for start, end in spans:
+            idx = np.nonzero(have & (t >= end - 1e-9))[0]
+            out.setdefault(rid, []).append((float(start), float(t[idx[0]]) if idx.size else math.inf))
+    return out
+
+
+def _descendants(scenario: Scenario, ids: set[int]) -> set[int]:
+    """Followers whose chain of leaders goes through one of ``ids`` (orphans when those are down)."""
+    by_id = {r.id: r for r in scenario.robots}
+    out = set()
+    for r in scenario.followers:
+        cur = r
+        while cur.role == "follower":
+            if cur.leader_id in ids:
+                out.add(r.id)
+                break
+            cur = by_id[cur.leader_id]
+    return out - ids
+
+
+@dataclass(frozen=True)
+class FaultOutcome:
+    """What a fault plan's executed events mean for the verdict (:func:`faults_from_events`)."""
+
+    planned_losses: frozenset[int] = frozenset()
+    fault_spans: tuple[tuple[float, float], ...] = ()
+    outages: dict[int, list[tuple[float, float]]] = field(default_factory=dict)
+
+
+_DOWN = ("kill", "term", "stop", "restart", "misconfigure")
+
+
+def faults_from_events(events: Sequence[dict[str, Any]], scenario: Scenario) -> FaultOutcome:
+    """The verdict's inputs from the FAULT_EVENTs of a run (``deploy.logread.fault_events``, or
+    the launcher's own list): robots taken down for good (kill, term, a misconfigure without a
+    duration, or a stop/restart/misconfigure whose end the run did not reach) are planned losses;
+    robots taken down and brought back have an outage (start, end); every other fault is a span
+    (start, end), end = start for an instantaneous one. Times are the executed ones."""
+    starts: dict[tuple[int, int], float] = {}
+    ends: dict[tuple[int, int], float] = {}
+    action: dict[tuple[int, int], tuple[str, str]] = {}
+    for e in events:
+        k = (int(e["fault_index"]), int(e["target_system"]))
+        (starts if e["phase"] == "start" else ends)[k] = float(e["sim_time_s"])
+        action[k] = (e["action"], e["target"])
+    lost: set[int] = set()
+    spans: list[tuple[float, float]] = []
+    outages: dict[int, list[tuple[float, float]]] = {}
+    for k, t0 in starts.items():
+        idx, rid = k
+        act, target = action[k]
+        spec = scenario.faults[idx] if idx < len(scenario.faults) else None
+        end = ends.get(k)
+        if target == "robot" and act in _DOWN:
+            for_good = act in ("kill", "term") or (act == "misconfigure" and spec is not None and spec.duration_s == 0)
+            if for_good or end is None:
+                lost.add(rid)
+                spans.append((t0, t0))
+            else:
+                outages.setdefault(rid, []).append((t0, end))
+            continue
+        if end is None:
+            end = t0 + (spec.duration_s if spec is not None else 0.0)
+        spans.append((t0, max(t0, end)))
+    return FaultOutcome(frozenset(lost), tuple(sorted(set(spans))), outages)
+
+
 def evaluate(series: Series, scenario: Scenario, planned_losses: Iterable[int] = (),
-             fault_spans: Sequence[tuple[float, float]] = ()) -> Verdict:
+             fault_spans: Sequence[tuple[float, float]] = (),
+             outages: Mapping[int, Sequence[tuple[float, float]]] | None = None) -> Verdict:
     """Judge ``series`` against ``scenario.expect`` (module docstring for each check).
 
-    planned_losses: robot ids a fault plan takes down on purpose (not lost, not judged on settling).
-    fault_spans: (start_s, end_s) of each fault; the ``recovery`` check is there only if given."""
+    planned_losses: robot ids a fault plan takes down on purpose for good (not lost, not judged on
+    settling, nor are the followers under them, which hold or heal as their failsafe says).
+    fault_spans: (start_s, end_s) of each fault; the ``recovery`` check is there only if given,
+    and settling is not judged from a span's start to recover_s after its end (recovery is).
+    outages: per robot, (start_s, end_s) of the faults that take it down and bring it back
+    (stop, restart, a misconfigure with a duration): its missing commands from start_s until it
+    is back (:func:`outage_ends`) are not lost, and each such span counts as a fault span that
+    ends when the robot is back."""
     ex = scenario.expect
     planned = set(planned_losses)
     t = series.t_s
     col = {rid: i for i, rid in enumerate(series.ids)}
-    followers = [r for r in scenario.followers if r.id not in planned and r.id in col and r.leader_id in col]
+    back = outage_ends(series, outages or {})
+    spans = list(fault_spans) + [sp for v in back.values() for sp in v]
+    orphans = _descendants(scenario, planned)
+    followers = [r for r in scenario.followers
+                 if r.id not in planned and r.id not in orphans and r.id in col and r.leader_id in col]
     rho_err = np.empty((len(t), len(followers)))
     phi_err = np.empty((len(t), len(followers)))
     for j, r in enumerate(followers):
         rho, phi = relative_range_bearing(series.poses[:, col[r.id]], series.poses[:, col[r.leader_id]])
         rho_err[:, j] = rho - r.rho_des_m
         phi_err[:, j] = wrap(phi - r.phi_des_rad)
-    checks = [_settle("settle_rho", t, rho_err, followers, ex.settle_s, ex.settle_tol_m, "m")]
+    excluded = np.zeros(len(t), bool)  # steps in a fault or its recovery: judged by `recovery`
+    for start, end in spans:
+        excluded |= (t >= start - 1e-9) & (t < end + ex.recover_s)
+    checks = [_settle("settle_rho", t, rho_err, followers, ex.settle_s, ex.settle_tol_m, "m", excluded, orphans)]
     if ex.settle_phi_tol_rad is not None:
-        checks.append(_settle("settle_phi", t, phi_err, followers, ex.settle_s, ex.settle_phi_tol_rad, "rad"))
+        checks.append(_settle("settle_phi", t, phi_err, followers, ex.settle_s, ex.settle_phi_tol_rad, "rad",
+                              excluded, orphans))
     rho_min = ex.rho_min_m if ex.rho_min_m is not None else scenario.control.rho_min_m
     checks.append(_separation(series, rho_min))
     v_min = ex.v_min_mps if ex.v_min_mps is not None else min(0.0, scenario.control.v_min_mps)
     checks.append(_backwards(series, v_min))
-    checks.append(_lost(series, planned))
-    if fault_spans:
-        checks.append(_recovery(t, rho_err, fault_spans, ex.recover_s, ex.recover_tol_m))
+    checks.append(_lost(series, planned, back))
+    if spans:
+        checks.append(_recovery(t, rho_err, spans, ex.recover_s, ex.recover_tol_m))
     return Verdict(checks)
 
 
 def _settle(name: str, t: FloatArray, err: FloatArray, followers: list[Any], settle_s: float, tol: float,
-            unit: str) -> Check:
+            unit: str, excluded: Any = None, orphans: set[int] = frozenset()) -> Check:
     if not followers:
-        return Check(name, True, None, tol, "no followers", judged=False)
+        note = "; orphans not judged: " + ", ".join(f"R{r}" for r in sorted(orphans)) if orphans else ""
+        return Check(name, True, None, tol, "no followers" + note, judged=False)
     win = t >= settle_s - 1e-9
+    if excluded is not None:
+        win &= ~excluded
     if not win.any():
         end = float(t[-1]) if len(t) else 0.0
-        return Check(name, True, None, tol, f"the run ends at {end:.2f} s, before settle_s = {settle_s} s",
-                     judged=False)
+        why = (f"the run ends at {end:.2f} s, before settle_s = {settle_s} s" if not (t >= settle_s - 1e-9).any()
+               else "every step after settle_s is in a fault or its recovery")
+        return Check(name, True, None, tol, why, judged=False)
     e = np.abs(err[win])
     missing = int(np.isnan(e).sum())
     worst = np.where(np.isnan(e), np.inf, e).max(axis=0)  # a step without truth cannot be called settled
@@ -261,6 +358,10 @@ def _settle(name: str, t: FloatArray, err: FloatArray, followers: list[Any], set
             parts.append("all within throughout")
     if missing:
         parts.append(f"{missing} samples without truth")
+    if excluded is not None and excluded.any():
+        parts.append(f"{int(excluded.sum())} steps in faults not judged")
+    if orphans:
+        parts.append("orphans not judged: " + ", ".join(f"R{r}" for r in sorted(orphans)))
     value = float(worst.max())
     return Check(name, bool(value <= tol), value, tol, ", ".join(parts))
 
@@ -289,9 +390,19 @@ def _backwards(series: Series, v_min: float) -> Check:
                  f"R{series.ids[r]} at {series.t_s[k]:.2f} s")
 
 
-def _lost(series: Series, planned: set[int]) -> Check:
-    missing = {rid: int(np.isnan(series.commands[:, c, 0]).sum()) for c, rid in enumerate(series.ids)
-               if rid not in planned}
+def _lost(series: Series, planned: set[int], back: Mapping[int, Sequence[tuple[float, float]]] = {}) -> Check:
+    t = series.t_s
+    missing: dict[int, int] = {}
+    excused = 0
+    for c, rid in enumerate(series.ids):
+        if rid in planned:
+            continue
+        gap = np.isnan(series.commands[:, c, 0])
+        out = np.zeros(len(t), bool)
+        for start, until in back.get(rid, ()):
+            out |= (t >= start - 1e-9) & (t < until)
+        excused += int((gap & out).sum())
+        missing[rid] = int((gap & ~out).sum())
     n_missing = sum(missing.values())
     parts = []
     if n_missing:
@@ -300,15 +411,17 @@ def _lost(series: Series, planned: set[int]) -> Check:
     value = n_missing
     if missed is None:
         parts.append("world's missed deadlines unknown")
-    elif planned:
+    elif planned or back:
         # The world's count is not per robot: a robot taken down on purpose is missed at least once.
-        parts.append(f"world's missed deadlines {missed} (not judged with planned losses)")
+        parts.append(f"world's missed deadlines {missed} (not judged with planned losses or outages)")
     else:
         value += int(missed)
         if missed:
             parts.append(f"world's missed deadlines {missed}")
     if planned:
         parts.append(f"planned losses {sorted(planned)}")
+    if excused:
+        parts.append(f"{excused} steps of planned outages not counted")
     if not parts:
         parts.append("every robot's command at every step")
     return Check("robots_lost", value == 0, value, 0, "; ".join(parts))
