@@ -45,7 +45,7 @@ from protocol.mavlink import Codec, FrameHeader
 from protocol.scenario import Scenario, from_dict
 from protocol.seq import SeqTracker
 
-__all__ = ["LogData", "Frame", "load_log", "load_run", "run_from_log", "bus_health", "LogError"]
+__all__ = ["LogData", "Frame", "load_log", "load_run", "run_from_log", "bus_health", "fault_events", "LogError"]
 
 
 class LogError(ValueError):
@@ -250,6 +250,33 @@ def run_from_log(log: LogData, scenario: Scenario | None = None) -> RunResult:
 def load_run(path: str | Path) -> RunResult:
     """The run recorded in ``path`` (finished or cut log) as a :class:`deploy.sim.RunResult`."""
     return run_from_log(load_log(path))
+
+
+def fault_events(log: LogData, swarm: str | None = None) -> list[dict[str, Any]]:
+    """The fault plan's events the launcher published (FAULT_EVENT on ``swarm/<s>/252/fault``), in
+    the order received: ``step``, ``sim_time_s`` (when it was executed), ``at_s`` (when the plan set it),
+    ``fault_index`` (entry of the scenario's ``faults``), ``action`` (``"kill"``...), ``phase``
+    (``"start"`` or ``"end"``), ``target`` (``"robot"``, ``"world"``, ``"recorder"``, ``"router"``,
+    ``"link"``), ``target_system`` (robot id, 0 otherwise), ``log_ns`` (the recorder's receive time)."""
+    if swarm is None:
+        try:
+            swarm = log.scenario().bus.swarm
+        except LogError:
+            swarm = log.swarm() or "formation"
+    out = []
+    for f in log.frames.get(keys.fault(swarm), ()):
+        e = f.msg
+        if not isinstance(e, m.FaultEvent) or f.header.sysid != keys.LAUNCHER_ID:
+            continue
+        try:
+            action, phase, target = (m.FaultAction(e.action).name.lower(), m.FaultPhase(e.phase).name.lower(),
+                                     m.FaultTarget(e.target_kind).name.lower())
+        except ValueError:
+            continue  # a value this reader does not know
+        out.append({"step": e.step, "sim_time_s": e.sim_time_s, "at_s": e.at_s, "fault_index": e.fault_index,
+                    "action": action, "phase": phase, "target": target, "target_system": e.target_system,
+                    "log_ns": f.log_ns})
+    return out
 
 
 def sent_ns(f: Frame) -> int:

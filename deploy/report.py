@@ -39,9 +39,9 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from deploy.logread import LogData, LogError, bus_health, load_log, run_from_log, sent_ns  # noqa: E402
+from deploy.logread import LogData, LogError, bus_health, fault_events, load_log, run_from_log, sent_ns  # noqa: E402
 from deploy.sim import RunResult  # noqa: E402
-from deploy.verdict import Check, Series, Verdict, evaluate  # noqa: E402
+from deploy.verdict import Check, Series, Verdict, evaluate, faults_from_events  # noqa: E402
 from protocol import keys  # noqa: E402
 from protocol.angles import wrap  # noqa: E402
 
@@ -190,19 +190,26 @@ def fig_bus(logd: LogData, bus: dict[str, Any], out: Path, swarm: str) -> str:
 # --------------------------------------------------------------------------- report
 
 
-def _verdict(run: RunResult | None, bus: dict[str, Any], run_error: str | None) -> Verdict:
-    """The run judged against its scenario's [expect]; a log without a run cannot pass."""
+def _verdict(run: RunResult | None, bus: dict[str, Any], run_error: str | None,
+             events: list[dict[str, Any]] = ()) -> Verdict:
+    """The run judged against its scenario's [expect], with what its fault plan did (planned
+    losses, outages, fault spans: docs/verdict.md); a log without a run cannot pass."""
     if run is None:
         return Verdict([Check("run_in_log", False, None, None, run_error or "no run in the log")])
-    return evaluate(Series.from_run(run, bus), run.scenario)
+    fo = faults_from_events(events, run.scenario)
+    return evaluate(Series.from_run(run, bus), run.scenario, fo.planned_losses, fo.fault_spans, fo.outages)
 
 
-def make_report(mcap_path: str | Path, out_dir: str | Path) -> dict[str, Any]:
+def make_report(mcap_path: str | Path, out_dir: str | Path,
+                events: list[dict[str, Any]] | None = None) -> dict[str, Any]:
     """Rebuild the run from ``mcap_path``, write the figures and ``metrics.json`` in ``out_dir``.
 
     Returns the metrics dict (JSON-ready): :func:`deploy.metrics.run_metrics` of the rebuilt run,
-    plus ``bus``, ``log`` and ``figures``. A log without truth or scenario (e.g. a bus capture of
-    something else) still gets the ``bus`` section; ``run_error`` then says why there is no run.
+    plus ``bus``, ``log``, ``faults`` (the fault plan's executed events) and ``figures``. A log
+    without truth or scenario (e.g. a bus capture of something else) still gets the ``bus``
+    section; ``run_error`` then says why there is no run. ``events``: the fault events, if the
+    caller knows them better than the log (the launcher, when its recorder was cut); default:
+    the log's FAULT_EVENTs (:func:`deploy.logread.fault_events`).
     """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -241,7 +248,14 @@ def make_report(mcap_path: str | Path, out_dir: str | Path) -> dict[str, Any]:
     except Exception as e:
         log.warning("bus figure failed: %s", e)
     metrics["bus"] = bus
-    metrics["verdict"] = _verdict(run, bus, metrics.get("run_error")).to_dict()
+    if events is None:
+        events = fault_events(logd, swarm)
+    metrics["faults"] = {"events": [{k: v for k, v in e.items() if k != "log_ns"} for e in events]}
+    if run is not None and events:
+        fo = faults_from_events(events, run.scenario)
+        metrics["faults"].update(planned_losses=sorted(fo.planned_losses), fault_spans=[list(x) for x in fo.fault_spans],
+                                 outages={str(k): [list(x) for x in v] for k, v in fo.outages.items()})
+    metrics["verdict"] = _verdict(run, bus, metrics.get("run_error"), events).to_dict()
     md = logd.metadata
     metrics["log"] = {
         "path": str(mcap_path),
