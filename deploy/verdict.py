@@ -220,6 +220,17 @@ def outage_ends(series: Series, outages: Mapping[int, Sequence[tuple[float, floa
     return out
 
 
+def _merge(spans: list[tuple[float, float]]) -> list[tuple[float, float]]:
+    """Overlapping or touching fault spans as one: recovery is judged after the last of them."""
+    out: list[tuple[float, float]] = []
+    for a, b in sorted(spans):
+        if out and a <= out[-1][1]:
+            out[-1] = (out[-1][0], max(out[-1][1], b))
+        else:
+            out.append((a, b))
+    return out
+
+
 def _descendants(scenario: Scenario, ids: set[int]) -> set[int]:
     """Followers whose chain of leaders goes through one of ``ids`` (orphans when those are down)."""
     by_id = {r.id: r for r in scenario.robots}
@@ -299,7 +310,7 @@ def evaluate(series: Series, scenario: Scenario, planned_losses: Iterable[int] =
     t = series.t_s
     col = {rid: i for i, rid in enumerate(series.ids)}
     back = outage_ends(series, outages or {})
-    spans = list(fault_spans) + [sp for v in back.values() for sp in v]
+    spans = _merge(list(fault_spans) + [sp for v in back.values() for sp in v])
     orphans = _descendants(scenario, planned)
     followers = [r for r in scenario.followers
                  if r.id not in planned and r.id not in orphans and r.id in col and r.leader_id in col]

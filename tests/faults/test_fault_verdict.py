@@ -99,3 +99,11 @@ def test_the_verdicts_inputs_from_the_executed_events():
     assert fo.planned_losses == {4, 2}
     assert fo.outages == {3: [(2.0, 3.02)]}
     assert fo.fault_spans == ((1.01, 1.01), (3.0, 3.0), (4.0, 6.0), (5.0, 5.0))
+
+
+def test_touching_spans_are_judged_as_one():
+    """A link fault that ends when a kill happens: recovery is judged after both, not in between."""
+    gap = T >= 2.0
+    v = evaluate(_series(None, gap), _scenario(), planned_losses={3}, fault_spans=[(1.0, 2.0), (2.0, 2.0)])
+    rec = _check(v, "recovery")
+    assert rec.passed and "fault 1-2 s: 0.00 s" in rec.detail and rec.detail.count("fault") == 1
