@@ -13,11 +13,23 @@ world's progress, and at the end writes to DIR:
     logs/*.log      each process's log
     swarm.key       the run's MAVLink signing key (generated)
 
-Exit code 0 only if every process exited cleanly, the report was written and the run passed its
-verdict (the scenario's ``[expect]``, printed at the end; docs/verdict.md); 1 otherwise, naming the
-failed checks of a failed verdict; 2 for bad arguments or scenario; 130 on Ctrl-C. Ctrl-C stops every
-child and still leaves a readable log. A child that dies is named, with its exit code and the last
-lines of its log.
+    faults_executed.json  with a fault plan: every event as executed (step, times), and those the
+                    run did not reach
+
+A fault plan (``--faults FILE``, or the scenario's own ``[[faults]]``; docs/faults.md) kills,
+stops, restarts, clones or misconfigures processes at given simulation times; its link faults
+are applied by the processes themselves. Each event is logged here and published as a
+FAULT_EVENT, so bus.mcap and the report show it.
+
+Exit code 0 only if every process exited as expected, the report was written and the run passed
+its verdict (the scenario's ``[expect]``, printed at the end; docs/verdict.md); 1 otherwise
+(naming the failed checks of a failed verdict, or the process that died); 2 for bad arguments,
+scenario, fault plan or output paths (checked before anything starts); 130 on Ctrl-C. Ctrl-C stops
+every child and still leaves a readable log; a second Ctrl-C kills them and exits at once. A child
+that dies is named, with its exit code and the last lines of its log; it ends the run unless the
+plan caused it or ``--keep-going`` is given. A dead router or recorder never ends the run: the
+robots and the world go on, and a cut log is recovered into bus.mcap (the cut file kept as
+bus.cut.mcap).
 """
 
 from __future__ import annotations
@@ -35,12 +47,14 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from deploy import mcap_io
+from deploy.faultplan import FaultRunner, child_name, robot_child_name
 from protocol import keys
 from protocol.bus import Bus
 from protocol.transport.zenoh_transport import free_tcp_endpoint, make_config
 from protocol.mavlink import Codec
-from protocol.messages import AgentStatus, Heartbeat
-from protocol.scenario import Scenario, ScenarioError, load, to_dict
+from protocol.messages import AgentStatus, Heartbeat, Tick
+from protocol.scenario import Scenario, ScenarioError, load, load_fault_plan, to_dict, to_toml
 from protocol.signing import generate_key, load_key, save_key
 
 log = logging.getLogger("launch")
@@ -57,12 +71,24 @@ class Child:
     essential: bool = True
     nice: int = 0
     returncode: int | None = None
+    # The fault plan ended (or will end) this process: its exit is not a failure of the run.
+    planned_exit: bool = False
+    expect_rc: int | None = None  # a clone must be refused: exit 5
+    faulted: bool = False  # stopped or misconfigured by the plan: not waited for at the end
+    sysid: int = 0  # its system id (robots, world, recorder), for its liveliness token
     _fh: object = field(default=None, repr=False)
 
-    def start(self, cwd: Path) -> None:
-        self._fh = open(self.log_path, "wb")
+    def start(self, cwd: Path, argv: list[str] | None = None) -> None:
+        """Start (or start again: the log is appended to, after a marker line) with ``argv``
+        (default: its own)."""
+        again = self.proc is not None
+        self._fh = open(self.log_path, "ab" if again else "wb")
+        if again:
+            self._fh.write(f"---- started again by the fault plan: {' '.join(argv or self.argv)}\n".encode())
+            self._fh.flush()
+        self.returncode = None
         incr = self.nice
-        self.proc = subprocess.Popen(self.argv, stdout=self._fh, stderr=subprocess.STDOUT, cwd=cwd,
+        self.proc = subprocess.Popen(argv or self.argv, stdout=self._fh, stderr=subprocess.STDOUT, cwd=cwd,
                                      stdin=subprocess.DEVNULL, preexec_fn=(lambda: os.nice(incr)) if incr else None)
 
     def poll(self) -> int | None:
@@ -121,6 +147,11 @@ def build_parser() -> argparse.ArgumentParser:
                         "500 steps behind, so the ring never overflows), 10 with the realtime clock (the "
                         "machine idles between ticks, so the recorder keeps up and the robots' tick-to-command "
                         "latency drops). Figures: docs/processes.md")
+    p.add_argument("--faults", metavar="FILE",
+                   help="a fault plan: a TOML file of [[faults]] (and optionally seed, which then replaces the "
+                        "scenario's), appended to the scenario's own; docs/faults.md")
+    p.add_argument("--keep-going", action="store_true",
+                   help="a child that dies unplanned does not end the run: the verdict judges what it did")
     p.add_argument("--no-signing", action="store_true", help="unsigned frames (debugging only)")
     p.add_argument("--no-report", action="store_true", help="skip the report, and so the verdict, at the end")
     p.add_argument("--timeout", type=float, metavar="S", help="wall-clock limit for the run (default: generous)")
@@ -147,6 +178,29 @@ def _wait_port(endpoint: str, timeout_s: float) -> bool:
     return False
 
 
+def check_output_dir(out: Path) -> str | None:
+    """None if ``out`` (and its logs/ folder) can be created and written, else a one-line reason.
+    Every output of the run (bus.mcap, world_summary.json, metrics.json, logs/, the key) is in it."""
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "logs").mkdir(exist_ok=True)
+    except OSError as e:
+        return f"cannot create output directory {out}: {e.strerror or e}"
+    for d in (out, out / "logs"):
+        probe = d / f".write-test-{os.getpid()}"
+        try:
+            probe.write_bytes(b"")
+            probe.unlink()
+        except OSError as e:
+            return f"output directory {d} is not writable: {e.strerror or e}"
+    for name in ("bus.mcap", "world_summary.json", "metrics.json", "scenario.json", "scenario.toml",
+                 "faults_executed.json"):
+        f = out / name
+        if f.exists() and (f.is_dir() or not os.access(f, os.W_OK)):
+            return f"cannot write {f}: {'a directory' if f.is_dir() else 'not writable'}"
+    return None
+
+
 class Launcher:
     def __init__(self, args: argparse.Namespace, sc: Scenario, out: Path) -> None:
         self.args = args
@@ -158,7 +212,13 @@ class Launcher:
         self.py = sys.executable
         self.endpoint = free_tcp_endpoint()
         self.key_path = out / "swarm.key"
+        self.wrong_key_path = out / "wrong.key"  # a misconfigure fault's key: not the swarm's
         self.max_rss: dict[str, int] = {}
+        self.faults: FaultRunner | None = None
+        self.unplanned: list[str] = []  # children that died without the plan's doing
+        self.alive_ids: set[int] = set()
+        self._alive_sub = None
+        self.log_note = ""
 
     # ---- argv --------------------------------------------------------------------------------
     def _bus_args(self, mode: str) -> list[str]:
@@ -169,14 +229,10 @@ class Launcher:
         return a
 
     def _world_argv(self) -> list[str]:
-        a = [self.py, "-m", "world", "--scenario", str(self.args.scenario_path), "--wait-for", str(keys.RECORDER_ID),
+        # The scenario as this launcher resolved it (overrides and fault plan included), written
+        # as TOML: what the world serves is what every process, the log and the report see.
+        a = [self.py, "-m", "world", "--scenario", str(self.out / "scenario.toml"), "--wait-for", str(keys.RECORDER_ID),
              "--summary", str(self.out / "world_summary.json")]
-        if self.args.duration is not None:
-            a += ["--duration", repr(self.args.duration)]
-        if self.args.seed is not None:
-            a += ["--seed", str(self.args.seed)]
-        if self.args.clock:
-            a += ["--clock", self.args.clock]
         return a + self._bus_args(self.args.zenoh_mode)
 
     def _recorder_nice(self) -> int:
@@ -192,16 +248,76 @@ class Launcher:
                                    L / "router.log"))
         self.children.append(Child("recorder", [self.py, "-m", "deploy.record", "--out", str(self.out / "bus.mcap"),
                                                 "--swarm", self.sc.bus.swarm] + self._bus_args(mode),
-                                   L / "recorder.log", nice=self._recorder_nice()))
-        self.children.append(Child("world", self._world_argv(), L / "world.log"))
+                                   L / "recorder.log", nice=self._recorder_nice(), sysid=keys.RECORDER_ID))
+        self.children.append(Child("world", self._world_argv(), L / "world.log", sysid=keys.WORLD_ID))
         for r in self.sc.robots:
             mod = "agents.leader" if r.role == "leader" else "agents.follower"
-            name = f"{'leader' if r.role == 'leader' else 'follower'}{r.id}"
+            name = robot_child_name(self.sc, r.id)
             self.children.append(Child(name, [self.py, "-m", mod, "--id", str(r.id), "--swarm", self.sc.bus.swarm]
-                                       + self._bus_args(mode), L / f"{name}.log"))
+                                       + self._bus_args(mode), L / f"{name}.log", sysid=r.id))
 
     def child(self, name: str) -> Child:
         return next(c for c in self.children if c.name == name)
+
+    # ---- the fault plan's hooks (deploy/faultplan.py) ----------------------------------------
+    def _poll_alive(self) -> None:
+        if self._alive_sub is None:
+            return
+        for ev in self._alive_sub.drain():
+            if ev.sysid is not None:
+                (self.alive_ids.add if ev.alive else self.alive_ids.discard)(ev.sysid)
+
+    def _wait_token_gone(self, sysid: int, timeout_s: float = 3.0) -> None:
+        """Wait until the liveliness token of ``sysid`` is gone: a process started again with that
+        id before would see it and refuse to run beside it (exit 5)."""
+        deadline = time.monotonic() + timeout_s
+        self._poll_alive()
+        while sysid in self.alive_ids and time.monotonic() < deadline:
+            time.sleep(0.02)
+            self._poll_alive()
+
+    def signal(self, name: str, sig: int, planned: bool) -> None:
+        c = self.child(name)
+        c.planned_exit = c.planned_exit or planned
+        c.faulted = sig == signal.SIGSTOP
+        c.signal(sig)
+
+    def kill(self, name: str, planned: bool, wait: bool = False) -> None:
+        c = self.child(name)
+        c.planned_exit = c.planned_exit or planned
+        c.signal(signal.SIGCONT)  # a stopped process dies on SIGKILL too; this keeps its state clear
+        c.signal(signal.SIGKILL)
+        if wait:
+            c.wait(5.0)
+            if c.sysid:
+                self._wait_token_gone(c.sysid)
+
+    def start_again(self, name: str, wrong_key: bool) -> None:
+        c = self.child(name)
+        if c.proc is not None and c.proc.poll() is None:
+            self.kill(name, planned=True, wait=True)
+        c.poll()
+        if c.sysid:
+            self._wait_token_gone(c.sysid)
+        argv = list(c.argv)
+        if wrong_key:
+            if not self.wrong_key_path.exists():
+                save_key(self.wrong_key_path, generate_key())
+            if "--key-file" in argv:
+                argv[argv.index("--key-file") + 1] = str(self.wrong_key_path)
+            else:  # an unsigned run: a key the others do not have
+                argv = [a for a in argv if a != "--no-signing"] + ["--key-file", str(self.wrong_key_path)]
+        c.start(self.out, argv)
+        c.planned_exit = False
+        c.faulted = wrong_key
+
+    def clone(self, name: str) -> None:
+        c = self.child(name)
+        n = sum(1 for x in self.children if x.name.startswith(f"{name}.clone"))
+        clone = Child(f"{name}.clone{n + 1}", list(c.argv), self.logs / f"{name}.clone{n + 1}.log", essential=False,
+                      planned_exit=True, expect_rc=5)
+        self.children.append(clone)
+        clone.start(self.out)
 
     # ---- run ---------------------------------------------------------------------------------
     def run(self) -> int:
@@ -210,6 +326,7 @@ class Launcher:
             save_key(self.key_path, generate_key())
         self.plan()
         (self.out / "scenario.json").write_text(json.dumps(to_dict(self.sc), indent=1))
+        (self.out / "scenario.toml").write_text(to_toml(self.sc))
         t0 = time.monotonic()
         router = self.child("router")
         router.start(self.out)
@@ -225,13 +342,33 @@ class Launcher:
         self.finish_recorder()
         wall = time.monotonic() - t0
         self.stop_all()
-        if rc == 0 and any(c.returncode != 0 for c in self.children):
-            bad = {c.name: c.returncode for c in self.children if c.returncode != 0}
+        self.write_faults_executed()
+        bad = {c.name: c.returncode for c in self.children if not self._exited_as_expected(c)}
+        if rc == 0 and bad:
             log.error("processes did not stop cleanly: %s", bad)
             rc = 1
         if rc == 0 and not self.args.no_report:
             rc = self.report(wall)
+        if self.unplanned and not self.args.keep_going:
+            # the run went on (a router or recorder) and was reported, but it is not a pass
+            log.error("died during the run, not by the fault plan: %s", ", ".join(self.unplanned))
+            rc = rc or 1
         return rc
+
+    def _exited_as_expected(self, c: Child) -> bool:
+        """Exit 0, or the plan's doing, or a death already named (self.unplanned)."""
+        if c.name in self.unplanned:
+            return True
+        if c.expect_rc is not None:
+            return c.returncode == c.expect_rc
+        return c.returncode == 0 or c.planned_exit or c.faulted
+
+    def write_faults_executed(self) -> None:
+        if self.faults is None:
+            return
+        doc = {"executed": self.faults.executed, "not_reached": self.faults.not_reached(),
+               "plan": [to_dict(f) for f in self.sc.faults]}
+        (self.out / "faults_executed.json").write_text(json.dumps(doc, indent=1))
 
     def supervise(self, t0: float) -> int:
         sc = self.sc
@@ -245,13 +382,26 @@ class Launcher:
                        dynamic_ncols=True, mininterval=0.2)
         key = None if self.args.no_signing else load_key(self.key_path)
         codec = Codec(keys.LAUNCHER_ID, 1, key)
-        cfg = make_config(mode="client", connect=[self.endpoint])
+        if sc.faults and self.args.zenoh_mode == "peer":
+            # With a plan, a peer that links to the world and the recorder directly: the plan goes
+            # on (clock, events into the log) when it kills the router. Without one, a client of
+            # the router, as measured in docs/processes.md.
+            cfg = make_config(mode="peer", connect=[self.endpoint], listen=["tcp/127.0.0.1:0"])
+        else:
+            cfg = make_config(mode="client", connect=[self.endpoint])
         try:
             with Bus.open(codec, cfg) as bus:
                 # Progress from the world's AGENT_STATUS (1 Hz, last_step), not from its ticks: a
                 # subscriber of every tick is one more sample per step through the router, decoded
-                # and verified here, on a machine whose cores the run itself needs.
+                # and verified here, on a machine whose cores the run itself needs. A fault plan
+                # needs the step it happens at, so it reads the ticks.
                 status = bus.subscribe(keys.status(sc.bus.swarm, keys.WORLD_ID), maxlen=64, types=(AgentStatus,))
+                ticks = None
+                if sc.faults:
+                    ticks = bus.inbox(keys.tick(sc.bus.swarm), maxlen=4096, types=(Tick,))
+                    self._alive_sub = bus.watch_alive(keys.all_alive(sc.bus.swarm))
+                    pub = bus.publisher(keys.fault(sc.bus.swarm))
+                    self.faults = FaultRunner(sc, lambda f, rid: child_name(sc, f, rid), self, pub.put)
                 bus.start_heartbeat(keys.heartbeat(sc.bus.swarm, keys.LAUNCHER_ID), lambda: Heartbeat.ground())
                 done_steps = 0
                 world = self.child("world")
@@ -265,37 +415,81 @@ class Launcher:
                         if bar is not None and done > done_steps:
                             bar.update(done - done_steps)
                             done_steps = done
-                    for c in self.children:
-                        if c is world or c.poll() is None:
-                            continue
-                        # A robot exits 0 only once it has seen the world's STOPPED status; anything
-                        # else ending before the world is a failure.
-                        if c.returncode != 0 or c.name in ("router", "recorder"):
-                            self._report_death(c, f"exited with code {c.returncode} before the world finished")
-                            return 1
+                    if ticks is not None:
+                        for rx in ticks.drain():
+                            self.faults.see(rx.msg.step, rx.msg.sim_time_s)
+                        self._poll_alive()
+                        self.faults.run_due()
+                    rc = self._check_children(world)
+                    if rc is not None:
+                        return rc
                     if world.poll() is not None:
-                        if world.returncode != 0:
+                        if world.returncode != 0 and not world.planned_exit:
                             self._report_death(world, f"exited with code {world.returncode}")
                             return 1
                         break
                     if time.monotonic() - t0 > limit:
                         log.error("run exceeded its wall-clock limit of %.0f s", limit)
                         return 1
-                    time.sleep(0.05)
-                # The world is done: robots stop on its STOPPED status.
-                deadline = time.monotonic() + 15.0
-                robots = [c for c in self.children if c.name not in ("router", "recorder", "world")]
-                for c in robots:
-                    rc = c.wait(max(0.1, deadline - time.monotonic()))
-                    if rc is None:
-                        log.error("%s did not stop after the world finished", c.name)
-                        return 1
-                    if rc != 0:
-                        self._report_death(c, f"exited with code {rc}")
-                        return 1
+                    if ticks is not None:
+                        ticks.wait(0.02)  # wake on the next tick: the plan's events at their step
+                    else:
+                        time.sleep(0.05)
+                return self._wait_robots(world)
         finally:
             if bar is not None:
                 bar.close()
+
+    def _check_children(self, world: Child) -> int | None:
+        """A child that has exited since the last look: a fault of the run if the plan caused it,
+        with --keep-going, or if it is the router or the recorder (the robots go on); else the
+        run's end (1)."""
+        for c in self.children:
+            if c is world or c.returncode is not None or c.poll() is None:
+                continue
+            if c.expect_rc is not None:  # a clone
+                if c.returncode == c.expect_rc:
+                    log.warning("%s exited with code %d: refused, as it should be", c.name, c.returncode)
+                else:
+                    self._report_death(c, f"exited with code {c.returncode}, not {c.expect_rc}: a second process "
+                                          "with a live robot's id was not refused")
+                    self.unplanned.append(c.name)
+                continue
+            if c.planned_exit:
+                log.warning("%s exited with code %d (the fault plan)", c.name, c.returncode)
+                continue
+            # A robot exits 0 only once it has seen the world's STOPPED status; anything else
+            # ending before the world is a failure.
+            if c.returncode == 0 and c.name not in ("router", "recorder"):
+                continue
+            self._report_death(c, f"exited with code {c.returncode} before the world finished")
+            self.unplanned.append(c.name)
+            if c.name in ("router", "recorder"):
+                log.error("the run goes on without the %s%s", c.name,
+                          " (the log is cut: recovered at the end)" if c.name == "recorder" else "")
+                continue
+            if not self.args.keep_going:
+                return 1
+        return None
+
+    def _wait_robots(self, world: Child) -> int:
+        """The world is done: robots stop on its STOPPED status. Those the plan stopped or
+        misconfigured cannot see it: they are stopped here; a world the plan killed sent none."""
+        robots = [c for c in self.children if c.name not in ("router", "recorder", "world") and c.proc is not None]
+        for c in robots:
+            if c.poll() is None and (c.faulted or c.expect_rc is not None or world.planned_exit):
+                c.planned_exit = True
+                c.signal(signal.SIGCONT)
+                c.signal(signal.SIGTERM)
+        deadline = time.monotonic() + 15.0
+        for c in robots:
+            rc = c.wait(max(0.1, deadline - time.monotonic()))
+            if rc is None:
+                log.error("%s did not stop after the world finished", c.name)
+                return 1
+            if not self._exited_as_expected(c) and c.name not in self.unplanned:
+                self._report_death(c, f"exited with code {rc}")
+                return 1
         return 0
 
     def _sample_rss(self) -> None:
@@ -315,16 +509,45 @@ class Launcher:
 
     def finish_recorder(self) -> None:
         rec = self.child("recorder")
-        rec.signal(signal.SIGINT)
-        if rec.wait(20.0) is None:
-            log.error("recorder did not finish its file in 20 s: killing it (recover with "
-                      "python -m deploy.record --recover)")
-            rec.signal(signal.SIGKILL)
-            rec.wait(5.0)
+        if rec.proc is None:
+            return
+        if rec.proc.poll() is None:
+            rec.signal(signal.SIGCONT)  # stopped by the plan: it must run to finish its file
+            rec.signal(signal.SIGINT)
+            if rec.wait(20.0) is None:
+                log.error("recorder did not finish its file in 20 s: killing it")
+                rec.signal(signal.SIGKILL)
+                rec.wait(5.0)
+            else:
+                return
+        rec.poll()
+        self.recover_log()
+
+    def recover_log(self) -> None:
+        """The recorder was killed: its file is cut. Rewrite it into a finished bus.mcap and keep
+        the cut one as bus.cut.mcap; if that fails, say how to do it by hand."""
+        mcap = self.out / "bus.mcap"
+        cut = self.out / "bus.cut.mcap"
+        if not mcap.exists():
+            log.error("the recorder died before writing %s", mcap)
+            return
+        try:
+            mcap.replace(cut)
+            info = mcap_io.recover(cut, mcap)
+        except Exception as e:
+            if cut.exists() and not mcap.exists():
+                cut.replace(mcap)
+            log.error("the recorder was killed and its log %s is cut; recovering it failed (%s): try "
+                      "python -m deploy.record --recover %s --out FIXED.mcap", mcap, e, mcap)
+            return
+        self.log_note = f"recovered from the cut log {cut.name}"
+        log.warning("the recorder was killed: recovered %d messages of the cut log into %s (the cut file is %s; "
+                    "the same as python -m deploy.record --recover)", info["messages"], mcap, cut)
 
     def stop_all(self) -> None:
         live = [c for c in self.children if c.proc is not None and c.proc.poll() is None]
         for c in reversed(live):
+            c.signal(signal.SIGCONT)  # a process the plan stopped only handles SIGTERM once continued
             c.signal(signal.SIGTERM)
         deadline = time.monotonic() + 5.0
         for c in live:
@@ -334,12 +557,19 @@ class Launcher:
         for c in self.children:
             c.poll()
 
+    def kill_all(self) -> None:
+        """A second Ctrl-C: no more waiting."""
+        for c in self.children:
+            c.signal(signal.SIGCONT)
+            c.signal(signal.SIGKILL)
+
     def report(self, wall_s: float) -> int:
         from deploy.report import make_report
 
         mcap = self.out / "bus.mcap"
         try:
-            metrics = make_report(mcap, self.out)
+            # the launcher's own list of fault events: complete even when the recorder was cut
+            metrics = make_report(mcap, self.out, self.faults.executed if self.faults is not None else None)
         except Exception as e:
             log.exception("report from %s failed: %s", mcap, e)
             return 1
@@ -348,9 +578,12 @@ class Launcher:
             "clock": self.sc.clock.mode,
             "zenoh_mode": self.args.zenoh_mode,
             "processes": {c.name: c.returncode for c in self.children},
+            "unplanned_deaths": list(self.unplanned),
             "speed_x_realtime_incl_startup": self.sc.clock.duration_s / wall_s if wall_s > 0 else math.inf,
             "max_rss_mb": {k: round(v / 2**20, 1) for k, v in self.max_rss.items()},
         }
+        if self.log_note:
+            metrics["launch"]["log"] = self.log_note
         summary = self.out / "world_summary.json"
         if summary.exists():
             metrics["launch"]["world"] = json.loads(summary.read_text())
@@ -371,29 +604,50 @@ def _sigterm_as_interrupt(signum, frame) -> None:
     raise KeyboardInterrupt
 
 
+def _second_interrupt(signum, frame) -> None:
+    """Ctrl-C while the first one's clean stop runs: kill every child, one line, exit 130."""
+    launcher = _CURRENT[0]
+    if launcher is not None:
+        launcher.kill_all()
+    os.write(2, b"interrupted again: killed every process (the log may be cut: python -m deploy.record --recover)\n")
+    os._exit(130)
+
+
+_CURRENT: list[Launcher | None] = [None]
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     signal.signal(signal.SIGTERM, _sigterm_as_interrupt)
     logging.basicConfig(level=getattr(logging, args.log_level), stream=sys.stderr,
                         format="%(asctime)s launch %(levelname)s %(message)s", datefmt="%H:%M:%S")
     try:
-        sc = load(args.scenario).with_overrides(duration_s=args.duration, clock=args.clock, seed=args.seed)
+        sc = load(args.scenario)
+        if args.faults:
+            sc = sc.with_faults(load_fault_plan(args.faults), args.faults)
+        sc = sc.with_overrides(duration_s=args.duration, clock=args.clock, seed=args.seed)
     except ScenarioError as e:
         return _die(str(e))
-    args.scenario_path = Path(args.scenario).resolve() if Path(args.scenario).is_file() else args.scenario
+    late = [i for i, f in enumerate(sc.faults) if f.at_s >= sc.clock.duration_s]
+    if late:
+        log.warning("fault plan: entries %s start at or after the run's end (%.2f s): never executed", late,
+                    sc.clock.duration_s)
     out = Path(args.out) if args.out else Path("runs") / f"{sc.name}-{time.strftime('%Y%m%d-%H%M%S')}"
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as e:
-        return _die(f"cannot create output directory {out}: {e}")
+    problem = check_output_dir(out)
+    if problem:
+        return _die(problem)
     out = out.resolve()
     launcher = Launcher(args, sc, out)
+    _CURRENT[0] = launcher
     try:
         rc = launcher.run()
     except KeyboardInterrupt:
-        log.warning("interrupted: stopping every process")
+        signal.signal(signal.SIGINT, _second_interrupt)
+        signal.signal(signal.SIGTERM, _second_interrupt)
+        log.warning("interrupted: stopping every process (Ctrl-C again to kill them at once)")
         launcher.finish_recorder()
         launcher.stop_all()
+        launcher.write_faults_executed()
         print(f"interrupted; the log so far is in {out / 'bus.mcap'}", file=sys.stderr)
         return 130
     if rc == 0:
