@@ -600,7 +600,11 @@ class Launcher:
         return 0
 
 
-def _sigterm_as_interrupt(signum, frame) -> None:
+def _interrupt(signum, frame) -> None:
+    """The first Ctrl-C (or SIGTERM): from now on another one kills at once, wherever it lands
+    (the clean stop below, or the unwinding before it)."""
+    signal.signal(signal.SIGINT, _second_interrupt)
+    signal.signal(signal.SIGTERM, _second_interrupt)
     raise KeyboardInterrupt
 
 
@@ -618,7 +622,8 @@ _CURRENT: list[Launcher | None] = [None]
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    signal.signal(signal.SIGTERM, _sigterm_as_interrupt)
+    signal.signal(signal.SIGTERM, _interrupt)
+    signal.signal(signal.SIGINT, _interrupt)
     logging.basicConfig(level=getattr(logging, args.log_level), stream=sys.stderr,
                         format="%(asctime)s launch %(levelname)s %(message)s", datefmt="%H:%M:%S")
     try:
@@ -642,7 +647,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         rc = launcher.run()
     except KeyboardInterrupt:
-        signal.signal(signal.SIGINT, _second_interrupt)
+        signal.signal(signal.SIGINT, _second_interrupt)  # also if the first came in another way
         signal.signal(signal.SIGTERM, _second_interrupt)
         log.warning("interrupted: stopping every process (Ctrl-C again to kill them at once)")
         launcher.finish_recorder()
