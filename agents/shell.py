@@ -34,6 +34,7 @@ from protocol.cli import (
     agent_status,
     die,
     fetch_scenario,
+    install_link_faults,
     install_stop_handlers,
     open_bus,
     resolve_scenario,
@@ -116,6 +117,7 @@ class RobotNode:
         self.last_sensing = time.monotonic()  # when this robot's sensing last arrived
         self.world_hold = False  # holding because the world went silent (realtime)
         self._stop = False
+        self.fault_clock = None  # a SimClock when link faults apply to this process (fed every step)
         self.seen: set[int] = set()
         self.gone: set[int] = set()  # seen, then their token vanished (until it is back)
         self.world_gone_since: float | None = None
@@ -261,6 +263,8 @@ class RobotNode:
                                  now - self.last_sensing)
                 self.world_hold = False
             self.last_sensing = now
+            if self.fault_clock is not None:
+                self.fault_clock.see(k * self.sc.clock.dt_s)
             self.mode = FormationMode.OK  # a node's step sets FAILSAFE while a failsafe holds it
             step(k, self.last_step)
             self.last_step = k
@@ -291,7 +295,10 @@ def run_agent(args: argparse.Namespace, name: str, node_cls: type[RobotNode]) ->
             problem = role_problem(sc, args.id, node_cls.role)
             if problem:
                 die(problem)
-            return node_cls(sc, bus, args.id, log, args.world_timeout).run()
+            clock = install_link_faults(bus, sc, args.id, log)
+            node = node_cls(sc, bus, args.id, log, args.world_timeout)
+            node.fault_clock = clock
+            return node.run()
     except DuplicateRobot as e:
         die(str(e), code=5)
     except StopRequested as e:

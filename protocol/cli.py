@@ -120,6 +120,35 @@ def open_bus(args: argparse.Namespace, sysid: int, key: bytes | None) -> Bus:
         die(f"cannot open the Zenoh session ({', '.join(args.connect) or 'no --connect'}): {e}")
 
 
+def install_link_faults(bus: Bus, sc: Scenario, sysid: int, log: logging.Logger) -> Any:
+    """Wrap ``bus``'s transport in the scenario's link faults that concern this process
+    (protocol/transport/faulty.py; each process applies them to what it receives), before any
+    subscription is declared. Returns the :class:`SimClock` the node must feed with its steps'
+    times, or None when no rule concerns this process (then nothing is wrapped)."""
+    rules = [f.link_fault() for f in sc.faults if f.is_link]
+    if not rules:
+        return None
+    from protocol.transport.faulty import with_link_faults
+    from protocol.transport.link_faults import SimClock
+
+    clock = SimClock()
+    told: set[tuple[int, str]] = set()
+
+    def on_event(rule: Any, what: str, key: str) -> None:  # on transport threads
+        i = rules.index(rule)
+        if (i, what) not in told:  # the first of each kind per rule; the counters have the rest
+            told.add((i, what))
+            log.warning("link fault %d (%s from %.2f s for %.2f s): %s, e.g. on %s", i, rule.action, rule.at_s,
+                        rule.duration_s, what, key)
+
+    t = with_link_faults(bus.transport, rules, sc.rng("faults", sysid), clock, sysid, on_event)
+    if t is bus.transport:
+        return None
+    bus.transport = t
+    log.info("%d link fault rule(s) of the scenario apply to this process", len(rules))
+    return clock
+
+
 def resolve_scenario(path_or_name: str | None) -> Scenario | None:
     if path_or_name is None:
         return None

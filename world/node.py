@@ -38,6 +38,7 @@ from protocol.cli import (
     add_common_args,
     agent_status,
     die,
+    install_link_faults,
     install_stop_handlers,
     open_bus,
     resolve_scenario,
@@ -147,6 +148,7 @@ class WorldNode:
                               max(1, math.ceil(fs.command_timeout_s / sc.clock.dt_s - 1e-9)))
         self.step_k = -1  # the step being collected (for the log)
         self.heal = fs.orphan_policy == "heal"
+        self.fault_clock = None  # a SimClock when link faults apply to the world (fed every step)
         self.stalls = 0
         self.failsafe_events: list[dict] = []
         # tick and truth only when someone listens (a recorder, a leader without landmarks, a test):
@@ -394,6 +396,8 @@ class WorldNode:
         stall_s = max(0.1, 10 * dt)
         for k in range(n):
             self.step_k = k
+            if self.fault_clock is not None:
+                self.fault_clock.see(k * dt)
             t_tick = t_start + k * dt
             if sc.clock.mode == "realtime":
                 lag = time.monotonic() - t_tick
@@ -460,7 +464,9 @@ def main(argv: list[str] | None = None) -> int:
             window = default_recorder_window(sc) if args.recorder_window is None else args.recorder_window
             if window < 0:
                 die(f"--recorder-window must be >= 0 steps, got {window}")
+            clock = install_link_faults(bus, sc, keys.WORLD_ID, log)
             node = WorldNode(sc, bus, args.wait_for, args.start_timeout, settle, window)
+            node.fault_clock = clock
             rc = node.run()
             if args.summary:
                 Path(args.summary).write_text(json.dumps(node.summary, indent=1, default=str))

@@ -6,7 +6,8 @@ them; docs/faults.md has the user's view."""
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable, Mapping, Sequence
+import time
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -167,23 +168,37 @@ def parse_link_faults(entries: Sequence[Mapping[str, Any]]) -> list[LinkFault]:
 
 
 class SimClock:
-    """The newest simulation time a process has seen: ``see(t)`` feeds it, ``clock()`` reads it.
+    """The simulation time of a process: ``see(t)`` feeds it, ``clock()`` reads it.
 
-    A node calls ``see`` with the time of each step it takes (e.g. ``tick.sim_time_s``, or
-    ``step * dt``); older times are ignored, so the clock never runs backwards.
+    A node calls ``see`` with the time of each step it takes (``step * dt``). Between steps the
+    clock runs on at the pace the steps came at lately (real time until two steps have been
+    seen): a process that a fault cuts off from the world's steps still sees its fault windows
+    end. It never runs backwards.
     """
 
-    __slots__ = ("_t",)
+    __slots__ = ("_t", "_wall", "_rate", "_last", "_now")
 
-    def __init__(self, t0: float = 0.0) -> None:
+    def __init__(self, t0: float = 0.0, wall: Callable[[], float] = time.monotonic) -> None:
         self._t = float(t0)
+        self._now = wall
+        self._wall: float | None = None  # when _t was seen
+        self._rate = 1.0  # simulation seconds per wall second, from the recent steps
+        self._last = float(t0)  # the newest value returned (monotonic)
 
     def see(self, t: float) -> None:
-        if t > self._t:
-            self._t = float(t)
+        if t <= self._t:
+            return
+        now = self._now()
+        if self._wall is not None and now > self._wall:
+            r = (t - self._t) / (now - self._wall)
+            self._rate = min(max(0.8 * self._rate + 0.2 * r, 0.1), 100.0)
+        self._t, self._wall = float(t), now
 
     def __call__(self) -> float:
-        return self._t
+        t = self._t if self._wall is None else self._t + self._rate * max(0.0, self._now() - self._wall - 0.05)
+        if t > self._last:
+            self._last = t
+        return self._last
 
 
 # --------------------------------------------------------------------------- delivery

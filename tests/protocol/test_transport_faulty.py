@@ -488,3 +488,24 @@ def test_over_zenoh_drops_in_the_window_and_passes_outside() -> None:
     finally:
         robot.close()
         world.close()
+
+
+def test_sim_clock_follows_steps_and_runs_on_without_them() -> None:
+    """A process cut off from the world's steps still sees its fault windows end: between steps
+    the clock runs on at the recent steps' pace; it never goes back."""
+    from protocol.transport.link_faults import SimClock
+
+    wall = [100.0]
+    c = SimClock(wall=lambda: wall[0])
+    assert c() == 0.0
+    for k in range(1, 50):  # steps of 10 ms every 2 ms of wall time: 5x real time
+        wall[0] += 0.002
+        c.see(k * 0.01)
+    assert c() == pytest.approx(0.49)
+    wall[0] += 0.04  # within the grace after the last step: no extrapolation yet
+    assert c() == pytest.approx(0.49)
+    wall[0] += 1.0  # no steps for a second: the clock ran on at about 5x
+    assert 4.0 < c() < 6.0
+    t = c()
+    c.see(0.6)  # a late step older than what the clock said: never back
+    assert c() >= t
