@@ -63,7 +63,7 @@ class FollowerNode(RobotNode):
         fs = sc.failsafe
         dt = sc.clock.dt_s
         self.lead_timeout_steps = max(1, math.ceil(fs.leader_timeout_s / dt - 1e-9))
-        self.restart_after_steps = max(2, math.ceil(fs.world_timeout_s / dt - 1e-9))
+        self.long_gap_steps = max(2, math.ceil(fs.world_timeout_s / dt - 1e-9))
         self.lost_after_misses = fs.lost_after_misses
         self.lead_misses = 0
         self.orphan = False
@@ -170,10 +170,14 @@ class FollowerNode(RobotNode):
         self.orphan = lost is not None
         if self.orphan:
             self.mode = FormationMode.FAILSAFE
-        if previous >= 0 and k - previous > self.restart_after_steps:
-            self.log.warning("no input for %d steps (%d -> %d): the filter starts again from this step", k - previous,
+        if previous >= 0 and k - previous > self.long_gap_steps:
+            # Cut off (a hang, a partition): the world stopped this robot once its commands were
+            # older than command_timeout_s, and the leader drove on. Predict across the gap with
+            # that (own (0, 0), the leader's newest command): bearing-only range is unobservable
+            # while the formation drives straight, so a restarted filter would keep a wrong range.
+            self.log.warning("no input for %d steps (%d -> %d): predicting across the gap as stopped", k - previous,
                              previous, k)
-            self.core.restart()
+            self.core.hold()
         # the leader's command of k - 1 (held: the newest; lost: stopped, as the world stops it)
         u1 = (0.0, 0.0) if k == 0 or self.orphan else self.lead.get(k - 1, self.newest_lead_cmd)
         o = self.obs.get(k)
