@@ -3,10 +3,10 @@
 Used unchanged by the in-process run (deploy/sim.py) and by the follower process's shell. Step k:
 
     leader_cmd = leader's command of step k-1 (its broadcast, one tick late; (0, 0) at k = 0)
-    first step (0, or the step a restarted robot joins at), or after restart():
+    first step (0, or the step a restarted robot joins at), or after retarget():
              s^ = [rho_guess, phi_meas, alpha_meas], P = diag(ukf.p0)   (phi, alpha from the
              measurement; if it is not valid, phi_des and 0 stand in; rho_guess is the scenario's
-             rho0_guess, or the last estimate before restart())
+             rho0_guess, or retarget()'s)
     later:   UKF predict from the previous step to k with u1 = leader_cmd, u2 = own command of
              the previous step, over dt (a gap of n steps is n predictions with the same inputs)
     if valid: UKF update with (phi, alpha)
@@ -65,13 +65,6 @@ class FollowerCore:
         self._rho_guess = spec.rho0_guess_m
         self.phi_des_rad = spec.phi_des_rad  # the set point's bearing (another after retarget())
         self.rho_sigmas = scenario.failsafe.rho_sigmas
-
-    def restart(self) -> None:
-        """Start the filter again at the next step from that step's measurement (after a gap too
-        long to predict across); the last range estimate is the new range guess."""
-        if self.ukf is not None:
-            self._rho_guess = max(float(self.ukf.x_tuple[0]), self.scenario.control.rho_min_m)
-        self.ukf = None
 
     def retarget(self, rho_des_m: float, phi_des_rad: float,
                  via: tuple[tuple[float, float], ...] | None = None) -> None:

@@ -224,7 +224,7 @@ def test_core_rejects_bad_input():
 
 def test_a_joining_core_starts_from_the_step_it_joins_at():
     """A restarted follower joins at the current step: the filter starts there from that step's
-    measurement (no prediction from step 0), and restart() keeps the last range as the guess."""
+    measurement (no prediction from step 0); retarget() starts it again at its range guess."""
     sc = load("paper_2lm")
     spec = sc.robot(3)
     core = FollowerCore(sc, 3)
@@ -233,10 +233,9 @@ def test_a_joining_core_starts_from_the_step_it_joins_at():
     assert np.all(np.diag(o.P) <= np.array(sc.ukf.p0) + 1e-12)  # started, not predicted for 700 steps
     for k in range(701, 720):
         o = core.step(k, 0.4, 0.1, True, (0.4, 0.0))
-    rho = float(o.s[0])
-    core.restart()
+    core.retarget(0.7, -0.3)
     o2 = core.step(900, -0.3, 0.0, True, (0.4, 0.0))
-    assert o2.s[0] == pytest.approx(max(rho, sc.control.rho_min_m), abs=0.05)
+    assert o2.s[0] == pytest.approx(0.7, abs=0.05)
     assert o2.s[1] == pytest.approx(-0.3, abs=0.05)
 
 
