@@ -331,7 +331,8 @@ def evaluate(series: Series, scenario: Scenario, planned_losses: Iterable[int] =
     checks.append(_separation(series, rho_min))
     v_min = ex.v_min_mps if ex.v_min_mps is not None else min(0.0, scenario.control.v_min_mps)
     checks.append(_backwards(series, v_min))
-    checks.append(_lost(series, planned, back))
+    lost_after = max(1, math.ceil(scenario.failsafe.command_timeout_s / scenario.clock.dt_s - 1e-9))
+    checks.append(_lost(series, planned, back, lost_after))
     if spans:
         checks.append(_recovery(t, rho_err, spans, ex.recover_s, ex.recover_tol_m))
     return Verdict(checks)
@@ -401,7 +402,11 @@ def _backwards(series: Series, v_min: float) -> Check:
                  f"R{series.ids[r]} at {series.t_s[k]:.2f} s")
 
 
-def _lost(series: Series, planned: set[int], back: Mapping[int, Sequence[tuple[float, float]]] = {}) -> Check:
+def _lost(series: Series, planned: set[int], back: Mapping[int, Sequence[tuple[float, float]]] = {},
+          lost_after: int = 1) -> Check:
+    """Steps in runs of more than ``lost_after`` consecutive steps without a command (the world
+    stops a robot whose newest command is that old: failsafe.command_timeout_s). Shorter runs are
+    steps a realtime robot skipped to take the newest one, not a loss."""
     t = series.t_s
     missing: dict[int, int] = {}
     excused = 0
@@ -413,11 +418,12 @@ def _lost(series: Series, planned: set[int], back: Mapping[int, Sequence[tuple[f
         for start, until in back.get(rid, ()):
             out |= (t >= start - 1e-9) & (t < until)
         excused += int((gap & out).sum())
-        missing[rid] = int((gap & ~out).sum())
+        missing[rid] = _long_runs(gap & ~out, lost_after)
     n_missing = sum(missing.values())
     parts = []
     if n_missing:
-        parts.append("steps without a command: " + ", ".join(f"R{r} {m}" for r, m in missing.items() if m))
+        parts.append(f"steps in runs of > {lost_after} without a command: "
+                     + ", ".join(f"R{r} {m}" for r, m in missing.items() if m))
     missed = series.missed_deadlines
     value = n_missing
     if missed is None:
@@ -436,6 +442,14 @@ def _lost(series: Series, planned: set[int], back: Mapping[int, Sequence[tuple[f
     if not parts:
         parts.append("every robot's command at every step")
     return Check("robots_lost", value == 0, value, 0, "; ".join(parts))
+
+
+def _long_runs(mask: NDArray[np.bool_], longer_than: int) -> int:
+    """How many True entries of ``mask`` are in runs of more than ``longer_than`` in a row."""
+    edges = np.diff(np.concatenate(([0], mask.astype(np.int8), [0])))
+    starts, ends = np.flatnonzero(edges == 1), np.flatnonzero(edges == -1)
+    lengths = ends - starts
+    return int(lengths[lengths > longer_than].sum())
 
 
 def _recovery(t: FloatArray, rho_err: FloatArray, spans: Sequence[tuple[float, float]], recover_s: float,

@@ -94,6 +94,20 @@ def test_missing_commands_are_lost_robots_unless_planned():
     assert _check(v, "settle_rho").judged is False  # the planned loss is not judged on settling
 
 
+def test_skipped_steps_shorter_than_the_command_timeout_are_not_a_loss():
+    """A realtime robot takes the newest step and skips older ones: a run of missing commands no
+    longer than failsafe.command_timeout_s (the world's rule for stopping a robot) is not a loss."""
+    sc = _scenario()
+    n_to = round(sc.failsafe.command_timeout_s / DT)
+    s = _series()
+    s.commands[40:40 + n_to, 1] = np.nan
+    s.commands[60, 1] = np.nan
+    assert evaluate(s, sc).passed
+    s.commands[70:71 + n_to, 1] = np.nan  # one step longer: lost
+    c = _check(evaluate(s, sc), "robots_lost")
+    assert not c.passed and c.value == n_to + 1
+
+
 def test_unknown_world_counters_are_said_not_guessed():
     s = Series(T, (1, 2), _series().poses, _series().commands, None)
     c = _check(evaluate(s, _scenario()), "robots_lost")
