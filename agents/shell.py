@@ -44,7 +44,7 @@ from protocol.cli import (
 from protocol.messages import AgentStatus, FormationMode, Heartbeat, UnicycleCommand
 from protocol.scenario import Scenario
 
-__all__ = ["RobotNode", "agent_parser", "run_agent", "upper6", "role_problem"]
+__all__ = ["RobotNode", "agent_main", "agent_parser", "run_agent", "upper6", "role_problem"]
 
 
 def upper6(cov) -> tuple[float, ...]:
@@ -278,6 +278,13 @@ class RobotNode:
     def _summary(self) -> str:
         c = self.bus.counters()["codec"]
         return f"rx {c['rx']} tx {c['tx']} rejected {c['rejected']} lost {c['lost']} missed deadlines {self.missed}"
+
+
+def agent_main(node_cls: type["RobotNode"], description: str, epilog: str, argv: list[str] | None) -> int:
+    """``python -m agents.<role>``: parse the common robot flags and run ``node_cls``."""
+    role = node_cls.role
+    args = agent_parser(f"python -m agents.{role}", description, epilog, id_required=role == "follower").parse_args(argv)
+    return run_agent(args, f"{role}{args.id}", node_cls)
 
 
 def run_agent(args: argparse.Namespace, name: str, node_cls: type[RobotNode]) -> int:

@@ -17,7 +17,7 @@ import math
 import time
 
 from agents.follower.core import FollowerCore
-from agents.shell import RobotNode, agent_parser, run_agent, upper6
+from agents.shell import RobotNode, agent_main, upper6
 from protocol import keys
 from protocol.bus import Bus
 from protocol.messages import FormationMode, RelativeObservation, RelativeStateEstimate, UnicycleCommand
@@ -197,8 +197,4 @@ class FollowerNode(RobotNode):
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = agent_parser("python -m agents.follower",
-                     "Follower robot: UKF on (rho, phi, alpha) and input-output feedback-linearising control.",
-                     __doc__, id_required=True)
-    args = p.parse_args(argv)
-    return run_agent(args, f"follower{args.id}", FollowerNode)
+    return agent_main(FollowerNode, "Follower robot: UKF on (rho, phi, alpha) and input-output feedback-linearising control.", __doc__, argv)

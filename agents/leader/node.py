@@ -19,7 +19,7 @@ from __future__ import annotations
 import logging
 
 from agents.leader.core import LeaderCore
-from agents.shell import RobotNode, agent_parser, run_agent, upper6
+from agents.shell import RobotNode, agent_main, upper6
 from protocol import keys
 from protocol.bus import Bus
 from protocol.messages import LandmarkBearing, PoseEstimate, Tick, UnicycleCommand
@@ -100,8 +100,4 @@ class LeaderNode(RobotNode):
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = agent_parser("python -m agents.leader",
-                     "Leader robot: particle-filter localisation from landmark bearings, velocity profile or waypoints.",
-                     __doc__, id_required=False)
-    args = p.parse_args(argv)
-    return run_agent(args, f"leader{args.id}", LeaderNode)
+    return agent_main(LeaderNode, "Leader robot: particle-filter localisation from landmark bearings, velocity profile or waypoints.", __doc__, argv)
