@@ -134,7 +134,9 @@ def test_a_killed_recorder_leaves_a_recovered_log(tmp_path):
     assert (out / "bus.cut.mcap").exists() and (out / "bus.mcap").exists()
     m = _rc_per_verdict(out, rc, stderr)
     assert m["log"]["complete"] is True and m["launch"]["log"].startswith("recovered")
-    assert 0 < m["bus"]["ticks"] < 400  # cut at the kill; the report reads what was written
+    # cut at the kill: what the recorder had flushed (at nice 19 in lockstep it lags the world, so
+    # that may be little), recovered into a finished file the report reads
+    assert m["bus"]["ticks"] < 400 and m["log"]["recovery"]
     assert m["launch"]["processes"]["world"] == 0  # the world ran to the end without its recorder
     assert json.loads((out / "world_summary.json").read_text())
     _no_orphans(out)
