@@ -256,8 +256,8 @@ class RobotNode:
             if not self.fresh(k):
                 continue
             if self.last_step < 0 and k > 0:
-                self.log.warning("joining a running swarm at step %d: the filter starts from this step's "
-                                 "measurements", k)
+                self.log.warning("joining a running swarm at step %d (its filter starts from this step, or resumes a "
+                                 "saved estimate)", k)
             if self.world_hold:
                 self.log.warning("failsafe cleared: sensing again at step %d after %.2f s", k,
                                  now - self.last_sensing)
@@ -283,7 +283,12 @@ class RobotNode:
 def agent_main(node_cls: type["RobotNode"], description: str, epilog: str, argv: list[str] | None) -> int:
     """``python -m agents.<role>``: parse the common robot flags and run ``node_cls``."""
     role = node_cls.role
-    args = agent_parser(f"python -m agents.{role}", description, epilog, id_required=role == "follower").parse_args(argv)
+    p = agent_parser(f"python -m agents.{role}", description, epilog, id_required=role == "follower")
+    if role == "follower":
+        p.add_argument("--state-file", metavar="FILE",
+                       help="save the estimate here every 10 steps, and resume it when started again in the same "
+                            "run (a warm restart; the launcher gives each follower one in its output directory)")
+    args = p.parse_args(argv)
     return run_agent(args, f"{role}{args.id}", node_cls)
 
 
@@ -303,7 +308,8 @@ def run_agent(args: argparse.Namespace, name: str, node_cls: type[RobotNode]) ->
             if problem:
                 die(problem)
             clock = install_link_faults(bus, sc, args.id, log)
-            node = node_cls(sc, bus, args.id, log, args.world_timeout)
+            extra = {"state_file": args.state_file} if getattr(args, "state_file", None) else {}
+            node = node_cls(sc, bus, args.id, log, args.world_timeout, **extra)
             node.fault_clock = clock
             return node.run()
     except DuplicateRobot as e:

@@ -39,6 +39,7 @@ import json
 import logging
 import math
 import os
+import shutil
 import signal
 import socket
 import subprocess
@@ -208,6 +209,9 @@ class Launcher:
         self.out = out
         self.logs = out / "logs"
         self.logs.mkdir(parents=True, exist_ok=True)
+        # the followers' warm-restart estimates: of this run only (a rerun into --out starts cold)
+        shutil.rmtree(out / "state", ignore_errors=True)
+        (out / "state").mkdir()
         self.children: list[Child] = []
         self.py = sys.executable
         self.endpoint = free_tcp_endpoint()
@@ -253,8 +257,9 @@ class Launcher:
         for r in self.sc.robots:
             mod = "agents.leader" if r.role == "leader" else "agents.follower"
             name = robot_child_name(self.sc, r.id)
+            state = ["--state-file", str(self.out / "state" / f"{name}.json")] if r.role == "follower" else []
             self.children.append(Child(name, [self.py, "-m", mod, "--id", str(r.id), "--swarm", self.sc.bus.swarm]
-                                       + self._bus_args(mode), L / f"{name}.log", sysid=r.id))
+                                       + state + self._bus_args(mode), L / f"{name}.log", sysid=r.id))
 
     def child(self, name: str) -> Child:
         return next(c for c in self.children if c.name == name)

@@ -86,6 +86,16 @@ class FollowerCore:
         self.ukf = None
         self._rho_guess = guess
 
+    def resume(self, step: int, s: FloatArray, P: FloatArray) -> None:
+        """Continue from a saved estimate (s (3,), P (3, 3)) of ``step`` (a restarted process's warm
+        start): the next :meth:`step` predicts across the gap as stopped (a dead robot is stopped
+        by the world), which keeps the range the formation had, unobservable while it drives
+        straight."""
+        self.ukf = RelativeUKF(self.scenario.ukf, np.asarray(s, dtype=np.float64), np.asarray(P, dtype=np.float64),
+                               model=self.model)
+        self._last_step = int(step)
+        self._last_cmd = (0.0, 0.0)
+
     def hold(self) -> None:
         """The robot was stopped (v = w = 0) outside :meth:`step`: predict with that from now on."""
         self._last_cmd = (0.0, 0.0)

@@ -12,9 +12,14 @@ command up to the deadline; in realtime it uses the newest one it has.
 
 from __future__ import annotations
 
+import json
 import logging
 import math
+import os
 import time
+from pathlib import Path
+
+import numpy as np
 
 from agents.follower.core import FollowerCore
 from agents.shell import RobotNode, agent_main, upper6
@@ -43,7 +48,7 @@ class FollowerNode(RobotNode):
     role = "follower"
 
     def __init__(self, sc: Scenario, bus: Bus, robot_id: int, log: logging.Logger,
-                 world_timeout_s: float = 15.0) -> None:
+                 world_timeout_s: float = 15.0, state_file: str | None = None) -> None:
         super().__init__(sc, bus, robot_id, log, world_timeout_s)
         spec = sc.robot(robot_id)
         self.leader_id = lid = spec.leader_id
@@ -68,6 +73,9 @@ class FollowerNode(RobotNode):
         self.lead_misses = 0
         self.orphan = False
         self.newest_obs_step = -1
+        # warm restart: the estimate is saved every SAVE_EVERY steps; a restarted process resumes it
+        self.state_file = Path(state_file) if state_file else None
+        self.saved = self._load_state()
 
     def _take(self) -> None:
         rid, lid = self.id, self.leader_id
@@ -143,6 +151,51 @@ class FollowerNode(RobotNode):
         self.lead_misses = 0
         self.no_wait_until = k + 2
 
+    SAVE_EVERY = 10
+
+    def _state_id(self) -> dict:
+        sc = self.sc
+        return {"scenario": sc.name, "seed": sc.seed, "swarm": sc.bus.swarm, "robot": self.id}
+
+    def _load_state(self) -> dict | None:
+        """The saved estimate of this robot in this run, if any (a restarted process)."""
+        if self.state_file is None or not self.state_file.exists():
+            return None
+        try:
+            st = json.loads(self.state_file.read_text())
+            if {k: st.get(k) for k in self._state_id()} != self._state_id():
+                self.log.warning("state file %s is another run's or robot's: cold start", self.state_file)
+                return None
+            st["s"], st["P"] = np.array(st["s"], float).reshape(3), np.array(st["P"], float).reshape(3, 3)
+            return st
+        except (OSError, ValueError, KeyError, TypeError) as e:
+            self.log.warning("state file %s unreadable (%s): cold start", self.state_file, e)
+            return None
+
+    def _save_state(self, k: int, out) -> None:
+        st = dict(self._state_id(), step=k, leader_id=self.leader_id, s=out.s.tolist(), P=out.P.tolist(),
+                  lead_cmd=list(self.newest_lead_cmd))
+        tmp = self.state_file.with_suffix(".tmp")
+        try:
+            tmp.write_text(json.dumps(st))
+            os.replace(tmp, self.state_file)  # atomic: a kill mid-write leaves the previous one
+        except OSError as e:
+            self.log.warning("cannot save state to %s: %s", self.state_file, e)
+            self.state_file = None
+
+    def _resume(self, k: int) -> None:
+        st, self.saved = self.saved, None
+        if st is None or not 0 <= st["step"] < k or st.get("leader_id") != self.leader_id:
+            return
+        self.core.resume(st["step"], st["s"], st["P"])
+        if self.newest_lead_step < k - 1:
+            # no command of the leader heard yet: its saved one stands in across the gap (the
+            # leader drove on), and the commands sent before we subscribed are not waited for
+            self.newest_lead_step, self.newest_lead_cmd = k - 1, tuple(st["lead_cmd"])
+            self.no_wait_until = k + 2
+        self.log.warning("warm restart: resuming the estimate of step %d (rho %.2f m) at step %d, predicted across "
+                         "the gap as stopped", st["step"], st["s"][0], k)
+
     def leader_lost(self, k: int) -> str | None:
         """Why the leader counts as lost at step ``k`` (None: it is not)."""
         if k == 0:
@@ -159,6 +212,8 @@ class FollowerNode(RobotNode):
 
     def step(self, k: int, previous: int) -> None:
         self._take()
+        if self.saved is not None:
+            self._resume(k)
         lost = self.leader_lost(k)
         if not lost and self.lockstep and k >= self.no_wait_until and k > 0 and (k - 1) not in self.lead:
             self._await_leader(k)
@@ -191,6 +246,8 @@ class FollowerNode(RobotNode):
             del self.lead[old]
         v, w = out.command
         self.pub_cmd.put(UnicycleCommand(k, self.id, float(v), float(w)))
+        if self.state_file is not None and k % self.SAVE_EVERY == 0:
+            self._save_state(k, out)
         if self.pub_est.wanted():  # else not even the message is built
             x = out.s.tolist()
             self.pub_est.put(RelativeStateEstimate(k, self.leader_id, x[0], x[1], x[2], upper6(out.P)))

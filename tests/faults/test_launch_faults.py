@@ -86,13 +86,19 @@ def test_a_sigkilled_follower_is_a_planned_loss_and_its_follower_holds(tmp_path)
 
 
 def test_a_restarted_follower_joins_again_in_lockstep(tmp_path):
+    """Warm restart: the new process resumes its saved estimate, predicts across the gap as
+    stopped, and is back within 5 cm within 5 s of the fault's end (the verdict's recovery)."""
     out, rc, stdout, stderr = _run(
         tmp_path, '[[faults]]\nat_s = 1.0\naction = "restart"\ntarget = "robot:3"\nduration_s = 1.0\n',
         "--duration", "10")
     m = _rc_per_verdict(out, rc, stderr)
     log3 = (out / "logs/follower3.log").read_text()
     assert "---- started again by the fault plan" in log3
-    assert re.search(r"joining a running swarm at step \d+", log3.split("---- started again")[1]), log3[-2000:]
+    again = log3.split("---- started again")[1]
+    assert re.search(r"joining a running swarm at step \d+", again), log3[-2000:]
+    assert "warm restart: resuming the estimate of step" in again, again[-2000:]
+    rec = next(c for c in m["verdict"]["checks"] if c["name"] == "recovery")
+    assert rec["passed"] and rec["value"] < 5.0, rec
     assert m["steps"] == 1000 and m["bus"]["ticks"] == 1000  # the run completed
     assert [(e["phase"], e["step"] >= 100) for e in m["faults"]["events"]] == [("start", True), ("end", True)]
     assert "3" in m["faults"]["outages"] and m["faults"]["planned_losses"] == []

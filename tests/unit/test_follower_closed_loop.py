@@ -239,6 +239,17 @@ def test_a_joining_core_starts_from_the_step_it_joins_at():
     assert o2.s[1] == pytest.approx(-0.3, abs=0.05)
 
 
+def test_resume_predicts_across_the_gap_as_stopped():
+    """A warm restart: the saved estimate of step 390, then step 690 with the leader driving on at
+    0.4 m/s and this robot stopped: the range grows by about 0.4 * 3 m (bearing-only range is not
+    observable on a straight line, so the prediction is what keeps it)."""
+    sc = load("paper_2lm")
+    core = FollowerCore(sc, 3)
+    core.resume(390, np.array([0.45, 0.0, 0.0]), np.diag([0.01, 0.01, 0.01]))
+    o = core.step(690, 0.0, 0.0, True, (0.4, 0.0))
+    assert o.s[0] == pytest.approx(0.45 + 0.4 * 3.0, abs=0.1)
+
+
 def test_hold_commands_zero_and_the_filter_predicts_with_it():
     sc = load("paper_2lm")
     core = FollowerCore(sc, 2)
