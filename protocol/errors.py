@@ -30,3 +30,7 @@ class DecodeError(ProtocolError):
 
 class SigningError(DecodeError):
     """A frame failed an authentication check (unsigned, bad signature, replay, stale timestamp)."""
+
+
+class ScenarioError(ValueError):
+    """A scenario file or dict is malformed; the message names the offending key."""
