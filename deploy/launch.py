@@ -41,15 +41,13 @@ import math
 import os
 import shutil
 import signal
-import socket
-import subprocess
 import sys
 import time
-from dataclasses import dataclass, field
 from pathlib import Path
 
 from deploy import mcap_io
 from deploy.faultplan import FaultRunner, child_name, robot_child_name
+from deploy.children import Child, check_output_dir, wait_port
 from protocol import keys
 from protocol.bus import Bus
 from protocol.transport.zenoh_transport import free_tcp_endpoint, make_config
@@ -60,69 +58,7 @@ from protocol.signing import generate_key, load_key, save_key
 
 log = logging.getLogger("launch")
 
-__all__ = ["main", "Child", "Launcher"]
-
-
-@dataclass
-class Child:
-    name: str
-    argv: list[str]
-    log_path: Path
-    proc: subprocess.Popen | None = None
-    essential: bool = True
-    nice: int = 0
-    returncode: int | None = None
-    # The fault plan ended (or will end) this process: its exit is not a failure of the run.
-    planned_exit: bool = False
-    expect_rc: int | None = None  # a clone must be refused: exit 5
-    faulted: bool = False  # stopped or misconfigured by the plan: not waited for at the end
-    sysid: int = 0  # its system id (robots, world, recorder), for its liveliness token
-    _fh: object = field(default=None, repr=False)
-
-    def start(self, cwd: Path, argv: list[str] | None = None) -> None:
-        """Start (or start again: the log is appended to, after a marker line) with ``argv``
-        (default: its own)."""
-        again = self.proc is not None
-        self._fh = open(self.log_path, "ab" if again else "wb")
-        if again:
-            self._fh.write(f"---- started again by the fault plan: {' '.join(argv or self.argv)}\n".encode())
-            self._fh.flush()
-        self.returncode = None
-        incr = self.nice
-        self.proc = subprocess.Popen(argv or self.argv, stdout=self._fh, stderr=subprocess.STDOUT, cwd=cwd,
-                                     stdin=subprocess.DEVNULL, preexec_fn=(lambda: os.nice(incr)) if incr else None)
-
-    def poll(self) -> int | None:
-        if self.proc is None:
-            return None
-        rc = self.proc.poll()
-        if rc is not None and self.returncode is None:
-            self.returncode = rc
-            self._fh.close()
-        return rc
-
-    def signal(self, sig: int) -> None:
-        if self.proc is not None and self.proc.poll() is None:
-            try:
-                self.proc.send_signal(sig)
-            except ProcessLookupError:
-                pass
-
-    def wait(self, timeout: float) -> int | None:
-        if self.proc is None:
-            return None
-        try:
-            self.proc.wait(timeout)
-        except subprocess.TimeoutExpired:
-            return None
-        return self.poll()
-
-    def tail(self, n: int = 15) -> str:
-        try:
-            lines = self.log_path.read_text(errors="replace").splitlines()
-        except OSError:
-            return "(no log)"
-        return "\n".join("    " + line for line in lines[-n:])
+__all__ = ["main", "Launcher"]
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -165,41 +101,6 @@ def build_parser() -> argparse.ArgumentParser:
 def _die(msg: str, code: int = 2) -> int:
     print(f"error: {msg}", file=sys.stderr)
     return code
-
-
-def _wait_port(endpoint: str, timeout_s: float) -> bool:
-    host, port = endpoint.split("/", 1)[1].rsplit(":", 1)
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        try:
-            with socket.create_connection((host, int(port)), timeout=0.2):
-                return True
-        except OSError:
-            time.sleep(0.05)
-    return False
-
-
-def check_output_dir(out: Path) -> str | None:
-    """None if ``out`` (and its logs/ folder) can be created and written, else a one-line reason.
-    Every output of the run (bus.mcap, world_summary.json, metrics.json, logs/, the key) is in it."""
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-        (out / "logs").mkdir(exist_ok=True)
-    except OSError as e:
-        return f"cannot create output directory {out}: {e.strerror or e}"
-    for d in (out, out / "logs"):
-        probe = d / f".write-test-{os.getpid()}"
-        try:
-            probe.write_bytes(b"")
-            probe.unlink()
-        except OSError as e:
-            return f"output directory {d} is not writable: {e.strerror or e}"
-    for name in ("bus.mcap", "world_summary.json", "metrics.json", "scenario.json", "scenario.toml",
-                 "faults_executed.json"):
-        f = out / name
-        if f.exists() and (f.is_dir() or not os.access(f, os.W_OK)):
-            return f"cannot write {f}: {'a directory' if f.is_dir() else 'not writable'}"
-    return None
 
 
 class Launcher:
@@ -335,7 +236,7 @@ class Launcher:
         t0 = time.monotonic()
         router = self.child("router")
         router.start(self.out)
-        if not _wait_port(self.endpoint, 20.0):
+        if not wait_port(self.endpoint, 20.0):
             self._report_death(router, "did not open its port")
             self.stop_all()
             return 1
