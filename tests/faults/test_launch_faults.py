@@ -89,8 +89,8 @@ def test_a_restarted_follower_joins_again_in_lockstep(tmp_path):
     """Warm restart: the new process resumes its saved estimate, predicts across the gap as
     stopped, and is back within 5 cm within 5 s of the fault's end (the verdict's recovery)."""
     out, rc, stdout, stderr = _run(
-        tmp_path, '[[faults]]\nat_s = 1.0\naction = "restart"\ntarget = "robot:3"\nduration_s = 1.0\n',
-        "--duration", "10")
+        tmp_path, '[[faults]]\nat_s = 4.0\naction = "restart"\ntarget = "robot:3"\nduration_s = 1.0\n',
+        "--duration", "16")  # the fault after the formation settled (3.9 s), 5 s of recovery after it
     m = _rc_per_verdict(out, rc, stderr)
     log3 = (out / "logs/follower3.log").read_text()
     assert "---- started again by the fault plan" in log3
@@ -99,8 +99,8 @@ def test_a_restarted_follower_joins_again_in_lockstep(tmp_path):
     assert "warm restart: resuming the estimate of step" in again, again[-2000:]
     rec = next(c for c in m["verdict"]["checks"] if c["name"] == "recovery")
     assert rec["passed"] and rec["value"] < 5.0, rec
-    assert m["steps"] == 1000 and m["bus"]["ticks"] == 1000  # the run completed
-    assert [(e["phase"], e["step"] >= 100) for e in m["faults"]["events"]] == [("start", True), ("end", True)]
+    assert m["steps"] == 1600 and m["bus"]["ticks"] == 1600  # the run completed
+    assert [(e["phase"], e["step"] >= 400) for e in m["faults"]["events"]] == [("start", True), ("end", True)]
     assert "3" in m["faults"]["outages"] and m["faults"]["planned_losses"] == []
     _no_orphans(out)
 
