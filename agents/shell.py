@@ -120,6 +120,8 @@ class RobotNode:
         self.fault_clock = None  # a SimClock when link faults apply to this process (fed every step)
         self.seen: set[int] = set()
         self.gone: set[int] = set()  # seen, then their token vanished (until it is back)
+        self.token = None  # our liveliness token, once declared
+        self.twin_seen = False  # another process's token with our id seen before we declared ours
         self.world_gone_since: float | None = None
         self.hb = bus.start_heartbeat(keys.heartbeat(s, robot_id), lambda: Heartbeat.robot(self.mode))
         self._last_status = 0.0
@@ -168,6 +170,8 @@ class RobotNode:
         if not self.alive_sub.ready():  # every step: skip the lock when nothing happened
             return
         for ev in self.alive_sub.drain():
+            if ev.sysid == self.id and ev.alive and self.token is None:
+                self.twin_seen = True  # a token with our id before we declared ours: another process
             if ev.sysid is None or ev.sysid == self.id:
                 continue
             if ev.alive and ev.sysid not in self.seen:
@@ -200,10 +204,16 @@ class RobotNode:
         between had no inputs: the core predicts across them, nothing is published for them."""
         raise NotImplementedError
 
-    def check_unique(self) -> None:
-        """Refuse to run beside a live process with this robot's id (its token is on the bus).
-        Best effort: two processes that start within one liveliness round trip both pass."""
-        if self.bus.alive_now(keys.alive(self.swarm, self.id), timeout_s=0.5):
+    def check_unique(self, listen_s: float = 0.3) -> None:
+        """Refuse to run beside a live process with this robot's id (its token is on the bus): seen
+        by the liveliness watch (which reports the tokens that exist, as the routes to them come
+        up: listened to for ``listen_s`` more) or by a liveliness query. Best effort: two processes
+        that start within one liveliness round trip both pass."""
+        end = time.monotonic() + listen_s
+        while not self.twin_seen and time.monotonic() < end:
+            self.alive_sub.wait(0.05)
+            self._poll_alive()
+        if self.twin_seen or self.bus.alive_now(keys.alive(self.swarm, self.id), timeout_s=0.5):
             raise DuplicateRobot(f"robot {self.id} is already running on swarm {self.swarm!r} (its liveliness "
                                  f"token is on the bus): refusing to start a second process with id {self.id}")
 
