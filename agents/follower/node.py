@@ -102,8 +102,10 @@ class FollowerNode(RobotNode):
             self._take()
         if not self.obs:
             return None
-        # lockstep: every step in turn; realtime: the newest (older ones are stale)
-        return min(self.obs) if self.lockstep else max(self.obs)
+        # The newest: older steps are stale. In lockstep the world sends step k + 1 only once it has
+        # every awaited command of k, so more than one is pending only when it went on without
+        # this robot (a restart, a hang): commands for those steps would never be applied.
+        return max(self.obs)
 
     def _await_leader(self, k: int) -> None:
         """Lockstep: wait up to the deadline for the leader's command of step k - 1."""

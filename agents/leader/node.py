@@ -75,8 +75,10 @@ class LeaderNode(RobotNode):
             self._take()
         if not self.complete:
             return None
-        # lockstep: every step in turn; realtime: the newest (older ones are stale)
-        return max(self.complete) if self.realtime else min(self.complete)
+        # The newest: older steps are stale. In lockstep the world sends step k + 1 only once it has
+        # every awaited command of k, so more than one is pending only when it went on without
+        # this robot (a restart, a hang): commands for those steps would never be applied.
+        return max(self.complete)
 
     def step(self, k: int, previous: int) -> None:
         rid, core = self.id, self.core
