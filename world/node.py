@@ -106,6 +106,11 @@ def effective_scenario(args: argparse.Namespace) -> Scenario:
         die(str(e))
 
 
+UNVERIFIED_GRACE_S = 3.0
+"""How long the world waits, at the start, for a signed frame from a process whose token is up
+(heartbeats come every second) before it starts without it."""
+
+
 def frames_per_step(sc: Scenario) -> int:
     """Frames the bus carries per step of ``sc`` (what a recorder logs): bearings, observations,
     tick, truth, and every robot's command and estimate."""
@@ -141,6 +146,7 @@ class WorldNode:
         self.watch = Watchdog(tuple(self.robot_ids), fs.lost_after_misses,
                               max(1, math.ceil(fs.command_timeout_s / sc.clock.dt_s - 1e-9)))
         self.step_k = -1  # the step being collected (for the log)
+        self.heal = fs.orphan_policy == "heal"
         self.stalls = 0
         self.failsafe_events: list[dict] = []
         # tick and truth only when someone listens (a recorder, a leader without landmarks, a test):
@@ -184,7 +190,7 @@ class WorldNode:
         """The admitted processes: token up and a correctly signed frame seen."""
         return self.watch.admitted
 
-    def _events(self, events) -> None:
+    def _events(self, events: list) -> None:
         for ev in events:
             name = keys.role_name(ev.sysid)
             self.failsafe_events.append({"kind": ev.kind, "sysid": ev.sysid, "step": ev.step, "detail": ev.detail})
@@ -198,6 +204,24 @@ class WorldNode:
                             "" if ev.kind == "gone" else ", not waited for" if self.sc.clock.mode == "lockstep" else "")
             if ev.kind in ("gone", "lost", "stopped") and ev.sysid in self.held:
                 self.held[ev.sysid] = (0.0, 0.0)  # a robot without a working controller stops
+        if events and self.heal and self.mode == FormationMode.OK:
+            self._heal()
+
+    def _heal(self) -> None:
+        """orphan_policy = "heal": point each follower's sensor at its nearest ancestor that still
+        moves (its own leader when that one does), so an orphan can follow its lost leader's leader."""
+        for f in self.sc.followers:
+            target = f.leader_id
+            while not self.watch.moving(target) and self.sc.robot(target).role == "follower":
+                target = self.sc.robot(target).leader_id
+            if not self.watch.moving(target):
+                target = f.leader_id  # nobody above it moves: nothing to heal towards
+            if target != self.core.sensed_leader(f.id):
+                self.core.retarget(f.id, target)
+                log.warning("failsafe (heal): robot %d's sensor now tracks %s%s", f.id, keys.role_name(target),
+                            "" if target == f.leader_id else f" (its leader {f.leader_id} is lost)")
+                self.failsafe_events.append({"kind": "retarget", "sysid": f.id, "step": self.step_k,
+                                             "detail": f"leader {target}"})
 
     def _poll_alive(self) -> None:
         # polled on every wake-up of the step loop: skip the locks when nothing happened
@@ -213,7 +237,7 @@ class WorldNode:
         need = set(self.robot_ids) | set(self.wait_for)
         deadline = time.monotonic() + self.start_timeout_s
         last_log = 0.0
-        t0 = time.monotonic()
+        first_unverified: dict[int, float] = {}
         while True:
             self._poll_alive()
             missing = need - self.alive
@@ -221,9 +245,14 @@ class WorldNode:
                 return
             now = time.monotonic()
             unverified = self.watch.unverified() & missing
-            if unverified and now - t0 > 2.0 and now - last_log > 5.0:
-                log.warning("%s alive but no correctly signed frame from it yet: not admitted (a wrong key, or "
-                            "--no-signing? the rejected frames are logged by sender)", keys.role_names(unverified))
+            for u in unverified:
+                first_unverified.setdefault(u, now)
+            if unverified == missing and all(now - first_unverified[u] > UNVERIFIED_GRACE_S for u in unverified):
+                # everyone else is here; these have a token but none of their frames verifies
+                log.warning("starting without %s: alive (token) for %.0f s but no correctly signed frame from it "
+                            "(a wrong key, or --no-signing? its rejected frames are logged by sender); it is "
+                            "admitted if a signed frame comes", keys.role_names(unverified), UNVERIFIED_GRACE_S)
+                return
             if now > deadline:
                 die(f"start timeout: {keys.role_names(missing)} never came alive within {self.start_timeout_s:.0f} s",
                     code=4)
@@ -359,7 +388,7 @@ class WorldNode:
             self._poll_alive()
         self.mode = FormationMode.OK
         log.info("everyone is alive: starting")
-        t_start = time.monotonic()
+        t_start = t_run = time.monotonic()  # t_start moves on past a stall; t_run does not
         last_status = t_start
         dt = sc.clock.dt_s
         stall_s = max(0.1, 10 * dt)
@@ -390,7 +419,7 @@ class WorldNode:
                 self.pub_status.put(self.status(FormationMode.OK))
                 last_status = now
         self._publish_truth(n)
-        wall = time.monotonic() - t_start
+        wall = time.monotonic() - t_run
         self.mode = FormationMode.STOPPED
         for _ in range(3):
             self.pub_status.put(self.status(FormationMode.STOPPED))
