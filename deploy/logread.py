@@ -230,7 +230,8 @@ def fault_events(log: LogData, swarm: str | None = None) -> list[dict[str, Any]]
     the order received: ``step``, ``sim_time_s`` (when it was executed), ``at_s`` (when the plan set it),
     ``fault_index`` (entry of the scenario's ``faults``), ``action`` (``"kill"``...), ``phase``
     (``"start"`` or ``"end"``), ``target`` (``"robot"``, ``"world"``, ``"recorder"``, ``"router"``,
-    ``"link"``), ``target_system`` (robot id, 0 otherwise), ``log_ns`` (the recorder's receive time)."""
+    ``"link"``), ``target_system`` (robot id, 0 otherwise), ``log_ns`` (the recorder's receive time), ``sent_ns``
+    (the launcher's send time, :func:`sent_ns`)."""
     if swarm is None:
         try:
             swarm = log.scenario().bus.swarm
@@ -248,7 +249,7 @@ def fault_events(log: LogData, swarm: str | None = None) -> list[dict[str, Any]]
             continue  # a value this reader does not know
         out.append({"step": e.step, "sim_time_s": e.sim_time_s, "at_s": e.at_s, "fault_index": e.fault_index,
                     "action": action, "phase": phase, "target": target, "target_system": e.target_system,
-                    "log_ns": f.log_ns})
+                    "log_ns": f.log_ns, "sent_ns": sent_ns(f)})
     return out
 
 

@@ -19,8 +19,13 @@ the same numbers as the in-process reproduction of the same seed. The report add
 
 Figures: ``paths.png``, ``leader_errors.png``, ``formation_errors.png``, ``estimation_errors.png``
 (follower rho/phi/alpha estimate minus truth), ``observability.png`` (POSE_ESTIMATE.observability_sv),
-``bus_health.png`` (latency, frames/losses/rejects per key), and the paper's ``fig5_leader.png``
-and ``fig6_formation.png``.
+``bus_health.png`` (latency, frames/losses/rejects per key), the paper's ``fig5_leader.png``
+and ``fig6_formation.png``, and with fault events ``faults.png`` (rho error per follower and the
+smallest pairwise distance over time, each fault's span shaded and labelled).
+
+With fault events, ``faults`` is one entry per executed fault (:mod:`deploy.faultmetrics`:
+detected / safe / recovered after, min separation, max rho error, frames lost), and
+``fault_plan`` the events and what the verdict made of them.
 """
 
 from __future__ import annotations
@@ -190,6 +195,83 @@ def fig_bus(logd: LogData, bus: dict[str, Any], out: Path, swarm: str) -> str:
 # --------------------------------------------------------------------------- report
 
 
+def _world_summary(logd: LogData, out: Path) -> dict[str, Any]:
+    """The world's --summary JSON next to the log or in the report's folder (a launcher run
+    writes world_summary.json there); {} if there is none."""
+    for d in (Path(logd.path).parent, out):
+        f = d / "world_summary.json"
+        if f.is_file():
+            try:
+                return json.loads(f.read_text())
+            except (OSError, ValueError):
+                return {}
+    return {}
+
+
+def _fault_section(logd: LogData, run: RunResult, bus: dict[str, Any], events: list[dict[str, Any]],
+                   out: Path) -> tuple[list[dict[str, Any]], str]:
+    """metrics.json's ``faults`` (deploy.faultmetrics) and the ``faults.png`` figure."""
+    from deploy.faultmetrics import fault_metrics, inputs_from_log, set_points
+
+    sc = run.scenario
+    series = Series.from_run(run, bus)
+    fs_events = _world_summary(logd, out).get("failsafe_events", [])
+    modes, gaps = inputs_from_log(logd, sc)
+    per = fault_metrics(series, sc, events, fs_events, modes, gaps)
+    sp = set_points(sc, series.ids, len(series.t_s), sc.clock.dt_s, fs_events)
+    return per, fig_faults(series, sc, events, sp, per, out)
+
+
+def fig_faults(series: Series, sc: Any, events: list[dict[str, Any]], sp: dict[int, Any],
+               per: list[dict[str, Any]], out: Path) -> str:
+    """True rho error per follower (against its set point, healed ones after a retarget) and the
+    smallest pairwise distance over time; each fault's span shaded and labelled."""
+    from deploy.verdict import relative_range_bearing
+
+    t = series.t_s
+    col = {rid: i for i, rid in enumerate(series.ids)}
+    fig, ax = plt.subplots(2, 1, figsize=(10, 7), sharex=True)
+    for fid, (lead, rho_des) in sorted(sp.items()):
+        if fid not in col:
+            continue
+        e = np.full(len(t), np.nan)
+        for lid in set(lead.tolist()):
+            if lid in col:
+                rows = np.nonzero(lead == lid)[0]
+                rho, _ = relative_range_bearing(series.poses[rows, col[fid]], series.poses[rows, col[lid]])
+                e[rows] = rho - rho_des[rows]
+        healed = sorted(set(lead.tolist()) - {sc.robot(fid).leader_id})
+        ax[0].plot(t, e, lw=1, label=f"R{fid}" + (f" (healed: -> R{healed[0]})" if healed else ""))
+    tol = sc.expect.recover_tol_m
+    ax[0].axhspan(-tol, tol, color="green", alpha=0.1, label=f"+-{tol * 100:g} cm")
+    p = series.poses
+    i, j = np.triu_indices(p.shape[1], 1)
+    d = np.hypot(p[:, i, 0] - p[:, j, 0], p[:, i, 1] - p[:, j, 1])
+    with np.errstate(all="ignore"):
+        dmin = np.where(np.isfinite(d).any(axis=1), np.nanmin(np.where(np.isfinite(d), d, np.inf), axis=1), np.nan)
+    ax[1].plot(t, dmin, color="tab:purple", lw=1.2, label="smallest distance between two robots")
+    rho_min = sc.expect.rho_min_m if sc.expect.rho_min_m is not None else sc.control.rho_min_m
+    ax[1].axhline(rho_min, color="red", ls="--", lw=1, label=f"rho_min {rho_min:g} m")
+    colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    for n, m in enumerate(per):
+        a, b = m["at_s"], max(m["end_s"], m["at_s"] + sc.clock.dt_s)
+        c = colours[(n + 3) % len(colours)]
+        for x in ax:
+            x.axvspan(a, b, color=c, alpha=0.25)
+            if m["end_s"] <= m["at_s"]:
+                x.axvline(a, color=c, lw=1.5)
+        rec = m.get("recovered_after_s")
+        ax[0].annotate(f"{m['action']} {m['target']}" + ("" if rec is None else f"\nback in {rec:.2f} s"),
+                       (a, 1.0), xycoords=("data", "axes fraction"), xytext=(3, -3), textcoords="offset points",
+                       va="top", fontsize=8, color=c)
+    ax[0].set(title="Faults: true rho error per follower (its set point)", ylabel="rho - rho_des (m)")
+    ax[1].set(xlabel="t (s)", ylabel="m", title="minimum pairwise separation (true)")
+    for x in ax:
+        x.grid(alpha=0.3)
+        x.legend(fontsize=8, loc="upper right")
+    return _save(fig, out / "faults.png")
+
+
 def _verdict(run: RunResult | None, bus: dict[str, Any], run_error: str | None,
              events: list[dict[str, Any]] = ()) -> Verdict:
     """The run judged against its scenario's [expect], with what its fault plan did (planned
@@ -205,7 +287,8 @@ def make_report(mcap_path: str | Path, out_dir: str | Path,
     """Rebuild the run from ``mcap_path``, write the figures and ``metrics.json`` in ``out_dir``.
 
     Returns the metrics dict (JSON-ready): :func:`deploy.metrics.run_metrics` of the rebuilt run,
-    plus ``bus``, ``log``, ``faults`` (the fault plan's executed events) and ``figures``. A log
+    plus ``bus``, ``log``, ``fault_plan`` (the fault plan's executed events), ``faults`` (per-fault
+    metrics, :mod:`deploy.faultmetrics`) and ``figures``. A log
     without truth or scenario (e.g. a bus capture of something else) still gets the ``bus``
     section; ``run_error`` then says why there is no run. ``events``: the fault events, if the
     caller knows them better than the log (the launcher, when its recorder was cut); default:
@@ -250,11 +333,20 @@ def make_report(mcap_path: str | Path, out_dir: str | Path,
     metrics["bus"] = bus
     if events is None:
         events = fault_events(logd, swarm)
-    metrics["faults"] = {"events": [{k: v for k, v in e.items() if k != "log_ns"} for e in events]}
+    metrics["fault_plan"] = {"events": [{k: v for k, v in e.items() if k not in ("log_ns", "sent_ns")}
+                                        for e in events]}
+    metrics["faults"] = []
     if run is not None and events:
         fo = faults_from_events(events, run.scenario)
-        metrics["faults"].update(planned_losses=sorted(fo.planned_losses), fault_spans=[list(x) for x in fo.fault_spans],
-                                 outages={str(k): [list(x) for x in v] for k, v in fo.outages.items()})
+        metrics["fault_plan"].update(planned_losses=sorted(fo.planned_losses),
+                                     fault_spans=[list(x) for x in fo.fault_spans],
+                                     outages={str(k): [list(x) for x in v] for k, v in fo.outages.items()})
+        try:
+            metrics["faults"], fig = _fault_section(logd, run, bus, events, out)
+            figs.append(fig)
+        except Exception as e:  # the per-fault figures must not cost the rest of the report
+            log.warning("per-fault metrics failed: %s", e)
+            metrics["faults_error"] = str(e)
     metrics["verdict"] = _verdict(run, bus, metrics.get("run_error"), events).to_dict()
     md = logd.metadata
     metrics["log"] = {
