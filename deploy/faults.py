@@ -1,0 +1,509 @@
+"""The fault matrix: every fault target x every fault action, each as one launcher run, judged
+against what docs/faults.md promises.
+
+    python -m deploy.faults --matrix [--clock lockstep|realtime|both] [--rows PATTERN]
+                            [--duration S] [--at S] --out DIR
+
+Each row is one fault plan (written to DIR/<clock>/<row>/plan.toml) run as
+``python -m deploy.launch --faults PLAN --out DIR/<clock>/<row>`` on paper_2lm (a leader and
+three followers in a chain 1 <- 2 <- 3 <- 4), with the fault at ``--at`` seconds. Targets: the
+leader, a middle follower (robot:3), the last follower (robot:4), the world, the recorder and the
+router, with every action protocol/scenario.py allows for them; link faults (drop, delay,
+duplicate, reorder, corrupt on the frames a target sends, and a 3 s partition of robots {3, 4})
+are run only when the processes apply them (``with_link_faults`` in agents/ or world/), else
+listed as pending; the leader's and robot 3's kill again with ``orphan_policy = "heal"``; and a
+fault-free reference run, whose lockstep speed the dead-robot rows are compared with.
+
+Every row is judged (``judge``) on: the launcher's exit code; the smallest true distance
+between two robots >= rho_min; each affected robot safe within its failsafe timeout plus one
+step; every judged follower back within recover_tol_m within recover_s of the fault's end; a
+WARNING naming the fault in the log that should have it; and per kind: a hang detected within
+command_timeout_s (realtime) or lost_after_misses steps (lockstep), a wrong key named within 1 s,
+a restarted follower never faster than before the fault, a lockstep run with a dead robot at
+>= 80 % of the reference's speed. A row that cannot meet one has its reason in ``REASONS`` (shown
+in the table's note column; the figures are measured in docs/faults.md).
+
+Writes DIR/faults.json (every row: per-fault metrics, checks, verdict, exit code, wall time,
+speed against the reference), DIR/faults.md (the table) and each row's figure
+DIR/<clock>/<row>/faults.png. Exit 0 if every row that ran met its requirements or has a
+reason, 1 otherwise, 130 on Ctrl-C (the row being run is stopped; what finished is written).
+"""
+
+from __future__ import annotations
+
+import argparse
+import fnmatch
+import json
+import math
+import os
+import re
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from datetime import datetime
+from pathlib import Path
+from typing import Any
+
+ROOT = Path(__file__).resolve().parent.parent
+
+__all__ = ["Row", "rows", "run_row", "judge", "main", "REASONS", "links_wired"]
+
+TARGETS = {"leader": "leader", "robot3": "robot:3", "robot4": "robot:4", "world": "world",
+           "recorder": "recorder", "router": "router"}
+LINK_ACTIONS = ("drop", "delay", "duplicate", "reorder", "corrupt")
+LINK_SENDERS = {"leader": 1, "robot3": 3, "robot4": 4, "world": 250}
+HANG_S = 3.0  # stop / restart / misconfigure last this long (the issue's "hangs of 3 s")
+
+
+@dataclass(frozen=True)
+class Row:
+    name: str
+    target: str  # FaultSpec.target ("" for a link fault, "-" for the reference)
+    action: str
+    duration_s: float = 0.0
+    heal: bool = False
+    link: dict[str, Any] = field(default_factory=dict)  # extra FaultSpec fields of a link fault
+    expect_rc: int = 0
+
+    @property
+    def is_link(self) -> bool:
+        return self.action in LINK_ACTIONS + ("partition",)
+
+    @property
+    def is_reference(self) -> bool:
+        return self.action == "none"
+
+    def plan_toml(self, at_s: float) -> str:
+        if self.is_reference:
+            return "# the fault-free reference run\n"
+        lines = ["[[faults]]", f"at_s = {at_s!r}", f'action = "{self.action}"']
+        if self.target:
+            lines.append(f'target = "{self.target}"')
+        if self.duration_s:
+            lines.append(f"duration_s = {self.duration_s!r}")
+        for k, v in self.link.items():
+            lines.append(f"{k} = {json.dumps(v)}")
+        return "\n".join(lines) + "\n"
+
+
+def rows() -> list[Row]:
+    """The standard matrix, in table order."""
+    from protocol.scenario import _TARGET_ACTIONS
+
+    out = [Row("reference", "-", "none")]
+    for short, target in TARGETS.items():
+        kind = "robot" if short in ("leader", "robot3", "robot4") else target
+        for action in _TARGET_ACTIONS[kind]:
+            dur = HANG_S if action in ("stop", "restart", "misconfigure") else 0.0
+            out.append(Row(f"{short}-{action}", target, action, dur))
+    out.append(Row("leader-kill-heal", "leader", "kill", heal=True))
+    out.append(Row("robot3-kill-heal", "robot:3", "kill", heal=True))
+    for short, sysid in LINK_SENDERS.items():
+        for action in LINK_ACTIONS:
+            extra: dict[str, Any] = {"from": [sysid], "p": 0.5}
+            if action == "delay":
+                extra.update(delay_s=0.1, jitter_s=0.05)
+            out.append(Row(f"link-{action}-{short}", "", action, HANG_S, link=extra))
+    out.append(Row("partition-34", "", "partition", HANG_S, link={"groups": [[250, 1, 2], [3, 4]]}))
+    return out
+
+
+# Requirements a row cannot meet, with the reason (measured: docs/faults.md, "Fault matrix").
+# Key: (row, clock or "*", requirement).
+REASONS: dict[tuple[str, str, str], str] = {}
+
+
+def reason(row: str, clock: str, req: str) -> str | None:
+    return REASONS.get((row, clock, req)) or REASONS.get((row, "*", req))
+
+
+def links_wired(root: Path = ROOT) -> bool:
+    """Do the processes apply link faults? (``with_link_faults`` called in agents/, world/ or
+    protocol/cli.py; until then a link row has nothing to run.)"""
+    for d in ("agents", "world"):
+        for f in (root / d).rglob("*.py"):
+            if "with_link_faults" in f.read_text(errors="replace"):
+                return True
+    cli = root / "protocol" / "cli.py"
+    return cli.is_file() and "with_link_faults" in cli.read_text(errors="replace")
+
+
+# ---------------------------------------------------------------------------------------- run
+
+
+@dataclass
+class RowResult:
+    row: Row
+    clock: str
+    out: Path
+    rc: int | None = None
+    wall_s: float = 0.0
+    metrics: dict[str, Any] = field(default_factory=dict)
+    executed: dict[str, Any] = field(default_factory=dict)
+    pending: str = ""
+
+    @property
+    def faults(self) -> list[dict[str, Any]]:
+        return self.metrics.get("faults") or []
+
+    @property
+    def speed(self) -> float | None:
+        """The world's own speed (simulated / wall seconds, start-up excluded)."""
+        w = (self.metrics.get("launch") or {}).get("world") or {}
+        v = w.get("speed_x_realtime")
+        return float(v) if isinstance(v, (int, float)) else None
+
+
+def _base_scenario(row: Row, scenario: str, out: Path) -> str:
+    if not row.heal:
+        return scenario
+    from dataclasses import replace
+
+    from protocol.scenario import load, to_toml
+
+    sc = load(scenario)
+    sc = sc.replace(failsafe=replace(sc.failsafe, orphan_policy="heal"))
+    f = out / "scenario_heal.toml"
+    f.write_text(to_toml(sc))
+    return str(f)
+
+
+_CHILD: list[subprocess.Popen | None] = [None]
+
+
+def run_row(row: Row, clock: str, out: Path, duration_s: float = 12.0, at_s: float = 4.0,
+            scenario: str = "paper_2lm", seed: int | None = None, timeout_s: float = 300.0,
+            wired: bool | None = None) -> RowResult:
+    """Run one row through the launcher (a subprocess) into ``out`` and read back what it wrote."""
+    out.mkdir(parents=True, exist_ok=True)
+    res = RowResult(row, clock, out)
+    if row.is_link and not (links_wired() if wired is None else wired):
+        res.pending = ("pending: link faults are not applied by the processes yet (no with_link_faults "
+                       "in agents/, world/, protocol/cli.py)")
+        return res
+    plan = out / "plan.toml"
+    plan.write_text(row.plan_toml(at_s))
+    argv = [sys.executable, "-m", "deploy.launch", "--scenario", _base_scenario(row, scenario, out),
+            "--out", str(out), "--duration", str(duration_s), "--clock", clock, "--quiet"]
+    if not row.is_reference:
+        argv += ["--faults", str(plan)]
+    if seed is not None:
+        argv += ["--seed", str(seed)]
+    for stale in ("metrics.json", "faults_executed.json", "world_summary.json"):
+        (out / stale).unlink(missing_ok=True)
+    t0 = time.monotonic()
+    with open(out / "launch.log", "wb") as fh:
+        p = subprocess.Popen(argv, cwd=ROOT, stdout=fh, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
+        _CHILD[0] = p
+        try:
+            res.rc = p.wait(timeout_s)
+        except subprocess.TimeoutExpired:
+            p.send_signal(signal.SIGINT)  # the launcher's clean stop: it still writes its log
+            try:
+                res.rc = p.wait(30)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                res.rc = p.wait()
+        except KeyboardInterrupt:
+            p.send_signal(signal.SIGINT)
+            try:
+                p.wait(30)
+            except subprocess.TimeoutExpired:
+                p.kill()
+            raise
+        finally:
+            _CHILD[0] = None
+    res.wall_s = time.monotonic() - t0
+    for name, attr in (("metrics.json", "metrics"), ("faults_executed.json", "executed")):
+        f = out / name
+        if f.is_file():
+            try:
+                setattr(res, attr, json.loads(f.read_text()))
+            except ValueError:
+                pass
+    return res
+
+
+# ---------------------------------------------------------------------------------------- judge
+
+
+@dataclass(frozen=True)
+class Req:
+    name: str
+    passed: bool | None  # None: not judged for this row
+    value: Any = None
+    limit: Any = None
+    note: str = ""
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"name": self.name, "passed": self.passed, "value": self.value, "limit": self.limit, "note": self.note}
+
+
+_TS = re.compile(r"^(\d\d):(\d\d):(\d\d)(?:\.(\d+))?\s+(\S+)\s+WARNING\s+(.*)$")
+
+
+def warnings(path: Path) -> list[tuple[float | None, str]]:
+    """(seconds of the local day, message) of every WARNING line of a process log."""
+    out = []
+    try:
+        text = path.read_text(errors="replace")
+    except OSError:
+        return out
+    for line in text.splitlines():
+        m = _TS.match(line)
+        if m:
+            h, mi, s, frac = m.group(1), m.group(2), m.group(3), m.group(4) or "0"
+            out.append((int(h) * 3600 + int(mi) * 60 + int(s) + float("0." + frac), m.group(6)))
+    return out
+
+
+def _day_s(ns: int) -> float:
+    d = datetime.fromtimestamp(ns / 1e9)
+    return d.hour * 3600 + d.minute * 60 + d.second + d.microsecond / 1e6
+
+
+def expected_warning(row: Row, clock: str, sc_robot_ids: dict[str, int]) -> tuple[str, str]:
+    """(log file, regex) of the WARNING that must name the row's fault."""
+    rid = {"leader": 1, "robot:3": 3, "robot:4": 4}.get(row.target)
+    if row.target in ("leader", "robot:3", "robot:4"):
+        if row.heal:
+            return "world.log", r"failsafe \(heal\)" if row.target != "leader" else rf"robot {rid} is gone"
+        if row.action == "stop":
+            return "world.log", rf"failsafe: robot {rid} is {'stopped' if clock == 'realtime' else 'lost'}"
+        if row.action == "misconfigure":
+            return "world.log", rf"rejecting frames from sysid {rid}\b"
+        if row.action == "clone":
+            return "launch.log", r"clone1 exited with code 5: refused"
+        return "world.log", rf"failsafe: robot {rid} is gone"
+    if row.target == "world" and clock == "realtime":
+        return "follower2.log", r"failsafe: no sensing from the world"
+    if row.target == "recorder" and row.action == "kill":
+        return "launch.log", r"the recorder was killed: recovered"
+    return "launch.log", rf"fault 0: {row.action} {row.target}"
+
+
+def judge(res: RowResult, ref_speed: float | None = None) -> list[Req]:
+    """The row's requirements (module docstring), each passed / failed / not judged (None)."""
+    from protocol.scenario import load
+
+    row, clock = res.row, res.clock
+    if res.pending:
+        return [Req("ran", None, note=res.pending)]
+    sc = load(ROOT / "deploy" / "scenarios" / "paper_2lm.toml")
+    dt, fs, ex = sc.clock.dt_s, sc.failsafe, sc.expect
+    m = res.metrics
+    # the launcher exits 0 on a passed verdict, 1 on a failed one (the failed checks are judged
+    # below on their own); anything else (a crash, a timeout, no report) is a failure of the row
+    v_passed = (m.get("verdict") or {}).get("passed") if m else None
+    want = row.expect_rc if v_passed else 1
+    reqs = [Req("exit_code", res.rc == want, res.rc, want)]
+    if not m:
+        reqs.append(Req("metrics", False, note="no metrics.json (the report was not written)"))
+        return reqs
+    verdict = m.get("verdict") or {}
+    sep = next((c for c in verdict.get("checks", ()) if c["name"] == "min_separation"), None)
+    rho_min = sc.control.rho_min_m if ex.rho_min_m is None else ex.rho_min_m
+    per = res.faults
+    seps = [f["min_separation_m"] for f in per if f.get("min_separation_m") is not None]
+    whole = sep.get("value") if sep else None
+    vals = [v for v in seps + [whole] if isinstance(v, (int, float))]
+    reqs.append(Req("min_separation", bool(vals) and min(vals) >= rho_min, min(vals) if vals else None, rho_min))
+    if row.is_reference:
+        reqs.append(Req("verdict", bool(verdict.get("passed")), verdict.get("failed")))
+        return reqs
+    if not per:
+        reqs.append(Req("fault_executed", False, note="no fault event in the log"))
+        return reqs
+    for f in per:
+        lim = f.get("safe_limit_s")
+        if lim is not None and f.get("affected"):
+            s = f.get("safe_after_s")
+            reqs.append(Req("safe", s is not None and s <= lim + 1e-9, s, lim))
+        if row.action == "stop" and row.target in ("leader", "robot:3", "robot:4"):
+            lim_d = (fs.command_timeout_s if clock == "realtime" else fs.lost_after_misses * dt) + dt
+            d = f.get("detected_after_s")
+            reqs.append(Req("hang_detected", d is not None and d <= lim_d + 1e-9, d, lim_d))
+        if row.target != "world" or clock != "lockstep" or row.action == "stop":
+            r = f.get("recovered_after_s")
+            reqs.append(Req("recovered", r is not None and r <= ex.recover_s + 1e-9, r, ex.recover_s))
+        if row.action == "restart" and row.target in ("robot:3", "robot:4"):
+            a, b = f.get("v_max_after_mps"), f.get("v_max_before_mps")
+            reqs.append(Req("speed_bound", a is not None and b is not None and a <= b + 1e-9, a, b))
+    if row.action in ("kill", "term") and row.target in ("leader", "robot:3", "robot:4") and clock == "lockstep" \
+            and not row.heal:
+        sp = res.speed
+        if ref_speed and sp:
+            reqs.append(Req("lockstep_speed", sp >= 0.8 * ref_speed, round(sp / ref_speed, 3), 0.8))
+        else:
+            reqs.append(Req("lockstep_speed", None, sp, 0.8, "no reference run"))
+    logname, pattern = expected_warning(row, clock, {})
+    logf = res.out / (logname if logname == "launch.log" else f"logs/{logname}")
+    w = [(ts, msg) for ts, msg in warnings(logf) if re.search(pattern, msg)]
+    if logname == "launch.log" and not w:  # the launcher's own lines have no milliseconds
+        text = logf.read_text(errors="replace") if logf.is_file() else ""
+        w = [(None, ln) for ln in text.splitlines() if "WARNING" in ln and re.search(pattern, ln)]
+    reqs.append(Req("warning", bool(w), f"{logname}: {w[0][1][:80]}" if w else None, pattern))
+    if row.action == "misconfigure":
+        ev = next((e for e in res.executed.get("executed", ()) if e["phase"] == "start"), None)
+        if ev and w and w[0][0] is not None:
+            lag = (w[0][0] - _day_s(ev["wall_time_ns"])) % 86400.0
+            reqs.append(Req("wrong_key_named", lag <= 1.0, round(lag, 3), 1.0))
+        else:
+            reqs.append(Req("wrong_key_named", False, None, 1.0, "no WARNING or no fault event"))
+    out = []
+    for q in reqs:
+        why = reason(row.name, clock, q.name)
+        if q.passed is False and why:
+            q = Req(q.name, None, q.value, q.limit, why)
+        out.append(q)
+    return out
+
+
+def row_ok(reqs: list[Req]) -> bool:
+    return all(q.passed is not False for q in reqs)
+
+
+# ---------------------------------------------------------------------------------------- output
+
+
+def _f(v: Any, unit: str = "", nd: int = 2) -> str:
+    if v is None:
+        return "-"
+    if isinstance(v, str):
+        return v
+    if isinstance(v, float) and not math.isfinite(v):
+        return str(v)
+    return f"{v:.{nd}f}{unit}"
+
+
+def row_doc(res: RowResult, reqs: list[Req], ref_speed: float | None) -> dict[str, Any]:
+    m = res.metrics
+    return {"row": res.row.name, "clock": res.clock, "target": res.row.target, "action": res.row.action,
+            "duration_s": res.row.duration_s, "heal": res.row.heal, "pending": res.pending or None,
+            "exit_code": res.rc, "wall_s": round(res.wall_s, 2), "faults": res.faults,
+            "verdict": (m.get("verdict") or {}).get("passed"), "verdict_failed": (m.get("verdict") or {}).get("failed"),
+            "speed_x_realtime": res.speed,
+            "speed_vs_reference": (round(res.speed / ref_speed, 3) if res.speed and ref_speed else None),
+            "checks": [q.to_dict() for q in reqs], "ok": row_ok(reqs),
+            "figure": str(res.out / "faults.png") if (res.out / "faults.png").is_file() else None}
+
+
+def table(docs: list[dict[str, Any]], clock: str) -> str:
+    head = ("| row | clock | detected (s) | safe (s) | recovered (s) | min sep (m) | max rho err (m) | frames lost "
+            "| verdict | note |\n|---|---|---|---|---|---|---|---|---|---|")
+    lines = [head]
+    for d in docs:
+        if d["clock"] != clock:
+            continue
+        f = d["faults"][0] if d["faults"] else {}
+        if d["pending"]:
+            lines.append(f"| {d['row']} | {clock} | - | - | - | - | - | - | - | {d['pending']} |")
+            continue
+        sep = next((c["value"] for c in d["checks"] if c["name"] == "min_separation"), None)
+        failed = [c for c in d["checks"] if c["passed"] is False]
+        noted = [c for c in d["checks"] if c["passed"] is None and c["note"] and c["name"] != "lockstep_speed"]
+        notes = [f"FAIL {c['name']} ({_f(c['value'])} vs {_f(c['limit'])})" for c in failed]
+        notes += [f"{c['name']}: {c['note']}" for c in noted]
+        if d.get("speed_vs_reference") is not None and d["row"] != "reference":
+            notes.append(f"speed {d['speed_vs_reference']:.2f}x ref")
+        if d["row"] == "reference" and d.get("speed_x_realtime"):
+            notes.append(f"{d['speed_x_realtime']:.2f}x real time")
+        if d["exit_code"] not in (None, 0):
+            notes.append(f"exit {d['exit_code']}")
+        verdict = "PASS" if d["verdict"] else ("FAIL " + ",".join(d["verdict_failed"] or [])) if d["verdict"] is False \
+            else "-"
+        safe = _f(f.get("safe_after_s")) + (f" / {_f(f.get('safe_limit_s'))}" if f.get("safe_limit_s") else "")
+        lines.append(f"| {d['row']} | {clock} | {_f(f.get('detected_after_s'))} | {safe} | "
+                     f"{_f(f.get('recovered_after_s'))} | {_f(sep, nd=3)} | {_f(f.get('max_rho_error_m'), nd=3)} | "
+                     f"{f.get('frames_lost', '-') if f else '-'} | {verdict} | {'; '.join(notes)} |")
+    return "\n".join(lines)
+
+
+def write_outputs(out: Path, docs: list[dict[str, Any]], clocks: list[str], args: dict[str, Any]) -> None:
+    (out / "faults.json").write_text(json.dumps({"args": args, "rows": docs}, indent=1, default=str))
+    parts = [f"# Fault matrix\n\n`python -m deploy.faults --matrix {args.get('cmdline', '')}` "
+             f"({time.strftime('%Y-%m-%d %H:%M')}, {os.cpu_count()} cores)\n"]
+    for c in clocks:
+        parts.append(f"\n## {c}\n\n{table(docs, c)}\n")
+    (out / "faults.md").write_text("".join(parts))
+
+
+# ---------------------------------------------------------------------------------------- main
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m deploy.faults", description=__doc__.split("\n\n")[0],
+                                epilog=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--matrix", action="store_true", help="run the standard matrix (required: the only mode)")
+    p.add_argument("--clock", choices=("lockstep", "realtime", "both"), default="both",
+                   help="which clock(s) to run every row in (default both)")
+    p.add_argument("--rows", metavar="PATTERN", default="*",
+                   help="shell pattern(s), comma-separated, of the rows to run (e.g. 'robot3-*,leader-kill'); "
+                        "the reference run always runs when a dead-robot row does (its speed is compared)")
+    p.add_argument("--duration", type=float, default=12.0, metavar="S",
+                   help="each run's simulated seconds (default 12: the fault at 4 s, a 3 s hang, 5 s to recover)")
+    p.add_argument("--at", type=float, default=4.0, metavar="S", help="when each fault starts (default 4 s)")
+    p.add_argument("--scenario", default="paper_2lm", help="base scenario (default paper_2lm: its rows' targets)")
+    p.add_argument("--list", action="store_true", help="print the rows and exit")
+    p.add_argument("--out", metavar="DIR", help="output directory (required with --matrix)")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    patterns = [x.strip() for x in args.rows.split(",") if x.strip()]
+    chosen = [r for r in rows() if any(fnmatch.fnmatch(r.name, pt) for pt in patterns)]
+    if args.list:
+        for r in chosen:
+            print(r.name)
+        return 0
+    if not args.matrix or not args.out:
+        print("error: --matrix and --out DIR are required (--help explains)", file=sys.stderr)
+        return 2
+    if not chosen:
+        print(f"error: no row matches {args.rows!r} (--list shows them)", file=sys.stderr)
+        return 2
+    needs_ref = any(r.action in ("kill", "term") and not r.is_link for r in chosen)
+    if needs_ref and not any(r.is_reference for r in chosen):
+        chosen.insert(0, rows()[0])
+    clocks = ["lockstep", "realtime"] if args.clock == "both" else [args.clock]
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    wired = links_wired()
+    from tqdm import tqdm
+
+    docs: list[dict[str, Any]] = []
+    ref: dict[str, float | None] = {}
+    meta = {"cmdline": " ".join(argv if argv is not None else sys.argv[1:]), "duration_s": args.duration,
+            "at_s": args.at, "scenario": args.scenario, "links_wired": wired}
+    jobs = [(c, r) for c in clocks for r in chosen]
+    bad = 0
+    bar = tqdm(jobs, unit="row", dynamic_ncols=True, file=sys.stderr)
+    try:
+        for clock, row in bar:
+            bar.set_description(f"{clock} {row.name}")
+            res = run_row(row, clock, out / clock / row.name, args.duration, args.at, args.scenario, wired=wired)
+            if row.is_reference:
+                ref[clock] = res.speed
+            reqs = judge(res, ref.get(clock))
+            bad += not row_ok(reqs)
+            docs.append(row_doc(res, reqs, ref.get(clock)))
+            write_outputs(out, docs, clocks, meta)
+            failed = [q.name for q in reqs if q.passed is False]
+            bar.write(f"{clock:9s} {row.name:24s} rc={res.rc} {res.wall_s:5.1f} s "
+                      + ("pending" if res.pending else ("ok" if not failed else "FAIL " + ",".join(failed))))
+    except KeyboardInterrupt:
+        bar.close()
+        write_outputs(out, docs, clocks, meta)
+        print(f"interrupted: {len(docs)} rows written to {out / 'faults.md'}", file=sys.stderr)
+        return 130
+    bar.close()
+    print(f"wrote {out / 'faults.md'} and {out / 'faults.json'} ({len(docs)} rows, {bad} not meeting a requirement "
+          "without a reason)", file=sys.stderr)
+    return 0 if bad == 0 else 1
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
