@@ -14,6 +14,9 @@ the FAULT_EVENT's and the robots' AGENT_STATUS). Definitions (docs/faults.md, "F
   leader's input from it (with ``orphan_policy = "heal"`` those are retargeted, not stopped:
   only the target); the world: every robot; recorder, router, clone: none (nothing takes
   inputs from them; a clone must be refused).
+- ``loss_at_s``: a robot taken down: its first step without a command at or after the fault's
+  executed step (the launcher acts on the world's step as it sees it, a step or more late in
+  lockstep); else the fault's time. ``detected_after_s`` and ``safe_after_s`` count from it.
 - ``detected_after_s``: the first failsafe reaction concerning the fault: a world failsafe event
   (gone / lost / stopped) for the target, or an affected robot's AGENT_STATUS entering FAILSAFE,
   at or after the fault's step. None: no reaction (for instance nothing to react to).
@@ -176,6 +179,14 @@ def fault_metrics(series: Series, scenario: Any, events: Sequence[Mapping[str, A
             affected = {r.id for r in scenario.robots}
         else:
             affected = set()
+        # A robot's loss starts at the first step it does not command (the launcher sees the
+        # world's step a little late, and in lockstep the world runs on while a signal is sent):
+        # detection and safe state are timed from there, or from the event if that is later.
+        t_loss, k_loss = t0, k0
+        if target == "robot" and action in _DOWN_FOR_GOOD + _OUTAGE and rid in col:
+            miss = np.nonzero(np.isnan(series.commands[:, col[rid], 0]) & (np.arange(n) >= k0))[0]
+            if miss.size and miss[0] > k0:
+                k_loss, t_loss = int(miss[0]), float(t[miss[0]])
         world_ev = [fe for fe in failsafe_events if fe.get("kind") in STOPPED_KINDS and int(fe.get("step", -1)) >= k0]
         fs_modes = [mc for mc in modes if mc.mode == "FAILSAFE" and mc.sysid in affected]
         # ---- detection
@@ -188,7 +199,7 @@ def fault_metrics(series: Series, scenario: Any, events: Sequence[Mapping[str, A
             cand = [int(fe["step"]) for fe in world_ev if int(fe["sysid"]) == rid]
             cand += [mc.step for mc in fs_modes if mc.step >= k0]
             if cand:
-                detected = max(0.0, min(cand) * dt - t0)
+                detected = max(0.0, min(cand) * dt - t_loss)
         # ---- safe state
         safe = None
         if target == "world":
@@ -213,7 +224,7 @@ def fault_metrics(series: Series, scenario: Any, events: Sequence[Mapping[str, A
                     if int(fe["sysid"]) == r:
                         held |= np.arange(n) >= int(fe["step"])
                 ok = np.nonzero((zero | held) & (np.arange(n) >= k0))[0]
-                firsts.append(max(0.0, float(t[ok[0]]) - t0) if ok.size else None)
+                firsts.append(max(0.0, float(t[ok[0]]) - t_loss) if ok.size else None)
             safe = None if any(x is None for x in firsts) else max(firsts)
         # ---- recovery, separation, error
         nxt = min((float(s["sim_time_s"]) for s in starts if float(s["sim_time_s"]) > t0 + 1e-9), default=math.inf)
@@ -240,7 +251,7 @@ def fault_metrics(series: Series, scenario: Any, events: Sequence[Mapping[str, A
             frames = int(sum(k for ns, k in lost_frames if ns >= w0 and (w_next is None or ns < w_next)))
         m: dict[str, Any] = {
             "fault_index": idx, "action": action, "target": _target_name(scenario, e0), "target_system": rid,
-            "at_s": t0, "end_s": t1, "affected": sorted(affected),
+            "at_s": t0, "end_s": t1, "loss_at_s": t_loss, "affected": sorted(affected),
             "detected_after_s": detected, "safe_after_s": safe,
             "safe_limit_s": _timeout_limit(scenario, action, target, affected, rid),
             "recovered_after_s": rec, "min_separation_m": min_sep, "max_rho_error_m": max_err,

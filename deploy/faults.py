@@ -112,7 +112,19 @@ def rows() -> list[Row]:
 
 # Requirements a row cannot meet, with the reason (measured: docs/faults.md, "Fault matrix").
 # Key: (row, clock or "*", requirement).
-REASONS: dict[tuple[str, str, str], str] = {}
+_UNOBSERVABLE = ("range is unobservable while the formation drives straight: the follower's filter starts "
+                 "again from its range guess while it is the outage's gap behind, so it keeps its leader's speed "
+                 "and the gap; only a turn makes range observable")
+REASONS: dict[tuple[str, str, str], str] = {
+    **{(f"{r}-{a}", "*", "recovered"): _UNOBSERVABLE
+       for r in ("robot3", "robot4") for a in ("stop", "restart", "misconfigure")},
+    ("robot3-kill-heal", "*", "recovered"): (
+        "range is unobservable while the formation drives straight: the healed filter's range (composed "
+        "along the chain) is short of the truth and does not correct before a turn"),
+    ("robot4-stop", "lockstep", "recovered"): (
+        "bug in agents/follower (reported): after SIGCONT the follower works through its queued sensing one "
+        "step at a time, waiting deadline_s for its leader's long-gone commands, and never rejoins"),
+}
 
 
 def reason(row: str, clock: str, req: str) -> str | None:
@@ -325,8 +337,12 @@ def judge(res: RowResult, ref_speed: float | None = None) -> list[Req]:
             lim_d = (fs.command_timeout_s if clock == "realtime" else fs.lost_after_misses * dt) + dt
             d = f.get("detected_after_s")
             reqs.append(Req("hang_detected", d is not None and d <= lim_d + 1e-9, d, lim_d))
-        if row.target != "world" or clock != "lockstep" or row.action == "stop":
-            r = f.get("recovered_after_s")
+        r = f.get("recovered_after_s")
+        if row.target == "world" and row.action in ("kill", "term"):
+            reqs.append(Req("recovered", None, r, ex.recover_s, "the run ends with the world: nothing to recover"))
+        elif row.target == "recorder" and row.action == "kill":
+            reqs.append(Req("recovered", None, r, ex.recover_s, "the log ends with the recorder: not measurable"))
+        else:
             reqs.append(Req("recovered", r is not None and r <= ex.recover_s + 1e-9, r, ex.recover_s))
         if row.action == "restart" and row.target in ("robot:3", "robot:4"):
             a, b = f.get("v_max_after_mps"), f.get("v_max_before_mps")
@@ -373,6 +389,10 @@ def _f(v: Any, unit: str = "", nd: int = 2) -> str:
         return "-"
     if isinstance(v, str):
         return v
+    if isinstance(v, (list, tuple)):
+        return ",".join(map(str, v)) or "-"
+    if isinstance(v, bool):
+        return str(v)
     if isinstance(v, float) and not math.isfinite(v):
         return str(v)
     return f"{v:.{nd}f}{unit}"
@@ -401,7 +421,9 @@ def table(docs: list[dict[str, Any]], clock: str) -> str:
         if d["pending"]:
             lines.append(f"| {d['row']} | {clock} | - | - | - | - | - | - | - | {d['pending']} |")
             continue
-        sep = next((c["value"] for c in d["checks"] if c["name"] == "min_separation"), None)
+        sep = f.get("min_separation_m") if f else None
+        if sep is None:
+            sep = next((c["value"] for c in d["checks"] if c["name"] == "min_separation"), None)
         failed = [c for c in d["checks"] if c["passed"] is False]
         noted = [c for c in d["checks"] if c["passed"] is None and c["note"] and c["name"] != "lockstep_speed"]
         notes = [f"FAIL {c['name']} ({_f(c['value'])} vs {_f(c['limit'])})" for c in failed]
@@ -433,6 +455,42 @@ def write_outputs(out: Path, docs: list[dict[str, Any]], clocks: list[str], args
 # ---------------------------------------------------------------------------------------- main
 
 
+def rejudge(out: Path, clocks: list[str], chosen: list[Row]) -> list[dict[str, Any]]:
+    """Judge the rows already run in ``out`` again (their per-fault metrics recomputed from each
+    bus.mcap), without running anything: after a change of the metrics or of REASONS."""
+    from deploy.logread import fault_events, load_log, run_from_log, bus_health
+    from deploy.report import _fault_section
+
+    old = {}
+    f = out / "faults.json"
+    if f.is_file():
+        old = {(d["clock"], d["row"]): d for d in json.loads(f.read_text()).get("rows", ())}
+    docs, ref = [], {}
+    for clock in clocks:
+        for row in chosen:
+            d = out / clock / row.name
+            prev = old.get((clock, row.name), {})
+            res = RowResult(row, clock, d, prev.get("exit_code"), prev.get("wall_s") or 0.0,
+                            pending=prev.get("pending") or "")
+            for name, attr in (("metrics.json", "metrics"), ("faults_executed.json", "executed")):
+                if (d / name).is_file():
+                    setattr(res, attr, json.loads((d / name).read_text()))
+            if res.metrics and (d / "bus.mcap").is_file() and not row.is_reference:
+                logd = load_log(d / "bus.mcap")
+                run = run_from_log(logd)
+                ev = fault_events(logd)
+                if res.executed.get("executed"):
+                    ev = res.executed["executed"]
+                res.metrics["faults"], _ = _fault_section(logd, run, bus_health(logd, run.scenario), ev, d)
+                (d / "metrics.json").write_text(json.dumps(res.metrics, indent=1, default=str))
+            if row.is_reference:
+                ref[clock] = res.speed
+            if not res.metrics and not res.pending and not prev:
+                continue
+            docs.append(row_doc(res, judge(res, ref.get(clock)), ref.get(clock)))
+    return docs
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m deploy.faults", description=__doc__.split("\n\n")[0],
                                 epilog=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -447,6 +505,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--at", type=float, default=4.0, metavar="S", help="when each fault starts (default 4 s)")
     p.add_argument("--scenario", default="paper_2lm", help="base scenario (default paper_2lm: its rows' targets)")
     p.add_argument("--list", action="store_true", help="print the rows and exit")
+    p.add_argument("--rejudge", action="store_true",
+                   help="run nothing: recompute the per-fault metrics of the rows already in --out and "
+                        "write faults.json / faults.md again")
     p.add_argument("--out", metavar="DIR", help="output directory (required with --matrix)")
     return p
 
@@ -472,6 +533,13 @@ def main(argv: list[str] | None = None) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     wired = links_wired()
+    if args.rejudge:
+        prev = json.loads((out / "faults.json").read_text()).get("args", {}) if (out / "faults.json").is_file() else {}
+        docs = rejudge(out, clocks, chosen)
+        write_outputs(out, docs, clocks, prev or {"cmdline": " ".join(argv if argv is not None else sys.argv[1:])})
+        bad = sum(not d["ok"] for d in docs)
+        print(f"rejudged {len(docs)} rows in {out}: {bad} not meeting a requirement without a reason", file=sys.stderr)
+        return 0 if bad == 0 else 1
     from tqdm import tqdm
 
     docs: list[dict[str, Any]] = []
