@@ -262,7 +262,8 @@ def faults_from_events(events: Sequence[dict[str, Any]], scenario: Scenario) -> 
     the launcher's own list): robots taken down for good (kill, term, a misconfigure without a
     duration, or a stop/restart/misconfigure whose end the run did not reach) are planned losses;
     robots taken down and brought back have an outage (start, end); every other fault is a span
-    (start, end), end = start for an instantaneous one. Times are the executed ones."""
+    (start, end), end = start for an instantaneous one, except the world's kill or term: the run
+    ends with it, so there is nothing to recover (no span). Times are the executed ones."""
     starts: dict[tuple[int, int], float] = {}
     ends: dict[tuple[int, int], float] = {}
     action: dict[tuple[int, int], tuple[str, str]] = {}
@@ -278,6 +279,8 @@ def faults_from_events(events: Sequence[dict[str, Any]], scenario: Scenario) -> 
         act, target = action[k]
         spec = scenario.faults[idx] if idx < len(scenario.faults) else None
         end = ends.get(k)
+        if target == "world" and act in ("kill", "term"):
+            continue  # the run ends with its world: nothing comes after it to recover
         if target == "robot" and act in _DOWN:
             for_good = act in ("kill", "term") or (act == "misconfigure" and spec is not None and spec.duration_s == 0)
             if for_good or end is None:

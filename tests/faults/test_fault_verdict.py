@@ -107,3 +107,21 @@ def test_touching_spans_are_judged_as_one():
     v = evaluate(_series(None, gap), _scenario(), planned_losses={3}, fault_spans=[(1.0, 2.0), (2.0, 2.0)])
     rec = _check(v, "recovery")
     assert rec.passed and "fault 1-2 s: 0.00 s" in rec.detail and rec.detail.count("fault") == 1
+
+
+def test_a_killed_world_ends_the_run_without_a_recovery_to_judge():
+    from deploy.verdict import faults_from_events
+
+    sc = _scenario().replace(faults=(S.FaultSpec(4.0, "kill", "world"),))
+    ev = [{"fault_index": 0, "target_system": 0, "sim_time_s": 4.0, "phase": "start", "action": "kill",
+           "target": "world"}]
+    fo = faults_from_events(ev, sc)
+    assert fo.fault_spans == () and not fo.planned_losses
+    n = 40  # the truth ends at the kill
+    s = Series(T[:n], (1, 2, 3), _series().poses[:n], _series().commands[:n], 0)
+    v = evaluate(s, sc, fo.planned_losses, fo.fault_spans, fo.outages)
+    assert v.passed and "recovery" not in [c.name for c in v.checks], v.format()
+    # a stopped world is a span like any other
+    ev2 = ev + [dict(ev[0], phase="end", sim_time_s=4.0)]
+    sc2 = sc.replace(faults=(S.FaultSpec(4.0, "stop", "world", 1.0),))
+    assert faults_from_events([dict(e, action="stop") for e in ev2], sc2).fault_spans == ((4.0, 4.0),)
