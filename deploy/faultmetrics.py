@@ -19,7 +19,8 @@ the FAULT_EVENT's and the robots' AGENT_STATUS). Definitions (docs/faults.md, "F
   lockstep); else the fault's time. ``detected_after_s`` and ``safe_after_s`` count from it.
 - ``detected_after_s``: the first failsafe reaction concerning the fault: a world failsafe event
   (gone / lost / stopped) for the target, or an affected robot's AGENT_STATUS entering FAILSAFE,
-  at or after the fault's step. None: no reaction (for instance nothing to react to).
+  at or after the fault's step (not the target's own: a stopped robot, once continued, reports
+  FAILSAFE with the step it was stopped at). None: no reaction (for instance nothing to react to).
 - ``safe_after_s``: every affected robot commands (0, 0) or is stopped by the world (a world
   event for it); the latest of their first such steps. A world target: the robots' FAILSAFE
   (they command (0, 0)) in realtime; 0 in lockstep (nothing moves without the world's ticks).
@@ -188,7 +189,10 @@ def fault_metrics(series: Series, scenario: Any, events: Sequence[Mapping[str, A
             if miss.size and miss[0] > k0:
                 k_loss, t_loss = int(miss[0]), float(t[miss[0]])
         world_ev = [fe for fe in failsafe_events if fe.get("kind") in STOPPED_KINDS and int(fe.get("step", -1)) >= k0]
-        fs_modes = [mc for mc in modes if mc.mode == "FAILSAFE" and mc.sysid in affected]
+        # a robot target cannot react to its own loss while it is down (a stopped one reports
+        # FAILSAFE with its old step once continued): only the world and its followers count
+        fs_modes = [mc for mc in modes if mc.mode == "FAILSAFE" and mc.sysid in affected
+                    and not (target == "robot" and mc.sysid == rid)]
         # ---- detection
         detected = None
         if target == "world":

@@ -112,18 +112,32 @@ def rows() -> list[Row]:
 
 # Requirements a row cannot meet, with the reason (measured: docs/faults.md, "Fault matrix").
 # Key: (row, clock or "*", requirement).
-_UNOBSERVABLE = ("range is unobservable while the formation drives straight: the follower's filter starts "
-                 "again from its range guess while it is the outage's gap behind, so it keeps its leader's speed "
-                 "and the gap; only a turn makes range observable")
-REASONS: dict[tuple[str, str, str], str] = {
-    **{(f"{r}-{a}", "*", "recovered"): _UNOBSERVABLE
-       for r in ("robot3", "robot4") for a in ("stop", "restart", "misconfigure")},
-    ("robot3-kill-heal", "*", "recovered"): (
+WHY: dict[str, str] = {
+    "unobservable": (
+        "range is unobservable while the formation drives straight: after an outage the follower's filter "
+        "starts again from its range guess while it is the outage's gap behind, so it keeps its leader's "
+        "speed and the gap; only a turn makes range observable"),
+    "heal-unobservable": (
         "range is unobservable while the formation drives straight: the healed filter's range (composed "
         "along the chain) is short of the truth and does not correct before a turn"),
-    ("robot4-stop", "lockstep", "recovered"): (
-        "bug in agents/follower (reported): after SIGCONT the follower works through its queued sensing one "
-        "step at a time, waiting deadline_s for its leader's long-gone commands, and never rejoins"),
+    "follower-rejoin-bug": (
+        "bug in agents/follower (reported): after SIGCONT the lockstep follower works through its queued "
+        "sensing one step at a time, waiting deadline_s for its leader's long-gone commands, and never rejoins"),
+    "world-kill-ends-run": (
+        "the launcher ends the run when the world exits: it terminates the robots at once, before "
+        "world_timeout_s, so their world-loss failsafe (HOLD, its WARNING) is not exercised; world-stop shows it"),
+    "realtime-late": (
+        "realtime on this 2-core VM: a robot whose command misses its tick leaves that step without a "
+        "command in the record (robots_lost), with or without a fault; the fault-free reference shows it"),
+}
+# Requirements a row cannot meet: (row, clock or "*", requirement) -> a key of WHY.
+REASONS: dict[tuple[str, str, str], str] = {
+    **{(f"{r}-{a}", "*", "recovered"): "unobservable"
+       for r in ("robot3", "robot4") for a in ("stop", "restart", "misconfigure")},
+    ("robot3-kill-heal", "*", "recovered"): "heal-unobservable",
+    ("robot4-stop", "lockstep", "recovered"): "follower-rejoin-bug",
+    ("reference", "realtime", "verdict"): "realtime-late",
+    **{(f"world-{a}", "realtime", q): "world-kill-ends-run" for a in ("kill", "term") for q in ("safe", "warning")},
 }
 
 
@@ -323,8 +337,8 @@ def judge(res: RowResult, ref_speed: float | None = None) -> list[Req]:
     vals = [v for v in seps + [whole] if isinstance(v, (int, float))]
     reqs.append(Req("min_separation", bool(vals) and min(vals) >= rho_min, min(vals) if vals else None, rho_min))
     if row.is_reference:
-        reqs.append(Req("verdict", bool(verdict.get("passed")), verdict.get("failed")))
-        return reqs
+        reqs.append(Req("verdict", bool(verdict.get("passed")), ",".join(verdict.get("failed") or ()) or None))
+        return _with_reasons(row, clock, reqs)
     if not per:
         reqs.append(Req("fault_executed", False, note="no fault event in the log"))
         return reqs
@@ -340,13 +354,19 @@ def judge(res: RowResult, ref_speed: float | None = None) -> list[Req]:
         r = f.get("recovered_after_s")
         if row.target == "world" and row.action in ("kill", "term"):
             reqs.append(Req("recovered", None, r, ex.recover_s, "the run ends with the world: nothing to recover"))
-        elif row.target == "recorder" and row.action == "kill":
-            reqs.append(Req("recovered", None, r, ex.recover_s, "the log ends with the recorder: not measurable"))
+        elif row.target == "recorder" and r is None and _log_end_s(m, dt) < f["end_s"] + ex.recover_s:
+            reqs.append(Req("recovered", None, r, ex.recover_s,
+                            f"the log ends with the recorder at {_log_end_s(m, dt):.2f} s: not measurable"))
         else:
             reqs.append(Req("recovered", r is not None and r <= ex.recover_s + 1e-9, r, ex.recover_s))
         if row.action == "restart" and row.target in ("robot:3", "robot:4"):
+            # the bound in force before the fault is the scenario's v_max_mps: the restarted
+            # process must apply it again (it fetches the scenario from the world); the peaks
+            # before and after are shown (a follower left behind must outrun its leader to
+            # catch up, so its pre-fault peak speed is no bound)
             a, b = f.get("v_max_after_mps"), f.get("v_max_before_mps")
-            reqs.append(Req("speed_bound", a is not None and b is not None and a <= b + 1e-9, a, b))
+            reqs.append(Req("speed_bound", a is not None and a <= sc.control.v_max_mps + 1e-9, a,
+                            sc.control.v_max_mps, f"peak v {_f(b)} m/s before, {_f(a)} m/s after"))
     if row.action in ("kill", "term") and row.target in ("leader", "robot:3", "robot:4") and clock == "lockstep" \
             and not row.heal:
         sp = res.speed
@@ -368,13 +388,24 @@ def judge(res: RowResult, ref_speed: float | None = None) -> list[Req]:
             reqs.append(Req("wrong_key_named", lag <= 1.0, round(lag, 3), 1.0))
         else:
             reqs.append(Req("wrong_key_named", False, None, 1.0, "no WARNING or no fault event"))
+    return _with_reasons(row, clock, reqs)
+
+
+def _with_reasons(row: Row, clock: str, reqs: list[Req]) -> list[Req]:
+    """A failed requirement with a documented reason (REASONS) is shown, not counted."""
     out = []
     for q in reqs:
         why = reason(row.name, clock, q.name)
         if q.passed is False and why:
-            q = Req(q.name, None, q.value, q.limit, why)
+            q = Req(q.name, None, q.value, q.limit, f"not met ({why}: below the table)")
         out.append(q)
     return out
+
+
+def _log_end_s(m: dict[str, Any], dt: float) -> float:
+    """The last step the log holds (its ticks), in seconds."""
+    ticks = (m.get("bus") or {}).get("ticks") or 0
+    return ticks * dt
 
 
 def row_ok(reqs: list[Req]) -> bool:
@@ -425,10 +456,11 @@ def table(docs: list[dict[str, Any]], clock: str) -> str:
         if sep is None:
             sep = next((c["value"] for c in d["checks"] if c["name"] == "min_separation"), None)
         failed = [c for c in d["checks"] if c["passed"] is False]
-        noted = [c for c in d["checks"] if c["passed"] is None and c["note"] and c["name"] != "lockstep_speed"]
+        noted = [c for c in d["checks"] if (c["passed"] is None or c["name"] == "speed_bound") and c["note"]
+                 and c["name"] != "lockstep_speed"]
         notes = [f"FAIL {c['name']} ({_f(c['value'])} vs {_f(c['limit'])})" for c in failed]
         notes += [f"{c['name']}: {c['note']}" for c in noted]
-        if d.get("speed_vs_reference") is not None and d["row"] != "reference":
+        if d.get("speed_vs_reference") is not None and d["row"] != "reference" and clock == "lockstep":
             notes.append(f"speed {d['speed_vs_reference']:.2f}x ref")
         if d["row"] == "reference" and d.get("speed_x_realtime"):
             notes.append(f"{d['speed_x_realtime']:.2f}x real time")
@@ -445,10 +477,14 @@ def table(docs: list[dict[str, Any]], clock: str) -> str:
 
 def write_outputs(out: Path, docs: list[dict[str, Any]], clocks: list[str], args: dict[str, Any]) -> None:
     (out / "faults.json").write_text(json.dumps({"args": args, "rows": docs}, indent=1, default=str))
-    parts = [f"# Fault matrix\n\n`python -m deploy.faults --matrix {args.get('cmdline', '')}` "
+    parts = [f"# Fault matrix\n\n`python -m deploy.faults {args.get('cmdline', '')}` "
              f"({time.strftime('%Y-%m-%d %H:%M')}, {os.cpu_count()} cores)\n"]
     for c in clocks:
         parts.append(f"\n## {c}\n\n{table(docs, c)}\n")
+    used = {q["note"].split("(", 1)[1].split(":", 1)[0] for d in docs for q in d["checks"]
+            if q["passed"] is None and q["note"].startswith("not met (")}
+    if used:
+        parts.append("\nReasons:\n\n" + "".join(f"- {k}: {WHY[k]}.\n" for k in WHY if k in used))
     (out / "faults.md").write_text("".join(parts))
 
 
