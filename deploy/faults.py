@@ -90,12 +90,12 @@ class Row:
 
 def rows() -> list[Row]:
     """The standard matrix, in table order."""
-    from protocol.scenario import _TARGET_ACTIONS
+    from protocol.faultspec import TARGET_ACTIONS
 
     out = [Row("reference", "-", "none")]
     for short, target in TARGETS.items():
         kind = "robot" if short in ("leader", "robot3", "robot4") else target
-        for action in _TARGET_ACTIONS[kind]:
+        for action in TARGET_ACTIONS[kind]:
             dur = HANG_S if action in ("stop", "restart", "misconfigure") else 0.0
             out.append(Row(f"{short}-{action}", target, action, dur))
     out.append(Row("leader-kill-heal", "leader", "kill", heal=True))

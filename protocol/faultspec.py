@@ -26,7 +26,7 @@ FAULT_ACTIONS = PROCESS_FAULT_ACTIONS + LINK_FAULT_ACTIONS
 # Which process faults each kind of target takes. A restarted world would start again from step
 # 0, which the robots ignore; a restarted recorder would overwrite the log; the world and the
 # recorder refuse nothing, so a clone or a wrong key means nothing there.
-_TARGET_ACTIONS = {
+TARGET_ACTIONS = {
     "robot": PROCESS_FAULT_ACTIONS,
     "world": ("kill", "term", "stop"),
     "recorder": ("kill", "term", "stop"),

@@ -9,7 +9,7 @@ from typing import TYPE_CHECKING, Any
 
 from protocol.keys import MAX_ROBOT_ID, MIN_ROBOT_ID
 from protocol.errors import ScenarioError
-from protocol.faultspec import _TARGET_ACTIONS, FAULT_ACTIONS, FaultSpec
+from protocol.faultspec import TARGET_ACTIONS, FAULT_ACTIONS, FaultSpec
 
 if TYPE_CHECKING:
     from protocol.scenario import Scenario
@@ -194,7 +194,7 @@ def _validate_fault(s: Scenario, i: int, f: FaultSpec, bad: Any, need: Any) -> N
         if getattr(f, name) != getattr(defaults, name):
             raise bad(f"{where}.{name} applies to link faults only (action {f.action!r})")
     kind = f.target_kind()
-    allowed = _TARGET_ACTIONS.get(kind)
+    allowed = TARGET_ACTIONS.get(kind)
     if allowed is None:
         raise bad(f"{where}.target = {f.target!r} outside its range: world, leader, robot:N, robots:A-B, "
                   "robots:A,B,..., recorder or router")

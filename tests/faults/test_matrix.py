@@ -58,12 +58,12 @@ def reference(tmp_path_factory):
 
 
 def test_the_matrix_has_every_target_and_action():
-    from protocol.scenario import _TARGET_ACTIONS
+    from protocol.faultspec import TARGET_ACTIONS
 
     names = {r.name for r in F.rows()}
     for short, target in F.TARGETS.items():
         kind = "robot" if short in ("leader", "robot3", "robot4") else target
-        for action in _TARGET_ACTIONS[kind]:
+        for action in TARGET_ACTIONS[kind]:
             assert f"{short}-{action}" in names
     assert {"reference", "leader-kill-heal", "partition-34"} <= names
     assert all(f"link-{a}-robot3" in names for a in F.LINK_ACTIONS)
