@@ -382,6 +382,9 @@ class Launcher:
         """The world is done: robots stop on its STOPPED status. Those the plan stopped or
         misconfigured cannot see it: they are stopped here; a world the plan killed sent none."""
         robots = [c for c in self.children if c.name not in ("router", "recorder", "world") and c.proc is not None]
+        if world.planned_exit:
+            # let the robots notice the world is gone and hold (their failsafe, and its log line)
+            time.sleep(self.sc.failsafe.world_timeout_s + 0.5)
         for c in robots:
             if c.poll() is None and (c.faulted or c.expect_rc is not None or world.planned_exit):
                 c.planned_exit = True
@@ -426,7 +429,8 @@ class Launcher:
                 rec.wait(5.0)
             else:
                 return
-        rec.poll()
+        if rec.poll() == 0:
+            return  # it finished its file before it exited (SIGTERM, SIGINT): nothing to recover
         self.recover_log()
 
     def recover_log(self) -> None:
