@@ -291,8 +291,26 @@ def faults_from_events(events: Sequence[dict[str, Any]], scenario: Scenario) -> 
             continue
         if end is None:
             end = t0 + (spec.duration_s if spec is not None else 0.0)
+        if target == "link" and spec is not None:
+            # a lossy or cut link: the robots it concerns may miss commands in its window (the
+            # world stops them, and back when the frames pass again): an outage, not a loss
+            for r in _link_robots(spec, scenario):
+                outages.setdefault(r, []).append((t0, max(t0, end)))
         spans.append((t0, max(t0, end)))
     return FaultOutcome(frozenset(lost), tuple(sorted(set(spans))), outages)
+
+
+def _link_robots(spec: Any, scenario: Scenario) -> set[int]:
+    """The robots whose commands a link fault can keep from the world: a partition's robots cut
+    off from the world's group (every grouped robot if the world is in none), else the rule's
+    senders and receivers (every robot when it names neither)."""
+    ids = {r.id for r in scenario.robots}
+    if spec.groups:
+        world_group = next((set(g) for g in spec.groups if 250 in g), None)
+        grouped = set().union(*map(set, spec.groups)) & ids
+        return grouped - world_group if world_group is not None else grouped
+    named = set(spec.src or ()) | set(spec.dst or ())
+    return (named & ids) if named - {250} else ids
 
 
 def evaluate(series: Series, scenario: Scenario, planned_losses: Iterable[int] = (),

@@ -97,8 +97,19 @@ def test_the_verdicts_inputs_from_the_executed_events():
               ev(4, "start", 5.0, 2, "clone")]
     fo = faults_from_events(events, sc)
     assert fo.planned_losses == {4, 2}
-    assert fo.outages == {3: [(2.0, 3.02)]}
+    # the link fault (no src/dst: every robot's frames) is an outage of every robot in its window
+    assert fo.outages == {3: [(2.0, 3.02), (4.0, 6.0)], 1: [(4.0, 6.0)], 2: [(4.0, 6.0)], 4: [(4.0, 6.0)]}
     assert fo.fault_spans == ((1.01, 1.01), (3.0, 3.0), (4.0, 6.0), (5.0, 5.0))
+
+
+def test_a_partition_is_an_outage_of_the_robots_cut_from_the_world():
+    from deploy.verdict import _link_robots
+
+    sc = S.load("paper_2lm")
+    part = S.FaultSpec(at_s=4.0, action="partition", duration_s=3.0, groups=((3, 4), (1, 2, 250)))
+    assert _link_robots(part, sc) == {3, 4}
+    assert _link_robots(S.FaultSpec(at_s=1.0, action="drop", duration_s=1.0, src=(3,)), sc) == {3}
+    assert _link_robots(S.FaultSpec(at_s=1.0, action="drop", duration_s=1.0, src=(250,)), sc) == {1, 2, 3, 4}
 
 
 def test_touching_spans_are_judged_as_one():
