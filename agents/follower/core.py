@@ -21,6 +21,7 @@ Deterministic: no random numbers are drawn.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -101,9 +102,13 @@ class FollowerCore:
         self._last_cmd = (0.0, 0.0)
 
     def step(self, step: int, phi_rad: float, alpha_rad: float, valid: bool,
-             leader_cmd: tuple[float, float], hold: bool = False) -> FollowerOutput:
+             leader_cmd: tuple[float, float], hold: bool = False,
+             gap_leader_cmds: "Callable[[int], tuple[float, float]] | None" = None) -> FollowerOutput:
         """Advance to step `step` with the measurement (phi_rad, alpha_rad, valid) of that step and
-        the leader's command of step-1; returns this step's command and estimate. ``hold``: the
+        the leader's command of step-1; returns this step's command and estimate.
+        ``gap_leader_cmds``: across a gap of several steps, ``gap_leader_cmds(j)`` is the leader's
+        command of step j for the predictions from j to j + 1 (default: ``leader_cmd`` for all; the
+        last prediction always uses ``leader_cmd``). ``hold``: the
         command is (0, 0) whatever the controller says (a failsafe), and the filter knows it."""
         if not (type(leader_cmd) is tuple and len(leader_cmd) == 2) and np.shape(leader_cmd) != (2,):
             raise ValueError(f"leader_cmd must have shape (2,) (v_mps, w_radps), got {np.shape(leader_cmd)}")
@@ -123,8 +128,9 @@ class FollowerCore:
             gap = step - self._last_step
             if gap < 1:
                 raise ValueError(f"steps must increase: got {step} after {self._last_step}")
-            for _ in range(gap):
-                self.ukf.predict(u1, self._last_cmd, self.dt_s)
+            for j in range(self._last_step, step - 1):
+                self.ukf.predict(u1 if gap_leader_cmds is None else gap_leader_cmds(j), self._last_cmd, self.dt_s)
+            self.ukf.predict(u1, self._last_cmd, self.dt_s)
         if meas_ok:
             self.ukf.update((float(phi_rad), float(alpha_rad)))
         s = self.ukf.x_tuple  # floats: no array round trip on the hot path

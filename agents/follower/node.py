@@ -227,21 +227,28 @@ class FollowerNode(RobotNode):
         self.orphan = lost is not None
         if self.orphan:
             self.mode = FormationMode.FAILSAFE
+        gap_u1 = None
         if previous >= 0 and k - previous > self.long_gap_steps:
             # Cut off (a hang, a partition): the world stopped this robot once its commands were
             # older than command_timeout_s, and the leader drove on. Predict across the gap with
             # that (own (0, 0), the leader's newest command): bearing-only range is unobservable
             # while the formation drives straight, so a restarted filter would keep a wrong range.
-            self.log.warning("no input for %d steps (%d -> %d): predicting across the gap as stopped", k - previous,
-                             previous, k)
+            # and the leader with the commands of the gap we heard, (0, 0) where we heard none (it was
+            # silent: stopped by the world, or cut off with us)
+            lead = dict(self.lead)
+            gap_u1 = lambda j: lead.get(j, (0.0, 0.0))  # noqa: E731
+            self.log.warning("no input for %d steps (%d -> %d): predicting across the gap as stopped (leader "
+                             "commands heard for %d of them)", k - previous, previous, k,
+                             sum(1 for j in lead if previous <= j < k - 1))
             self.core.hold()
         # the leader's command of k - 1 (held: the newest; lost: stopped, as the world stops it)
         u1 = (0.0, 0.0) if k == 0 or self.orphan else self.lead.get(k - 1, self.newest_lead_cmd)
         o = self.obs.get(k)
         if o is None:
-            out = self.core.step(k, float("nan"), float("nan"), False, u1, hold=self.orphan)
+            out = self.core.step(k, float("nan"), float("nan"), False, u1, hold=self.orphan, gap_leader_cmds=gap_u1)
         else:
-            out = self.core.step(k, o.phi_rad, o.alpha_rad, bool(o.valid), u1, hold=self.orphan)
+            out = self.core.step(k, o.phi_rad, o.alpha_rad, bool(o.valid), u1, hold=self.orphan,
+                                 gap_leader_cmds=gap_u1)
         for old in [j for j in self.obs if j <= k]:
             del self.obs[old]
         for old in [j for j in self.lead if j < k - 1]:
