@@ -67,7 +67,7 @@ def test_a_sigkilled_follower_is_a_planned_loss_and_its_follower_holds(tmp_path)
                                    "--clock", "realtime", "--duration", "5")
     m = _rc_per_verdict(out, rc, stderr)
     assert "follower3 exited with code -9 (the fault plan)" in stderr
-    assert m["faults"]["planned_losses"] == [3]
+    assert m["fault_plan"]["planned_losses"] == [3]
     logd = load_log(out / "bus.mcap")
     (ev,) = fault_events(logd)
     assert (ev["action"], ev["phase"], ev["target"], ev["target_system"], ev["at_s"]) == ("kill", "start", "robot", 3, 2.0)
@@ -100,8 +100,8 @@ def test_a_restarted_follower_joins_again_in_lockstep(tmp_path):
     rec = next(c for c in m["verdict"]["checks"] if c["name"] == "recovery")
     assert rec["passed"] and rec["value"] < 5.0, rec
     assert m["steps"] == 1600 and m["bus"]["ticks"] == 1600  # the run completed
-    assert [(e["phase"], e["step"] >= 400) for e in m["faults"]["events"]] == [("start", True), ("end", True)]
-    assert "3" in m["faults"]["outages"] and m["faults"]["planned_losses"] == []
+    assert [(e["phase"], e["step"] >= 400) for e in m["fault_plan"]["events"]] == [("start", True), ("end", True)]
+    assert "3" in m["fault_plan"]["outages"] and m["fault_plan"]["planned_losses"] == []
     _no_orphans(out)
 
 
@@ -122,7 +122,7 @@ def test_a_misconfigured_robot_is_rejected_by_name_and_does_not_stall_the_run(tm
         tmp_path, '[[faults]]\nat_s = 0.0\naction = "misconfigure"\ntarget = "robot:4"\n', "--duration", "6")
     assert time.monotonic() - t0 < 40, "the run stalled"
     m = _rc_per_verdict(out, rc, stderr)
-    assert m["bus"]["ticks"] == 600 and m["faults"]["planned_losses"] == [4]
+    assert m["bus"]["ticks"] == 600 and m["fault_plan"]["planned_losses"] == [4]
     log4 = (out / "logs/follower4.log").read_text().split("---- started again by the fault plan")[1]
     started = _log_time(log4.strip().splitlines()[1])  # its first log line
     warn = [ln for ln in (out / "logs/world.log").read_text().splitlines()
