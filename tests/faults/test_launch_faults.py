@@ -85,20 +85,25 @@ def test_a_sigkilled_follower_is_a_planned_loss_and_its_follower_holds(tmp_path)
     _no_orphans(out)
 
 
-def test_a_restarted_follower_joins_again_in_lockstep(tmp_path):
+@pytest.mark.parametrize("clock", ["lockstep", "realtime"])
+def test_a_restarted_follower_resumes_its_estimate_and_recovers(tmp_path, clock):
     """Warm restart: the new process resumes its saved estimate, predicts across the gap as
-    stopped, and is back within 5 cm within 5 s of the fault's end (the verdict's recovery)."""
+    stopped, and (realtime) is back within 5 cm within 5 s of the fault's end (the verdict's
+    recovery). In lockstep the world runs on at ~5x while the process starts, so the outage in
+    simulated time is 1 s plus 5x the start-up's wall time (6 s in a slow phase of this VM) and the
+    5 s recovery is not a property of the follower there: it is asserted in realtime only."""
     out, rc, stdout, stderr = _run(
         tmp_path, '[[faults]]\nat_s = 4.0\naction = "restart"\ntarget = "robot:3"\nduration_s = 1.0\n',
-        "--duration", "16")  # the fault after the formation settled (3.9 s), 5 s of recovery after it
+        "--duration", "16", "--clock", clock)  # the fault after the formation settled (3.9 s)
     m = _rc_per_verdict(out, rc, stderr)
     log3 = (out / "logs/follower3.log").read_text()
     assert "---- started again by the fault plan" in log3
     again = log3.split("---- started again")[1]
     assert re.search(r"joining a running swarm at step \d+", again), log3[-2000:]
     assert "warm restart: resuming the estimate of step" in again, again[-2000:]
-    rec = next(c for c in m["verdict"]["checks"] if c["name"] == "recovery")
-    assert rec["passed"] and rec["value"] < 5.0, rec
+    if clock == "realtime":
+        rec = next(c for c in m["verdict"]["checks"] if c["name"] == "recovery")
+        assert rec["passed"] and rec["value"] < 5.0, rec
     assert m["steps"] == 1600 and m["bus"]["ticks"] == 1600  # the run completed
     assert [(e["phase"], e["step"] >= 400) for e in m["fault_plan"]["events"]] == [("start", True), ("end", True)]
     assert "3" in m["fault_plan"]["outages"] and m["fault_plan"]["planned_losses"] == []
