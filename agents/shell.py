@@ -24,7 +24,9 @@ from __future__ import annotations
 
 import argparse
 import logging
+import threading
 import time
+from collections import deque
 
 from protocol import keys
 from protocol.bus import Bus
@@ -106,6 +108,10 @@ class RobotNode:
         self.world_status = bus.subscribe(keys.status(s, keys.WORLD_ID), maxlen=16, types=(AgentStatus,))
         self.alive_sub = bus.watch_alive(keys.all_alive(s))
         self.pub_cmd = bus.publisher(keys.cmd(s, robot_id))
+        # the frames of our last HISTORY_S of commands, served to a follower back from a gap
+        self._history: deque[bytes] = deque(maxlen=max(1, round(self.HISTORY_S / sc.clock.dt_s)))
+        self._history_lock = threading.Lock()
+        bus.serve_bytes(keys.cmd_history(s, robot_id), self._history_bytes)
         # only when someone listens (a recorder, a viewer): in a run without one an estimate costs
         # its encoding, signing and put for nothing
         self.pub_est = bus.publisher(keys.estimate(s, robot_id), express=False, only_if_heard=True)
@@ -127,6 +133,19 @@ class RobotNode:
         self._last_status = 0.0
         self._sent_mode = self.mode  # the mode of the last AGENT_STATUS sent
         self._restart_warned = False
+
+    HISTORY_S = 30.0  # seconds of commands kept for cmd_history queries (archived frames pass for 60 s)
+
+    def send_cmd(self, k: int, v: float, w: float) -> None:
+        """Publish this robot's command of step ``k`` and keep its frame for the history."""
+        frame = self.pub_cmd.put(UnicycleCommand(k, self.id, v, w))
+        if frame is not None:
+            with self._history_lock:
+                self._history.append(frame)
+
+    def _history_bytes(self) -> bytes:
+        with self._history_lock:
+            return b"".join(self._history)
 
     def declare_alive(self) -> None:
         self.token = self.bus.alive(keys.alive(self.swarm, self.id))
@@ -219,7 +238,7 @@ class RobotNode:
 
     def hold(self, k: int) -> None:
         """The failsafe's safe action for this robot: v = w = 0 for step ``k``, and the core told so."""
-        self.pub_cmd.put(UnicycleCommand(k, self.id, 0.0, 0.0))
+        self.send_cmd(k, 0.0, 0.0)
         self.core.hold()
 
     def _world_silent(self, now: float) -> None:

@@ -29,7 +29,7 @@ from protocol import keys as _keys
 from protocol.endpoints import (AliveEvent, AliveToken, HeartbeatThread, Inbox, Publisher, RawPublisher, RawSample,
                                 Received, Subscription, _LinkStats)
 from protocol.errors import DecodeError, ProtocolError
-from protocol.mavlink import Codec
+from protocol.mavlink import Codec, split_frames
 from protocol.messages import Heartbeat, Message
 from protocol.transport.base import Handle, QueryError, Sample, Transport
 
@@ -277,6 +277,37 @@ class Bus:
             if time.monotonic() >= deadline:
                 raise TimeoutError(f"no answer for {key} within {timeout_s} s: {last_err}")
             time.sleep(0.05)
+
+    def fetch_frames(self, key: str, timeout_s: float, *, expected_sender: int | None | str = "auto",
+                     types: tuple[type, ...] | None = None) -> list[Received]:
+        """Query ``key`` for a concatenation of frames (a robot's command history) and decode them.
+
+        The frames were signed when first sent, so they are checked with a codec of their own (this
+        process's key, a fresh anti-replay state: an archived frame is authentic if its signature
+        holds and it is at most 60 s old); rejected ones are counted on ``key`` and logged as any
+        reject. Raises TimeoutError if nobody answered."""
+        data = self.fetch_bytes(key, timeout_s)
+        c = self.codec
+        archive = Codec(c.sysid, c.compid, c.key, accept_unsigned=c.accept_unsigned)
+        exp = _keys.expected_sender(key) if expected_sender == "auto" else expected_sender
+        stats = self._link(key)
+        now = time.time_ns()
+        out: list[Received] = []
+        for frame in split_frames(data):
+            try:
+                d = archive.decode(frame, exp)
+                if types is not None and not isinstance(d.msg, types):
+                    raise DecodeError("wrong_type", f"{type(d.msg).__name__} not in {[t.__name__ for t in types]}")
+            except DecodeError as e:
+                sender = frame[5] if len(frame) > 5 else -1
+                with stats.lock:
+                    stats.rejected[e.reason] = stats.rejected.get(e.reason, 0) + 1
+                self._log_reject(key, sender, e.reason, f"{e} (history {key}, {len(frame)} bytes)")
+                continue
+            out.append(_tnew(Received, (key, d.header, d.msg, now)))
+        with stats.lock:
+            stats.rx += len(out)
+        return out
 
     # ----------------------------------------------------------------- heartbeat
     def start_heartbeat(self, key: str, make: Callable[[], Heartbeat], period_s: float = 1.0) -> HeartbeatThread:

@@ -55,6 +55,7 @@ TOPICS = (TOPIC_TICK, TOPIC_BEARING, TOPIC_RELOBS, TOPIC_CMD, TOPIC_ESTIMATE, TO
 SEG_TRUTH = "truth"
 SEG_ALIVE = "alive"
 SEG_SCENARIO = "scenario"
+SEG_HISTORY = "history"
 
 _SWARM_RE = re.compile(r"^[A-Za-z0-9_\-.]+$")
 
@@ -158,6 +159,13 @@ def scenario(swarm: str) -> str:
     return f"{prefix(swarm)}/{SEG_SCENARIO}"
 
 
+def cmd_history(swarm: str, robot_id: int) -> str:
+    """Queryable of robot ``robot_id``'s recent UNICYCLE_COMMAND frames, as it signed and sent them
+    (concatenated): ``swarm/<s>/history/<id>``. A follower back from a gap asks its leader for the
+    commands it missed, so that it predicts across the gap with what the leader really did."""
+    return f"{prefix(swarm)}/{SEG_HISTORY}/{_robot(robot_id)}"
+
+
 def everything(swarm: str) -> str:
     """Every published sample of the swarm (truth included): ``swarm/<s>/**``."""
     return f"{prefix(swarm)}/**"
@@ -183,7 +191,7 @@ def all_of_topic(swarm: str, name: str) -> str:
 class ParsedKey(NamedTuple):
     swarm: str
     kind: str
-    """A topic name of :data:`TOPICS`, or ``truth``, ``alive``, ``scenario``."""
+    """A topic name of :data:`TOPICS`, or ``truth``, ``alive``, ``history``, ``scenario``."""
     sysid: int | None
 
 
@@ -199,7 +207,7 @@ def parse(key: str) -> ParsedKey:
         swarm = _swarm(parts[1])
         if len(parts) == 3 and parts[2] == SEG_SCENARIO:
             return ParsedKey(swarm, SEG_SCENARIO, None)
-        if len(parts) == 4 and parts[2] in (SEG_TRUTH, SEG_ALIVE):
+        if len(parts) == 4 and parts[2] in (SEG_TRUTH, SEG_ALIVE, SEG_HISTORY):
             return ParsedKey(swarm, parts[2], _sysid(int(parts[3])))
         if len(parts) == 4 and parts[3] in TOPICS and parts[2].isdigit():
             return ParsedKey(swarm, parts[3], _sysid(int(parts[2])))
@@ -219,6 +227,6 @@ def expected_sender(key: str) -> int | None:
         return WORLD_ID
     if p.kind == TOPIC_FAULT:
         return LAUNCHER_ID
-    if p.kind in (TOPIC_CMD, TOPIC_ESTIMATE, TOPIC_STATUS, TOPIC_HEARTBEAT):
+    if p.kind in (TOPIC_CMD, TOPIC_ESTIMATE, TOPIC_STATUS, TOPIC_HEARTBEAT, SEG_HISTORY):
         return p.sysid
     return None

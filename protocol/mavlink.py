@@ -288,6 +288,21 @@ class Codec:
         }
 
 
+def split_frames(data: bytes) -> list[bytes]:
+    """Cut a concatenation of MAVLink 2 frames (a history reply) into frames, by their length
+    bytes; a tail that is not a whole frame is returned last as it is (its decode says why)."""
+    out: list[bytes] = []
+    i, n = 0, len(data)
+    while i < n:
+        if data[i] != STX_V2 or i + 3 > n:
+            out.append(data[i:])
+            break
+        size = HEADER_LEN + data[i + 1] + CRC_LEN + (SIGNATURE_LEN if data[i + 2] & IFLAG_SIGNED else 0)
+        out.append(data[i:i + size])
+        i += size
+    return out
+
+
 def peek_header(data: bytes) -> FrameHeader | None:
     """Header fields of a frame without any check (for the recorder's indexing); None if too short."""
     if len(data) < MIN_FRAME or data[0] != STX_V2:

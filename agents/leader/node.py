@@ -22,7 +22,7 @@ from agents.leader.core import LeaderCore
 from agents.shell import RobotNode, agent_main, upper6
 from protocol import keys
 from protocol.bus import Bus
-from protocol.messages import LandmarkBearing, PoseEstimate, Tick, UnicycleCommand
+from protocol.messages import LandmarkBearing, PoseEstimate, Tick
 from protocol.scenario import Scenario
 
 __all__ = ["LeaderNode", "main"]
@@ -90,11 +90,11 @@ class LeaderNode(RobotNode):
         self.complete[:] = [j for j in self.complete if j > k]
         planned = core.planned_command(k)  # profile mode: known before the filter runs
         if planned is not None:
-            self.pub_cmd.put(UnicycleCommand(k, rid, planned[0], planned[1]))
+            self.send_cmd(k, planned[0], planned[1])
         out = core.step(k, readings)
         if planned is None:
             v, w = out.command
-            self.pub_cmd.put(UnicycleCommand(k, rid, float(v), float(w)))
+            self.send_cmd(k, float(v), float(w))
         if self.pub_est.wanted():  # else not even the message is built
             m = out.mean.tolist()
             self.pub_est.put(PoseEstimate(k, m[0], m[1], m[2], upper6(out.cov),
