@@ -208,6 +208,12 @@ class FailsafeSpec:
     orphan_policy: Literal["hold", "heal"] = "hold"
     # Separation guard: a follower stops closing in when rho_hat - sigmas * sd(rho_hat) < control.rho_min_m.
     rho_sigmas: float = 2.0  # >= 0
+    # The way back: a follower that resumes after a loss (its leader back, a gap in its input, a
+    # restart, a heal) is behind a formation that drove on. Until its range estimate is within
+    # recover_within_m of its set point it closes the gap with range gain recover_k1 instead of
+    # control.k1 (the paper's 0.85 1/s needs 4-6 s for a 1.2 m gap); v stays within control.v_max_mps.
+    recover_k1: float = 2.5  # >= control.k1, 1/s
+    recover_within_m: float = 0.02  # > 0
 
 
 @dataclass(frozen=True, slots=True)

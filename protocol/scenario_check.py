@@ -151,6 +151,8 @@ def validate(s: Scenario) -> Scenario:
     need(fs.lost_after_misses >= 1, "failsafe.lost_after_misses", fs.lost_after_misses, ">= 1")
     need(fs.orphan_policy in ("hold", "heal"), "failsafe.orphan_policy", fs.orphan_policy, "'hold' or 'heal'")
     need(fs.rho_sigmas >= 0, "failsafe.rho_sigmas", fs.rho_sigmas, ">= 0")
+    need(fs.recover_k1 >= s.control.k1, "failsafe.recover_k1", fs.recover_k1, f">= control.k1 ({s.control.k1})")
+    need(fs.recover_within_m > 0, "failsafe.recover_within_m", fs.recover_within_m, "> 0 m")
 
     # ---- expect (the verdict's limits)
     ex = s.expect

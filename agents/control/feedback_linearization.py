@@ -97,6 +97,7 @@ class FormationController:
                 f"phi_des = {phi_des_rad} rad lies in the singular band |cos phi| < {params.cos_phi_min}"
             )
         self.side = 1.0 if cd > 0 else -1.0
+        self.k1 = params.k1  # the range gain in use (the follower raises it while it recovers)
 
     def terms(self, s: FloatArray, u1: tuple[float, float], rho_margin_m: float = 0.0) -> ControlTerms:
         """Evaluate the law at estimate s = [rho, phi, alpha] (3,) with leader input u1 = (v1, w1).
@@ -115,7 +116,7 @@ class FormationController:
         alpha = float(s[2])
         v1 = float(u1[0])
         rho = rho if rho > RHO_FLOOR_M else RHO_FLOOR_M
-        c1 = p.k1 * (self.rho_des - rho)
+        c1 = self.k1 * (self.rho_des - rho)
         c2 = p.k2 * wrap_f(self.phi_des - phi)
         d = phi - alpha
         cphi, sphi = math.cos(phi), math.sin(phi)

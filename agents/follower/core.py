@@ -12,6 +12,9 @@ Used unchanged by the in-process run (deploy/sim.py) and by the follower process
     if valid: UKF update with (phi, alpha)
     command(k) = controller(s^, P, U1 = leader_cmd, rho_des, phi_des), or (0, 0) when told to hold
 
+Recovery (the failsafes' way back): after recover() (and retarget()) the controller's range gain
+is failsafe.recover_k1 instead of control.k1 until |rho^ - rho_des| < failsafe.recover_within_m.
+
 The leader's command of step k is not known at step k; the one of k-1 stands in (the profile is
 piecewise constant, so this is exact except on the step where the leader's input changes).
 
@@ -66,26 +69,37 @@ class FollowerCore:
         self._rho_guess = spec.rho0_guess_m
         self.phi_des_rad = spec.phi_des_rad  # the set point's bearing (another after retarget())
         self.rho_sigmas = scenario.failsafe.rho_sigmas
+        self.recovering = False  # closing a gap with failsafe.recover_k1 (see recover())
 
     def retarget(self, rho_des_m: float, phi_des_rad: float,
-                 via: tuple[tuple[float, float], ...] | None = None) -> None:
+                 via: tuple[tuple[float, ...], ...] | None = None) -> None:
         """Follow another leader at set point (rho_des_m, phi_des_rad) (the heal failsafe): a new
         controller, and the filter starts again at the next step (its state was relative to the
-        old leader). The range guess: with ``via`` (the set points (rho_des, phi_des) of the robots
-        from the old leader up to just below the new one), the current estimate composed with them,
-        headings along the chain taken as equal (a formation in step); else the new set point's."""
+        old leader). The range guess: with ``via`` (for each robot from the old leader up to just
+        below the new one, its estimate (rho, phi, alpha) of its own leader, or its set point
+        (rho_des, phi_des) with alpha = 0: headings taken as equal), the current estimate
+        composed with them; else the new set point's."""
         guess = float(rho_des_m)
         if via is not None and self.ukf is not None:
             rho, phi, alpha = self.ukf.x_tuple
             x, y = rho * math.cos(phi), rho * math.sin(phi)
-            for r, ph in via:
+            for hop in via:
+                r, ph = hop[0], hop[1]
                 x += r * math.cos(alpha + ph)
                 y += r * math.sin(alpha + ph)
+                alpha += hop[2] if len(hop) > 2 else 0.0
             guess = max(math.hypot(x, y), self.scenario.control.rho_min_m)
         self.controller = FormationController(self.scenario.control, rho_des_m, phi_des_rad)
         self.phi_des_rad = float(phi_des_rad)
         self.ukf = None
         self._rho_guess = guess
+        self.recover()
+
+    def recover(self) -> None:
+        """Close the gap a loss left with range gain failsafe.recover_k1 until the range estimate
+        is within failsafe.recover_within_m of the set point (then control.k1 again)."""
+        self.controller.k1 = self.scenario.failsafe.recover_k1
+        self.recovering = True
 
     def resume(self, step: int, s: FloatArray, P: FloatArray) -> None:
         """Continue from a saved estimate (s (3,), P (3, 3)) of ``step`` (a restarted process's warm
@@ -135,6 +149,9 @@ class FollowerCore:
             self.ukf.update((float(phi_rad), float(alpha_rad)))
         s = self.ukf.x_tuple  # floats: no array round trip on the hot path
         P = self.ukf.P_tuple
+        if self.recovering and abs(s[0] - self.controller.rho_des) < self.scenario.failsafe.recover_within_m:
+            self.controller.k1 = self.scenario.control.k1
+            self.recovering = False
         cmd = (0.0, 0.0) if hold else self.controller.command(s, u1, self._rho_sd(P))
         self._last_cmd = cmd
         self._last_step = step

@@ -58,6 +58,12 @@ class FollowerNode(RobotNode):
         self.obs_in = bus.inbox(keys.relobs(s, robot_id), maxlen=256, types=(RelativeObservation,))
         self.lead_in = bus.inbox(keys.cmd(s, lid), maxlen=256, types=(UnicycleCommand,))
         self._lead_inboxes = {lid: self.lead_in}  # per leader followed so far (heal)
+        # a leader that is itself a follower: its estimate of its own leader, read only when it is
+        # lost and we heal around it (the ring decodes on take: an unread sample costs its delivery)
+        self._lead_est_in = None
+        if sc.robot(lid).role == "follower" and sc.failsafe.orphan_policy == "heal":
+            self._lead_est_in = bus.inbox(keys.estimate(s, lid), maxlen=4, types=(RelativeStateEstimate,))
+        self._lead_est_of = lid
         self.no_wait_until = 0  # lockstep: after a retarget, the new leader's older commands never come
         self.obs: dict[int, RelativeObservation] = {}
         self.lead: dict[int, tuple[float, float]] = {}
@@ -76,6 +82,7 @@ class FollowerNode(RobotNode):
         # warm restart: the estimate is saved every SAVE_EVERY steps; a restarted process resumes it
         self.state_file = Path(state_file) if state_file else None
         self.saved = self._load_state()
+        self._saved_lead_cmd = (0.0, 0.0)
 
     def _take(self) -> None:
         rid, lid = self.id, self.leader_id
@@ -139,7 +146,7 @@ class FollowerNode(RobotNode):
         self.log.warning("failsafe (heal): following %s at robot %d's set point (rho %.2f m, phi %.2f rad)",
                          keys.role_name(new_leader), place.id, place.rho_des_m, place.phi_des_rad)
         self.leader_id = new_leader
-        via = None if up is None else tuple((sc.robot(r).rho_des_m, sc.robot(r).phi_des_rad) for r in up)
+        via = None if up is None else tuple(self._hop(r) for r in up)
         self.core.retarget(place.rho_des_m, place.phi_des_rad, via)
         ib = self._lead_inboxes.get(new_leader)
         if ib is None:
@@ -152,6 +159,22 @@ class FollowerNode(RobotNode):
         self.newest_lead_step, self.newest_lead_cmd = k - 1, (0.0, 0.0)
         self.lead_misses = 0
         self.no_wait_until = k + 2
+
+    def _hop(self, r: int) -> tuple[float, ...]:
+        """Robot ``r``'s place relative to its leader for the heal's range guess: its last estimate
+        (rho, phi, alpha) when we read it (it was our leader), else its set point (rho, phi)."""
+        spec = self.sc.robot(r)
+        if self._lead_est_in is not None and r == self._lead_est_of:
+            newest = None
+            for rx in self._lead_est_in.drain():
+                m = rx.msg
+                if m.leader_id == spec.leader_id and (newest is None or m.step > newest.step):
+                    newest = m
+            if newest is not None and all(map(math.isfinite, (newest.rho_m, newest.phi_rad, newest.alpha_rad))):
+                self.log.info("heal: robot %d's last estimate (step %d): rho %.2f m, phi %.2f rad", r, newest.step,
+                              newest.rho_m, newest.phi_rad)
+                return (newest.rho_m, newest.phi_rad, newest.alpha_rad)
+        return (spec.rho_des_m, spec.phi_des_rad)
 
     SAVE_EVERY = 10
 
@@ -185,18 +208,52 @@ class FollowerNode(RobotNode):
             self.log.warning("cannot save state to %s: %s", self.state_file, e)
             self.state_file = None
 
-    def _resume(self, k: int) -> None:
+    def _resume(self, k: int) -> int | None:
+        """A restarted process's first step: resume the saved estimate; returns its step (None: none)."""
         st, self.saved = self.saved, None
         if st is None or not 0 <= st["step"] < k or st.get("leader_id") != self.leader_id:
-            return
+            return None
         self.core.resume(st["step"], st["s"], st["P"])
-        if self.newest_lead_step < k - 1:
-            # no command of the leader heard yet: its saved one stands in across the gap (the
-            # leader drove on), and the commands sent before we subscribed are not waited for
-            self.newest_lead_step, self.newest_lead_cmd = k - 1, tuple(st["lead_cmd"])
-            self.no_wait_until = k + 2
-        self.log.warning("warm restart: resuming the estimate of step %d (rho %.2f m) at step %d, predicted across "
-                         "the gap as stopped", st["step"], st["s"][0], k)
+        self._saved_lead_cmd = tuple(st["lead_cmd"])
+        self.log.warning("warm restart: resuming the estimate of step %d (rho %.2f m) at step %d", st["step"],
+                         st["s"][0], k)
+        self._recover(k)
+        return int(st["step"])
+
+    HISTORY_TIMEOUT_S = 0.2
+
+    def _fetch_gap(self, start: int, k: int) -> int:
+        """Ask the leader for its commands of steps [start, k - 1) (its cmd_history queryable) and
+        add the ones we missed; returns how many. 0 when the leader is gone or does not answer."""
+        lid = self.leader_id
+        if lid in self.gone:
+            return 0
+        try:
+            got = self.bus.fetch_frames(keys.cmd_history(self.swarm, lid), self.HISTORY_TIMEOUT_S,
+                                        types=(UnicycleCommand,))
+        except TimeoutError:
+            self.log.warning("leader %d's command history did not answer within %.1f s: predicting the gap "
+                             "without it", lid, self.HISTORY_TIMEOUT_S)
+            return 0
+        n = 0
+        for rx in got:
+            c = rx.msg
+            if c.target_system != lid or not start <= c.step < k or not (math.isfinite(c.v_mps)
+                                                                          and math.isfinite(c.w_radps)):
+                continue
+            n += c.step not in self.lead
+            self.lead[c.step] = (c.v_mps, c.w_radps)
+            if c.step > self.newest_lead_step:
+                self.newest_lead_step, self.newest_lead_cmd = c.step, (c.v_mps, c.w_radps)
+                self.lead_misses = 0
+        return n
+
+    def _recover(self, k: int) -> None:
+        fs = self.sc.failsafe
+        if not self.core.recovering:
+            self.log.info("recovering at step %d: range gain %.2f 1/s until within %.2f m of the set point", k,
+                          fs.recover_k1, fs.recover_within_m)
+        self.core.recover()
 
     def leader_lost(self, k: int) -> str | None:
         """Why the leader counts as lost at step ``k`` (None: it is not)."""
@@ -214,8 +271,35 @@ class FollowerNode(RobotNode):
 
     def step(self, k: int, previous: int) -> None:
         self._take()
-        if self.saved is not None:
-            self._resume(k)
+        # A gap to predict across: a warm restart's saved step, or the last step before a long gap
+        # (a hang, a partition: the world stopped this robot once its commands were older than
+        # command_timeout_s, and the leader drove on). Bearing-only range is unobservable while the
+        # formation drives straight, so the filter must know what happened in the gap rather than
+        # start again: own input (0, 0), the leader's commands as it sent them (its history; else
+        # as heard, and (0, 0) where none was heard: stopped by the world, or cut off with us).
+        gap_from = self._resume(k) if self.saved is not None else None
+        restarted = gap_from is not None
+        if gap_from is None and previous >= 0 and k - previous > self.long_gap_steps:
+            gap_from = previous
+            self.core.hold()
+            self._recover(k)
+        gap_u1 = None
+        if gap_from is not None:
+            heard = sum(1 for j in self.lead if gap_from <= j < k - 1)
+            fetched = self._fetch_gap(gap_from, k)
+            if restarted and self.newest_lead_step < k - 1:
+                # the leader's newest command stands in for k - 1 (the saved one without a history),
+                # and the commands sent before we subscribed are not waited for
+                held = self.newest_lead_cmd if fetched else self._saved_lead_cmd
+                self.newest_lead_step, self.newest_lead_cmd = k - 1, held
+                self.no_wait_until = k + 2
+            lead = dict(self.lead)
+            # without the history a restart keeps the old guess: the leader drove on at its last command
+            default = (0.0, 0.0) if fetched or not restarted else None
+            gap_u1 = (lambda j: lead.get(j, default)) if default is not None else None
+            self.log.warning("no input for %d steps (%d -> %d): predicting across the gap with the leader's commands "
+                             "(%d heard, %d from its history, %d missing)", k - gap_from, gap_from, k, heard, fetched,
+                             max(0, k - 1 - gap_from - heard - fetched))
         lost = self.leader_lost(k)
         if not lost and self.lockstep and k >= self.no_wait_until and k > 0 and (k - 1) not in self.lead:
             self._await_leader(k)
@@ -224,26 +308,14 @@ class FollowerNode(RobotNode):
             self.log.warning("failsafe: %s at step %d: HOLD", lost, k)
         elif not lost and self.orphan:
             self.log.warning("failsafe cleared: leader %d's commands again at step %d: resuming", self.leader_id, k)
+            self._recover(k)
         self.orphan = lost is not None
         if self.orphan:
             self.mode = FormationMode.FAILSAFE
-        gap_u1 = None
-        if previous >= 0 and k - previous > self.long_gap_steps:
-            # Cut off (a hang, a partition): the world stopped this robot once its commands were
-            # older than command_timeout_s, and the leader drove on. Predict across the gap with
-            # that (own (0, 0), the leader's newest command): bearing-only range is unobservable
-            # while the formation drives straight, so a restarted filter would keep a wrong range.
-            # and the leader with the commands of the gap we heard, (0, 0) where we heard none (it was
-            # silent: stopped by the world, or cut off with us)
-            lead = dict(self.lead)
-            gap_u1 = lambda j: lead.get(j, (0.0, 0.0))  # noqa: E731
-            self.log.warning("no input for %d steps (%d -> %d): predicting across the gap as stopped (leader "
-                             "commands heard for %d of them)", k - previous, previous, k,
-                             sum(1 for j in lead if previous <= j < k - 1))
-            self.core.hold()
         # the leader's command of k - 1 (held: the newest; lost: stopped, as the world stops it)
         u1 = (0.0, 0.0) if k == 0 or self.orphan else self.lead.get(k - 1, self.newest_lead_cmd)
         o = self.obs.get(k)
+        recovering = self.core.recovering
         if o is None:
             out = self.core.step(k, float("nan"), float("nan"), False, u1, hold=self.orphan, gap_leader_cmds=gap_u1)
         else:
@@ -253,8 +325,10 @@ class FollowerNode(RobotNode):
             del self.obs[old]
         for old in [j for j in self.lead if j < k - 1]:
             del self.lead[old]
+        if recovering and not self.core.recovering:
+            self.log.info("recovered: range estimate within %.2f m of the set point at step %d", self.sc.failsafe.recover_within_m, k)
         v, w = out.command
-        self.pub_cmd.put(UnicycleCommand(k, self.id, float(v), float(w)))
+        self.send_cmd(k, float(v), float(w))
         if self.state_file is not None and k % self.SAVE_EVERY == 0:
             self._save_state(k, out)
         if self.pub_est.wanted():  # else not even the message is built
