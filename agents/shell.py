@@ -111,6 +111,7 @@ class RobotNode:
         # the frames of our last HISTORY_S of commands, served to a follower back from a gap
         self._history: deque[bytes] = deque(maxlen=max(1, round(self.HISTORY_S / sc.clock.dt_s)))
         self._history_lock = threading.Lock()
+        self.sent: dict[int, tuple[float, float]] = {}  # own command per step, the last SENT_KEEP
         bus.serve_bytes(keys.cmd_history(s, robot_id), self._history_bytes)
         # only when someone listens (a recorder, a viewer): in a run without one an estimate costs
         # its encoding, signing and put for nothing
@@ -134,11 +135,14 @@ class RobotNode:
         self._sent_mode = self.mode  # the mode of the last AGENT_STATUS sent
         self._restart_warned = False
 
+    SENT_KEEP = 64  # steps of own commands remembered (the world may apply one it held)
     HISTORY_S = 30.0  # seconds of commands kept for cmd_history queries (archived frames pass for 60 s)
 
     def send_cmd(self, k: int, v: float, w: float) -> None:
         """Publish this robot's command of step ``k`` and keep its frame for the history."""
         frame = self.pub_cmd.put(UnicycleCommand(k, self.id, v, w))
+        self.sent[k] = (v, w)
+        self.sent.pop(k - self.SENT_KEEP, None)
         if frame is not None:
             with self._history_lock:
                 self._history.append(frame)

@@ -117,9 +117,16 @@ class LandmarkBearing:
     valid: bool = True
 
 
+APPLIED_UNKNOWN, APPLIED_NOTHING, APPLIED_COMMAND = 0, 1, 2
+
+
 @dataclass(frozen=True, slots=True)
 class RelativeObservation:
     """RELATIVE_OBSERVATION (59002): follower ``target_system``'s view of leader ``leader_id``.
+
+    ``applied``: what the world did with this follower from the previous step to this one:
+    APPLIED_UNKNOWN (an older world), APPLIED_NOTHING (stopped: lost, not admitted, a failsafe),
+    APPLIED_COMMAND (its command of step ``applied_step``: step-1, or older when one was held).
 
     ``phi_rad``: bearing of the leader in the follower body frame; ``alpha_rad``:
     relative orientation theta_leader - theta_follower (Han et al. 2017).
@@ -134,6 +141,9 @@ class RelativeObservation:
     variance_phi_rad2: float
     variance_alpha_rad2: float
     valid: bool = True
+    # what the world applied to this follower from step-1 to step (its odometry): APPLIED_*
+    applied: int = 0
+    applied_step: int = 0  # with APPLIED_COMMAND: the step of the command applied
 
 
 @dataclass(frozen=True, slots=True)

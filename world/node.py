@@ -46,6 +46,8 @@ from protocol.cli import (
     signing_key,
 )
 from protocol.messages import (
+    APPLIED_COMMAND,
+    APPLIED_NOTHING,
     AgentStatus,
     FormationMode,
     Heartbeat,
@@ -167,8 +169,11 @@ class WorldNode:
         self.mode = FormationMode.WAITING
         self.held: dict[int, tuple[float, float]] = {r: (0.0, 0.0) for r in self.robot_ids}
         self.cmd_step: dict[int, int] = {r: -1 for r in self.robot_ids}
+        # what each robot got from the previous step to this one (its odometry, in its observation)
+        self.applied: dict[int, tuple[int, int]] = {r: (APPLIED_NOTHING, 0) for r in self.robot_ids}
         self.missed = 0
         self.stale = 0
+        self.recovered_cmds = 0  # lockstep: commands taken from a robot's history (lost on the way)
         self.late_ticks = 0
         self.latency_ns: list[int] = []
         self._tick_ns: dict[int, int] = {}  # when tick k was sent (wall clock, ns), the last 64 steps
@@ -297,34 +302,60 @@ class WorldNode:
     # ---- commands ------------------------------------------------------------------------------
     def _take_commands(self, k: int) -> None:
         for rx in self.cmd_sub.drain():
-            c = rx.msg
-            rid = rx.header.sysid
-            if rid not in self.held or c.target_system != rid:
-                continue
-            if c.step < self.cmd_step[rid]:
-                continue  # older than what we hold
-            if not (math.isfinite(c.v_mps) and math.isfinite(c.w_radps)):
-                continue
-            self._events(self.watch.command(rid, c.step, k))
-            if not self.watch.moving(rid):
-                continue  # lost, or not yet admitted: stopped until it is back
-            self.held[rid] = (c.v_mps, c.w_radps)
-            self.cmd_step[rid] = c.step
-            t_tick = self._tick_ns.get(c.step)
-            if t_tick is not None:  # late ones too (realtime: taken at a later tick)
-                # when the command was sent (its signing timestamp; the receive time if unsigned)
-                ts = rx.header.timestamp_10us
-                sent = unix_ns_from_10us(ts) if ts is not None else rx.recv_ns
-                self.latency_ns.append(sent - t_tick)
+            self._take_command(rx, k)
+
+    def _take_command(self, rx, k: int) -> None:
+        c = rx.msg
+        rid = rx.header.sysid
+        if rid not in self.held or c.target_system != rid:
+            return
+        if c.step < self.cmd_step[rid]:
+            return  # older than what we hold
+        if not (math.isfinite(c.v_mps) and math.isfinite(c.w_radps)):
+            return
+        self._events(self.watch.command(rid, c.step, k))
+        if not self.watch.moving(rid):
+            return  # lost, or not yet admitted: stopped until it is back
+        self.held[rid] = (c.v_mps, c.w_radps)
+        self.cmd_step[rid] = c.step
+        t_tick = self._tick_ns.get(c.step)
+        if t_tick is not None:  # late ones too (realtime: taken at a later tick)
+            # when the command was sent (its signing timestamp; the receive time if unsigned)
+            ts = rx.header.timestamp_10us
+            sent = unix_ns_from_10us(ts) if ts is not None else rx.recv_ns
+            self.latency_ns.append(sent - t_tick)
+
+    ASK_AFTER_S = 0.03  # lockstep: a command this late is asked for again (the robot's history)
+    HISTORY_TIMEOUT_S = 0.1
+
+    def _ask_history(self, rids: list[int], k: int) -> None:
+        """Lockstep: the commands of step ``k`` not here yet may have been lost on the way (a lossy
+        link): take them from each robot's command history, if it sent them."""
+        for r in rids:
+            try:
+                got = self.bus.fetch_frames(keys.cmd_history(self.sc.bus.swarm, r), self.HISTORY_TIMEOUT_S,
+                                            types=(UnicycleCommand,))
+            except TimeoutError:
+                continue  # hung or gone: the deadline decides
+            for rx in got:
+                if rx.msg.step == k:
+                    self._take_command(rx, k)
+                    self.recovered_cmds += 1
 
     def _collect_lockstep(self, k: int) -> None:
-        deadline = time.monotonic() + self.sc.clock.deadline_s
+        start = time.monotonic()
+        deadline = start + self.sc.clock.deadline_s
+        asked = False
         while True:
             self._take_commands(k)
             self._poll_alive()
             waiting = [r for r in self.robot_ids if self.watch.awaited(r) and self.cmd_step[r] < k]
             if not waiting:
                 return
+            if not asked and time.monotonic() - start > self.ASK_AFTER_S:
+                asked = True
+                self._ask_history(waiting, k)
+                continue
             remaining = deadline - time.monotonic()
             if remaining <= 0:
                 self.missed += len(waiting)
@@ -333,7 +364,7 @@ class WorldNode:
                 self._events(self.watch.deadline_missed(waiting, k))
                 return
             # drained above, so each missing command adds one item: sleep until that many arrived
-            self.cmd_sub.wait(min(remaining, 0.05), min_items=len(waiting))
+            self.cmd_sub.wait(min(remaining, 0.05 if asked else self.ASK_AFTER_S), min_items=len(waiting))
 
     def _collect_realtime(self, k: int, t_next: float) -> None:
         # Sleep to the next tick, then take the newest command of each robot: waking for every
@@ -365,8 +396,10 @@ class WorldNode:
                 self.pub_bearing[rid].put(LandmarkBearing(k, rid, b.landmark_id, b.bearing_rad,
                                                           sens.bearing_std_rad ** 2, b.valid))
         for fid, r in obs.relative.items():
+            a = self.applied[fid]
             self.pub_relobs[fid].put(RelativeObservation(k, fid, r.leader_id, r.phi_rad, r.alpha_rad,
-                                                         sens.phi_std_rad ** 2, sens.alpha_std_rad ** 2, r.valid))
+                                                         sens.phi_std_rad ** 2, sens.alpha_std_rad ** 2, r.valid,
+                                                         a[0], a[1]))
         self._tick_ns[k] = time.time_ns()
         self._tick_ns.pop(k - 64, None)
         if self.pub_tick.wanted():
@@ -418,6 +451,9 @@ class WorldNode:
             else:
                 self._collect_realtime(k, t_tick + dt)
             self.core.advance({r: self.held[r] for r in self.robot_ids})
+            for r in self.robot_ids:
+                moving = self.watch.moving(r) and self.cmd_step[r] >= 0
+                self.applied[r] = (APPLIED_COMMAND, self.cmd_step[r]) if moving else (APPLIED_NOTHING, 0)
             now = time.monotonic()
             if now - last_status >= 1.0:
                 self.pub_status.put(self.status(FormationMode.OK))
@@ -434,6 +470,7 @@ class WorldNode:
             "scenario": sc.name, "clock": sc.clock.mode, "steps": n, "dt_s": dt, "wall_s": wall,
             "speed_x_realtime": n * dt / wall if wall > 0 else float("inf"),
             "missed_deadlines": self.missed, "stale_commands": self.stale, "late_ticks": self.late_ticks,
+            "commands_from_history": self.recovered_cmds,
             "late_tick_fraction": self.late_ticks / n if n else 0.0,
             "latency_tick_to_cmd_us": {"p50": p(0.5), "p99": p(0.99), "max": lat[-1] / 1e3 if lat else float("nan"),
                                        "count": len(lat)},

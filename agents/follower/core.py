@@ -117,12 +117,15 @@ class FollowerCore:
 
     def step(self, step: int, phi_rad: float, alpha_rad: float, valid: bool,
              leader_cmd: tuple[float, float], hold: bool = False,
-             gap_leader_cmds: "Callable[[int], tuple[float, float]] | None" = None) -> FollowerOutput:
+             gap_leader_cmds: "Callable[[int], tuple[float, float]] | None" = None,
+             own_cmds: "Callable[[int], tuple[float, float] | None] | None" = None) -> FollowerOutput:
         """Advance to step `step` with the measurement (phi_rad, alpha_rad, valid) of that step and
         the leader's command of step-1; returns this step's command and estimate.
         ``gap_leader_cmds``: across a gap of several steps, ``gap_leader_cmds(j)`` is the leader's
         command of step j for the predictions from j to j + 1 (default: ``leader_cmd`` for all; the
-        last prediction always uses ``leader_cmd``). ``hold``: the
+        last prediction always uses ``leader_cmd``). ``own_cmds(j)``: this robot's input from j to
+        j + 1 as the world applied it (its odometry; None: not known, the last command stands in).
+        ``hold``: the
         command is (0, 0) whatever the controller says (a failsafe), and the filter knows it."""
         if not (type(leader_cmd) is tuple and len(leader_cmd) == 2) and np.shape(leader_cmd) != (2,):
             raise ValueError(f"leader_cmd must have shape (2,) (v_mps, w_radps), got {np.shape(leader_cmd)}")
@@ -142,9 +145,15 @@ class FollowerCore:
             gap = step - self._last_step
             if gap < 1:
                 raise ValueError(f"steps must increase: got {step} after {self._last_step}")
-            for j in range(self._last_step, step - 1):
-                self.ukf.predict(u1 if gap_leader_cmds is None else gap_leader_cmds(j), self._last_cmd, self.dt_s)
-            self.ukf.predict(u1, self._last_cmd, self.dt_s)
+            if own_cmds is None:
+                for j in range(self._last_step, step - 1):
+                    self.ukf.predict(u1 if gap_leader_cmds is None else gap_leader_cmds(j), self._last_cmd, self.dt_s)
+                self.ukf.predict(u1, self._last_cmd, self.dt_s)
+            else:
+                for j in range(self._last_step, step):
+                    u2 = own_cmds(j)
+                    u1j = u1 if gap_leader_cmds is None or j == step - 1 else gap_leader_cmds(j)
+                    self.ukf.predict(u1j, self._last_cmd if u2 is None else u2, self.dt_s)
         if meas_ok:
             self.ukf.update((float(phi_rad), float(alpha_rad)))
         s = self.ukf.x_tuple  # floats: no array round trip on the hot path

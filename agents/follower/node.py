@@ -25,7 +25,8 @@ from agents.follower.core import FollowerCore
 from agents.shell import RobotNode, agent_main, upper6
 from protocol import keys
 from protocol.bus import Bus
-from protocol.messages import FormationMode, RelativeObservation, RelativeStateEstimate, UnicycleCommand
+from protocol.messages import (APPLIED_COMMAND, APPLIED_NOTHING, APPLIED_UNKNOWN, FormationMode, RelativeObservation,
+                               RelativeStateEstimate, UnicycleCommand)
 from protocol.scenario import Scenario
 
 __all__ = ["FollowerNode", "main"]
@@ -116,8 +117,16 @@ class FollowerNode(RobotNode):
 
     def _await_leader(self, k: int) -> None:
         """Lockstep: wait up to the deadline for the leader's command of step k - 1."""
-        deadline = time.monotonic() + self.wait_s
-        while (k - 1) not in self.lead:
+        start = time.monotonic()
+        deadline = start + self.wait_s
+        asked = False
+        # (a leader already past k - 1 skipped it: the world went on without it, nothing to wait for)
+        while (k - 1) not in self.lead and self.newest_lead_step < k - 1:
+            if not asked and time.monotonic() - start > self.ASK_AFTER_S:
+                # lost on the way (a lossy link)? its history has it if it was sent: ask once
+                asked = True
+                if self._fetch_gap(k - 1, k, quiet=True):
+                    break
             remaining = deadline - time.monotonic()
             if remaining <= 0:
                 self.missed += 1
@@ -125,7 +134,7 @@ class FollowerNode(RobotNode):
                 self.log.warning("step %d: leader %d's command late (%d in a row)", k, self.leader_id,
                                  self.lead_misses)
                 return
-            self.lead_in.wait(remaining)
+            self.lead_in.wait(min(remaining, self.ASK_AFTER_S) if not asked else remaining)
             self._take()
 
     def _retarget(self, new_leader: int, k: int) -> None:
@@ -221,8 +230,9 @@ class FollowerNode(RobotNode):
         return int(st["step"])
 
     HISTORY_TIMEOUT_S = 0.2
+    ASK_AFTER_S = 0.03  # lockstep: a leader command this late is asked for again (its history)
 
-    def _fetch_gap(self, start: int, k: int) -> int:
+    def _fetch_gap(self, start: int, k: int, quiet: bool = False) -> int:
         """Ask the leader for its commands of steps [start, k - 1) (its cmd_history queryable) and
         add the ones we missed; returns how many. 0 when the leader is gone or does not answer."""
         lid = self.leader_id
@@ -232,6 +242,8 @@ class FollowerNode(RobotNode):
             got = self.bus.fetch_frames(keys.cmd_history(self.swarm, lid), self.HISTORY_TIMEOUT_S,
                                         types=(UnicycleCommand,))
         except TimeoutError:
+            if quiet:
+                return 0
             self.log.warning("leader %d's command history did not answer within %.1f s: predicting the gap "
                              "without it", lid, self.HISTORY_TIMEOUT_S)
             return 0
@@ -247,6 +259,26 @@ class FollowerNode(RobotNode):
                 self.newest_lead_step, self.newest_lead_cmd = c.step, (c.v_mps, c.w_radps)
                 self.lead_misses = 0
         return n
+
+    def _own_applied(self, k: int, previous: int, gap_from: int | None):
+        """``own_cmds`` for the core: what the world applied to us from j to j + 1, by the
+        observation of step j + 1 (its odometry). None (the core's last command stands in) on the
+        usual step: one step on, and the world applied our command of the step before."""
+        o = self.obs.get(k)
+        if gap_from is None and k - previous == 1 and (
+                o is None or o.applied == APPLIED_UNKNOWN or (o.applied == APPLIED_COMMAND and o.applied_step == k - 1)):
+            return None
+        obs, sent = dict(self.obs), self.sent
+
+        def own(j: int) -> tuple[float, float] | None:
+            oj = obs.get(j + 1)
+            if oj is None or oj.applied == APPLIED_UNKNOWN:
+                return None
+            if oj.applied == APPLIED_NOTHING:
+                return (0.0, 0.0)
+            return sent.get(oj.applied_step)
+
+        return own
 
     def _recover(self, k: int) -> None:
         fs = self.sc.failsafe
@@ -316,11 +348,13 @@ class FollowerNode(RobotNode):
         u1 = (0.0, 0.0) if k == 0 or self.orphan else self.lead.get(k - 1, self.newest_lead_cmd)
         o = self.obs.get(k)
         recovering = self.core.recovering
+        own = self._own_applied(k, previous, gap_from)
         if o is None:
-            out = self.core.step(k, float("nan"), float("nan"), False, u1, hold=self.orphan, gap_leader_cmds=gap_u1)
+            out = self.core.step(k, float("nan"), float("nan"), False, u1, hold=self.orphan, gap_leader_cmds=gap_u1,
+                                 own_cmds=own)
         else:
             out = self.core.step(k, o.phi_rad, o.alpha_rad, bool(o.valid), u1, hold=self.orphan,
-                                 gap_leader_cmds=gap_u1)
+                                 gap_leader_cmds=gap_u1, own_cmds=own)
         for old in [j for j in self.obs if j <= k]:
             del self.obs[old]
         for old in [j for j in self.lead if j < k - 1]:

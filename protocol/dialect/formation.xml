@@ -84,6 +84,9 @@
       <field type="float" name="variance_phi_rad2">Noise variance of phi, rad^2.</field>
       <field type="float" name="variance_alpha_rad2">Noise variance of alpha, rad^2.</field>
       <field type="uint8_t" name="valid">1 if the leader is in field of view and range, 0 otherwise.</field>
+      <extensions/>
+      <field type="uint8_t" name="applied">What the world applied to the follower from step k-1 to k (its odometry): 0 not said (an older world), 1 nothing (stopped), 2 its command of step applied_step.</field>
+      <field type="uint32_t" name="applied_step">With applied = 2: the step of the follower's command the world applied from step k-1 to k (k-1, or older when it held one).</field>
     </message>
     <message id="59003" name="UNICYCLE_COMMAND">
       <description>Unicycle velocity command of a robot for a step; read by the world (to move it) and by its followers.</description>
