@@ -24,8 +24,11 @@ AT_S = 4.0
 
 # One row per kind of failsafe: a middle follower killed (its follower holds; the lockstep speed
 # against the reference), a robot hung in realtime (the world's command timeout), a wrong key
-# (named within 1 s, back within 5 cm), and the recorder killed (the log recovered).
+# (named within 1 s, back within 5 cm), the recorder killed (the log recovered), a middle
+# follower hung in lockstep (the way back: catch-up gain, the world's applied inputs) and a
+# 3 s partition of robots 3 and 4 (the leader's command history across the gap).
 DEFAULT = {("robot3-kill", "lockstep"), ("robot4-stop", "realtime"), ("leader-misconfigure", "lockstep"),
+           ("robot3-stop", "lockstep"), ("partition-34", "lockstep"),
            ("recorder-kill", "lockstep")}
 
 CASES = []

@@ -249,6 +249,36 @@ def test_serve_and_fetch_bytes(pair) -> None:
         b.fetch_bytes(keys.scenario("nobody"), timeout_s=0.3)
 
 
+def test_fetch_frames_verifies_a_command_history(pair) -> None:
+    """A robot's history reply (its signed frames, concatenated) decodes to its commands; a forged
+    frame in it (wrong key) and a frame from another sender are rejected and counted, the rest kept;
+    the same history fetched twice passes twice (each fetch has its own anti-replay state)."""
+    a, b, join = pair
+    robot = Codec(3, 1, KEY)
+    frames = [robot.encode(m.UnicycleCommand(i, 3, 0.1 * i, 0.0), keys.cmd(S, 3)) for i in range(50)]
+    forged = Codec(3, 1, WRONG).encode(m.UnicycleCommand(50, 3, 9.0, 0.0))
+    other = Codec(4, 1, KEY).encode(m.UnicycleCommand(51, 4, 9.0, 0.0))
+    b.serve_bytes(keys.cmd_history(S, 3), lambda: b"".join(frames + [forged, other]))
+    b.fetch_bytes(keys.cmd_history(S, 3), timeout_s=2.0, retry_until_s=5.0)  # the queryable is up
+    for _ in range(2):
+        got = a.fetch_frames(keys.cmd_history(S, 3), 2.0, types=(m.UnicycleCommand,))
+        assert [r.msg.step for r in got] == list(range(50))
+        assert all(r.header.sysid == 3 and r.header.signed for r in got)
+    rej = a.counters()["links"][keys.cmd_history(S, 3)]["rejected_by_reason"]
+    assert rej == {"bad_signature": 2, "wrong_sender": 2}
+    with pytest.raises(TimeoutError):
+        a.fetch_frames(keys.cmd_history(S, 4), 0.3)
+
+
+def test_split_frames_cuts_by_length() -> None:
+    from protocol.mavlink import split_frames
+    c = Codec(3, 1, KEY)
+    fs = [c.encode(m.UnicycleCommand(i, 3, float(i), 0.0)) for i in range(5)] + [Codec(3).encode(m.UnicycleCommand(9, 3, 0.0, 0.0))]
+    assert split_frames(b"".join(fs)) == fs
+    assert split_frames(b"".join(fs) + b"\x00\x01") == fs + [b"\x00\x01"]  # a tail that is not a frame
+    assert split_frames(b"") == []
+
+
 def test_raw_pubsub(pair) -> None:
     a, b, _ = pair
     sub = a.subscribe_raw(keys.everything(S))

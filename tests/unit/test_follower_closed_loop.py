@@ -9,6 +9,7 @@ commands of step k). Run as a script for the figures quoted in docs/follower.md:
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -277,6 +278,99 @@ def test_separation_guard_uses_the_range_uncertainty():
     assert c.command(s, (0.0, 0.0), rho_margin_m=0.1)[0] == 0.0  # ...unless rho - margin < rho_min
     core = FollowerCore(sc.replace(failsafe=dataclasses.replace(sc.failsafe, rho_sigmas=3.0)), 2)
     assert core._rho_sd((0.01, 0, 0, 0, 0, 0, 0, 0, 0)) == pytest.approx(0.3)
+
+
+
+def test_recover_raises_the_range_gain_until_within_tolerance():
+    """After recover() the range channel closes at failsafe.recover_k1, and control.k1 is back
+    once the estimate is within recover_within_m of the set point."""
+    from agents.control.feedback_linearization import FormationController
+    sc = load("paper_2lm")
+    fs = sc.failsafe
+    assert fs.recover_k1 > sc.control.k1
+    core = FollowerCore(sc, 2)
+    spec = sc.robot(2)
+    core.step(0, spec.phi_des_rad, 0.0, True, (0.0, 0.0))
+    core.recover()
+    assert core.recovering and core.controller.k1 == fs.recover_k1
+    s = (spec.rho_des_m + 0.3, spec.phi_des_rad, 0.0)
+    slow = FormationController(sc.control, spec.rho_des_m, spec.phi_des_rad).terms(s, (0.0, 0.0))
+    fast = core.controller.terms(s, (0.0, 0.0))
+    assert fast.c[0] == pytest.approx(slow.c[0] * fs.recover_k1 / sc.control.k1)
+    # a measurement that puts the estimate at the set point ends it: control.k1 again
+    core.resume(0, np.array([spec.rho_des_m, spec.phi_des_rad, 0.0]), np.diag([1e-4, 1e-4, 1e-4]))
+    core.recover()
+    core.step(1, spec.phi_des_rad, 0.0, True, (0.0, 0.0))
+    assert not core.recovering and core.controller.k1 == sc.control.k1
+
+
+def test_a_recovering_chain_closes_a_gap_faster():
+    """Closed loop, no bus: robot 2 of paper_2lm held for 3 s while its leader drives on, then
+    released: with recover() its true range is within 5 cm of the set point sooner than with
+    control.k1 alone, never above v_max."""
+    sc = load("paper_2lm").replace(world=WorldNoise((0.0, 0.0, 0.0)))
+    dt = sc.clock.dt_s
+
+    def run(recover: bool) -> float:
+        world = WorldCore(sc)
+        core = FollowerCore(sc, 2)
+        lead = sc.leader_robot.id
+        prev_lead = (0.0, 0.0)
+        back = None
+        for k in range(1400):
+            obs = world.observe()
+            o = obs.relative[2]
+            held = 400 <= k < 700
+            if k == 700 and recover:
+                core.recover()
+            out = core.step(k, o.phi_rad, o.alpha_rad, o.valid, prev_lead, hold=held)
+            u_lead = sc.leader_input(k * dt)
+            cmds = {r: (0.0, 0.0) for r in world.ids}
+            cmds[lead], cmds[2] = u_lead, out.command
+            assert out.command[0] <= sc.control.v_max_mps + 1e-12
+            world.advance(cmds)
+            prev_lead = u_lead
+            true_rho = relative_observation(world.poses[world.ids.index(2)], world.poses[world.ids.index(lead)])[0]
+            err = abs(true_rho - sc.robot(2).rho_des_m)
+            if k > 700 and err < 0.05 and back is None:
+                back = (k - 700) * dt
+            elif err >= 0.05:
+                back = None
+        assert back is not None
+        return back
+
+    fast, slow = run(True), run(False)
+    assert fast < 0.6 * slow, (fast, slow)
+
+
+def test_own_applied_inputs_drive_the_prediction():
+    """own_cmds(j): what the world applied from j to j + 1 (its odometry); with it a gap in which
+    the robot was stopped is predicted as stopped even though its last command was not (0, 0)."""
+    sc = load("paper_2lm")
+    a, b = FollowerCore(sc, 2), FollowerCore(sc, 2)
+    for c in (a, b):
+        c.step(0, 0.9, 0.0, True, (0.0, 0.0))
+        c.step(1, 0.9, 0.0, False, (0.4, 0.0))
+    moved = a.step(9, float("nan"), float("nan"), False, (0.4, 0.0))
+    stopped = b.step(9, float("nan"), float("nan"), False, (0.4, 0.0), own_cmds=lambda j: (0.0, 0.0))
+    assert stopped.s[0] > moved.s[0]  # stopped while the leader drove on: farther behind
+    # None: not known, the last command stands in (the same as no own_cmds)
+    c = FollowerCore(sc, 2)
+    c.step(0, 0.9, 0.0, True, (0.0, 0.0))
+    c.step(1, 0.9, 0.0, False, (0.4, 0.0))
+    same = c.step(9, float("nan"), float("nan"), False, (0.4, 0.0), own_cmds=lambda j: None)
+    np.testing.assert_allclose(same.s, moved.s, atol=1e-12)
+
+
+def test_heal_guess_composes_the_lost_leaders_estimate():
+    """retarget() with a hop (rho, phi, alpha): the range guess is our estimate composed with
+    the lost robot's estimate, rotated by our relative orientation."""
+    sc = load("paper_2lm")
+    core = FollowerCore(sc, 4)
+    core.resume(0, np.array([0.5, 0.0, 0.0]), np.diag([1e-4, 1e-4, 1e-4]))  # leader 0.5 m ahead, same heading
+    core.retarget(0.3, 0.0, via=((0.4, math.pi / 2, 0.0),))  # its leader 0.4 m to its left
+    assert core._rho_guess == pytest.approx(math.hypot(0.5, 0.4))
+    assert core.recovering
 
 
 if __name__ == "__main__":
