@@ -279,7 +279,8 @@ def _verdict(run: RunResult | None, bus: dict[str, Any], run_error: str | None,
     if run is None:
         return Verdict([Check("run_in_log", False, None, None, run_error or "no run in the log")])
     fo = faults_from_events(events, run.scenario)
-    return evaluate(Series.from_run(run, bus), run.scenario, fo.planned_losses, fo.fault_spans, fo.outages)
+    return evaluate(Series.from_run(run, bus), run.scenario, fo.planned_losses, fo.fault_spans, fo.outages,
+                    log_cut=fo.log_cut)
 
 
 def make_report(mcap_path: str | Path, out_dir: str | Path,

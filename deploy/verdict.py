@@ -31,6 +31,7 @@ frame, counter-clockwise from its heading: docs/conventions.md, reading 1).
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -252,6 +253,7 @@ class FaultOutcome:
     planned_losses: frozenset[int] = frozenset()
     fault_spans: tuple[tuple[float, float], ...] = ()
     outages: dict[int, list[tuple[float, float]]] = field(default_factory=dict)
+    log_cut: bool = False  # the plan took the recorder down for good: the log may end early
 
 
 _DOWN = ("kill", "term", "stop", "restart", "misconfigure")
@@ -272,6 +274,7 @@ def faults_from_events(events: Sequence[dict[str, Any]], scenario: Scenario) -> 
         (starts if e["phase"] == "start" else ends)[k] = float(e["sim_time_s"])
         action[k] = (e["action"], e["target"])
     lost: set[int] = set()
+    log_cut = False
     spans: list[tuple[float, float]] = []
     outages: dict[int, list[tuple[float, float]]] = {}
     for k, t0 in starts.items():
@@ -281,6 +284,8 @@ def faults_from_events(events: Sequence[dict[str, Any]], scenario: Scenario) -> 
         end = ends.get(k)
         if target == "world" and act in ("kill", "term"):
             continue  # the run ends with its world: nothing comes after it to recover
+        if target == "recorder" and (act in ("kill", "term") or end is None):
+            log_cut = True
         if target == "robot" and act in _DOWN:
             for_good = act in ("kill", "term") or (act == "misconfigure" and spec is not None and spec.duration_s == 0)
             if for_good or end is None:
@@ -297,7 +302,7 @@ def faults_from_events(events: Sequence[dict[str, Any]], scenario: Scenario) -> 
             for r in _link_robots(spec, scenario):
                 outages.setdefault(r, []).append((t0, max(t0, end)))
         spans.append((t0, max(t0, end)))
-    return FaultOutcome(frozenset(lost), tuple(sorted(set(spans))), outages)
+    return FaultOutcome(frozenset(lost), tuple(sorted(set(spans))), outages, log_cut)
 
 
 def _link_robots(spec: Any, scenario: Scenario) -> set[int]:
@@ -315,7 +320,8 @@ def _link_robots(spec: Any, scenario: Scenario) -> set[int]:
 
 def evaluate(series: Series, scenario: Scenario, planned_losses: Iterable[int] = (),
              fault_spans: Sequence[tuple[float, float]] = (),
-             outages: Mapping[int, Sequence[tuple[float, float]]] | None = None) -> Verdict:
+             outages: Mapping[int, Sequence[tuple[float, float]]] | None = None,
+             log_cut: bool = False) -> Verdict:
     """Judge ``series`` against ``scenario.expect`` (module docstring for each check).
 
     planned_losses: robot ids a fault plan takes down on purpose for good (not lost, not judged on
@@ -325,9 +331,19 @@ def evaluate(series: Series, scenario: Scenario, planned_losses: Iterable[int] =
     outages: per robot, (start_s, end_s) of the faults that take it down and bring it back
     (stop, restart, a misconfigure with a duration): its missing commands from start_s until it
     is back (:func:`outage_ends`) are not lost, and each such span counts as a fault span that
-    ends when the robot is back."""
+    ends when the robot is back. log_cut: the plan stopped the recorder for good, so the series
+    may end early: settling and recovery are judged up to its last step with truth."""
     ex = scenario.expect
     planned = set(planned_losses)
+    cut = None  # where a log cut short by its recorder's death ends: judged up to there
+    if log_cut:
+        have = np.isfinite(series.poses[: len(series.t_s), :, 0]).all(axis=1)
+        n = int(np.nonzero(have)[0][-1]) + 1 if have.any() else 0
+        series = dataclasses.replace(series, t_s=series.t_s[:n], poses=series.poses[:n],
+                                     commands=series.commands[:n])
+        cut = float(series.t_s[-1]) if n else 0.0
+        spans = [sp for sp in fault_spans if sp[0] <= cut]
+        fault_spans = spans
     t = series.t_s
     col = {rid: i for i, rid in enumerate(series.ids)}
     back = outage_ends(series, outages or {})
@@ -355,7 +371,14 @@ def evaluate(series: Series, scenario: Scenario, planned_losses: Iterable[int] =
     lost_after = max(1, math.ceil(scenario.failsafe.command_timeout_s / scenario.clock.dt_s - 1e-9))
     checks.append(_lost(series, planned, back, lost_after))
     if spans:
-        checks.append(_recovery(t, rho_err, spans, ex.recover_s, ex.recover_tol_m))
+        rec = _recovery(t, rho_err, spans, ex.recover_s, ex.recover_tol_m)
+        if cut is not None and (not len(t) or t[-1] < max(e for _, e in spans) + ex.recover_s):
+            rec = Check("recovery", True, None, ex.recover_s,
+                        f"the log ends at {cut:.2f} s (its recorder stopped): not measurable", judged=False)
+        checks.append(rec)
+    if cut is not None:
+        checks[0] = dataclasses.replace(checks[0], detail=checks[0].detail + f"; the log ends at {cut:.2f} s "
+                                        "(its recorder stopped): judged up to there")
     return Verdict(checks)
 
 

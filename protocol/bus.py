@@ -279,14 +279,14 @@ class Bus:
             time.sleep(0.05)
 
     def fetch_frames(self, key: str, timeout_s: float, *, expected_sender: int | None | str = "auto",
-                     types: tuple[type, ...] | None = None) -> list[Received]:
+                     types: tuple[type, ...] | None = None, retry_until_s: float | None = None) -> list[Received]:
         """Query ``key`` for a concatenation of frames (a robot's command history) and decode them.
 
         The frames were signed when first sent, so they are checked with a codec of their own (this
         process's key, a fresh anti-replay state: an archived frame is authentic if its signature
         holds and it is at most 60 s old); rejected ones are counted on ``key`` and logged as any
-        reject. Raises TimeoutError if nobody answered."""
-        data = self.fetch_bytes(key, timeout_s)
+        reject. ``retry_until_s``: as :meth:`fetch_bytes`. Raises TimeoutError if nobody answered."""
+        data = self.fetch_bytes(key, timeout_s, retry_until_s=retry_until_s)
         c = self.codec
         archive = Codec(c.sysid, c.compid, c.key, accept_unsigned=c.accept_unsigned)
         exp = _keys.expected_sender(key) if expected_sender == "auto" else expected_sender

@@ -230,6 +230,7 @@ class FollowerNode(RobotNode):
         return int(st["step"])
 
     HISTORY_TIMEOUT_S = 0.2
+    HISTORY_RETRY_S = 1.0
     ASK_AFTER_S = 0.03  # lockstep: a leader command this late is asked for again (its history)
 
     def _fetch_gap(self, start: int, k: int, quiet: bool = False) -> int:
@@ -239,13 +240,16 @@ class FollowerNode(RobotNode):
         if lid in self.gone:
             return 0
         try:
+            # after a gap (not quiet) a just-started session may not have the route to the leader's
+            # queryable yet: retry for a while; the robot is stopped by the world meanwhile
             got = self.bus.fetch_frames(keys.cmd_history(self.swarm, lid), self.HISTORY_TIMEOUT_S,
-                                        types=(UnicycleCommand,))
+                                        types=(UnicycleCommand,),
+                                        retry_until_s=None if quiet else self.HISTORY_RETRY_S)
         except TimeoutError:
             if quiet:
                 return 0
             self.log.warning("leader %d's command history did not answer within %.1f s: predicting the gap "
-                             "without it", lid, self.HISTORY_TIMEOUT_S)
+                             "without it", lid, self.HISTORY_RETRY_S)
             return 0
         n = 0
         for rx in got:

@@ -194,3 +194,21 @@ def test_every_shipped_scenario_passes_its_verdict_in_process(name):
     assert v.passed, v.format()
     if sc.followers:
         assert _check(v, "settle_rho").judged and _check(v, "min_separation").judged
+
+
+def test_a_log_cut_by_its_recorder_is_judged_up_to_its_end():
+    """The recorder killed at 6 s: the series has no truth after it. With log_cut the verdict
+    judges settling up to the log's end and calls recovery not measurable; without it the
+    missing steps fail settling (a step without truth cannot be called settled)."""
+    s = _series()
+    s.poses[61:] = np.nan
+    s.commands[61:] = np.nan
+    sc = _scenario()
+    spans = [(6.0, 6.0)]
+    cut = evaluate(s, sc, fault_spans=spans, log_cut=True)
+    assert cut.passed, cut.format()
+    assert "the log ends at 6.00 s" in _check(cut, "settle_rho").detail
+    rec = _check(cut, "recovery")
+    assert not rec.judged and "not measurable" in rec.detail
+    whole = evaluate(s, sc, fault_spans=spans)
+    assert not whole.passed and "recovery" in whole.failed
