@@ -49,6 +49,10 @@ from protocol.messages import (
     APPLIED_COMMAND,
     APPLIED_NOTHING,
     AgentStatus,
+    FaultAction,
+    FaultEvent,
+    FaultPhase,
+    FaultTarget,
     FormationMode,
     Heartbeat,
     LandmarkBearing,
@@ -145,6 +149,10 @@ class WorldNode:
         self.alive_sub = bus.watch_alive(keys.all_alive(s))
         # a process is admitted on its token AND a correctly signed frame (watchdog.py)
         self.hb_sub = bus.subscribe(keys.all_of_topic(s, keys.TOPIC_HEARTBEAT), maxlen=256, types=(Heartbeat,))
+        # lockstep: a robot the fault plan starts again is waited for (see _await_restarted)
+        self.fault_sub = (bus.subscribe(keys.fault(s), maxlen=64, types=(FaultEvent,))
+                          if sc.clock.mode == "lockstep" else None)
+        self._restarting: dict[int, float] = {}  # robot -> wall deadline of the wait
         fs = sc.failsafe
         self.watch = Watchdog(tuple(self.robot_ids), fs.lost_after_misses,
                               max(1, math.ceil(fs.command_timeout_s / sc.clock.dt_s - 1e-9)))
@@ -239,6 +247,39 @@ class WorldNode:
         if self.hb_sub.ready():
             for rx in self.hb_sub.drain():
                 self._events(self.watch.verify(rx.header.sysid, self.step_k))
+
+    RESTART_WAIT_S = 15.0
+
+    def _await_restarted(self, k: int) -> None:
+        """Lockstep: when the launcher says it starts a robot again (a FAULT_EVENT restart or
+        misconfigure, phase end), wait up to RESTART_WAIT_S for that robot to be admitted before
+        the next step: simulated time does not pass while a process starts (in realtime it does,
+        as on a real robot), so a planned restart lasts its duration_s in either clock."""
+        if self.fault_sub is None:
+            return
+        if self.fault_sub.ready():
+            for rx in self.fault_sub.drain():
+                e = rx.msg
+                if (e.phase == FaultPhase.END and e.target_kind == FaultTarget.ROBOT and e.target_system in self.held
+                        and e.action in (FaultAction.RESTART, FaultAction.MISCONFIGURE)):
+                    self._restarting[e.target_system] = time.monotonic() + self.RESTART_WAIT_S
+                    log.info("robot %d is started again by the fault plan: step %d waits for it (up to %.0f s)",
+                             e.target_system, k, self.RESTART_WAIT_S)
+        t0 = time.monotonic()
+        while self._restarting:
+            self._poll_alive()
+            now = time.monotonic()
+            for r, until in list(self._restarting.items()):
+                if r in self.watch.admitted:
+                    del self._restarting[r]
+                    log.info("robot %d is back after %.2f s: stepping on at step %d", r, now - t0, k)
+                elif now > until:
+                    del self._restarting[r]
+                    log.warning("robot %d, started again by the fault plan, is not back within %.0f s: stepping on "
+                                "without it at step %d", r, self.RESTART_WAIT_S, k)
+            if self._restarting:
+                self.alive_sub.wait(0.02)
+                self.hb_sub.wait(0.02)
 
     def wait_for_everyone(self) -> None:
         need = set(self.robot_ids) | set(self.wait_for)
@@ -445,6 +486,7 @@ class WorldNode:
                 elif lag > 0.2 * dt:
                     self.late_ticks += 1
             self._pace_recorder(k)
+            self._await_restarted(k)
             self._publish_step(k)
             if sc.clock.mode == "lockstep":
                 self._collect_lockstep(k)
