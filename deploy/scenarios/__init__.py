@@ -1,0 +1,1 @@
+"""The shipped scenarios (TOML files here) and ``python -m deploy.scenarios``: the generator."""

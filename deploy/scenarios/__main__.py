@@ -1,0 +1,3 @@
+from deploy.scenario_gen import main
+
+raise SystemExit(main())
