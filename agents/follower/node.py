@@ -311,8 +311,9 @@ class FollowerNode(RobotNode):
         # (a hang, a partition: the world stopped this robot once its commands were older than
         # command_timeout_s, and the leader drove on). Bearing-only range is unobservable while the
         # formation drives straight, so the filter must know what happened in the gap rather than
-        # start again: own input (0, 0), the leader's commands as it sent them (its history; else
-        # as heard, and (0, 0) where none was heard: stopped by the world, or cut off with us).
+        # start again: its own motion as the world applied it (the observations' `applied`; (0, 0)
+        # where not said), the leader's commands as it sent them (its history; else as heard, and
+        # (0, 0) where none was heard: stopped by the world, or cut off with us).
         gap_from = self._resume(k) if self.saved is not None else None
         restarted = gap_from is not None
         if gap_from is None and previous >= 0 and k - previous > self.long_gap_steps:
