@@ -187,7 +187,9 @@ def judge(res: RowResult, ref_speed: float | None = None) -> list[Req]:
         ev = next((e for e in res.executed.get("executed", ()) if e["phase"] == "start"), None)
         started = _restart_time(res.out / f"logs/{_LOGS.get(row.target, '')}")
         if started is not None and w and w[0][0] is not None:
-            lag = (w[0][0] - started) % 86400.0
+            # signed, across midnight; its first frames go out before its first log line, so the
+            # WARNING may come before it: that is a lag of 0
+            lag = max(0.0, (w[0][0] - started + 43200.0) % 86400.0 - 43200.0)
             since = f"{(w[0][0] - _day_s(ev['wall_time_ns'])) % 86400.0:.2f} s after the fault event" if ev else ""
             reqs.append(Req("wrong_key_named", lag <= 1.0, round(lag, 3), 1.0,
                             f"{lag:.2f} s after the wrong-key process's first line, {since}"))
