@@ -87,11 +87,10 @@ def test_a_sigkilled_follower_is_a_planned_loss_and_its_follower_holds(tmp_path)
 
 @pytest.mark.parametrize("clock", ["lockstep", "realtime"])
 def test_a_restarted_follower_resumes_its_estimate_and_recovers(tmp_path, clock):
-    """Warm restart: the new process resumes its saved estimate, predicts across the gap as
-    stopped, and (realtime) is back within 5 cm within 5 s of the fault's end (the verdict's
-    recovery). In lockstep the world runs on at ~5x while the process starts, so the outage in
-    simulated time is 1 s plus 5x the start-up's wall time (6 s in a slow phase of this VM) and the
-    5 s recovery is not a property of the follower there: it is asserted in realtime only."""
+    """Warm restart: the new process resumes its saved estimate, predicts across the gap with its
+    leader's command history, and is back within 5 cm within 5 s of the fault's end (the
+    verdict's recovery), in both clocks: in lockstep the world waits for the restarted robot
+    (simulated time does not pass while a process starts), in realtime it is stopped meanwhile."""
     out, rc, stdout, stderr = _run(
         tmp_path, '[[faults]]\nat_s = 4.0\naction = "restart"\ntarget = "robot:3"\nduration_s = 1.0\n',
         "--duration", "16", "--clock", clock)  # the fault after the formation settled (3.9 s)
@@ -101,9 +100,12 @@ def test_a_restarted_follower_resumes_its_estimate_and_recovers(tmp_path, clock)
     again = log3.split("---- started again")[1]
     assert re.search(r"joining a running swarm at step \d+", again), log3[-2000:]
     assert "warm restart: resuming the estimate of step" in again, again[-2000:]
-    if clock == "realtime":
-        rec = next(c for c in m["verdict"]["checks"] if c["name"] == "recovery")
-        assert rec["passed"] and rec["value"] < 5.0, rec
+    assert re.search(r"predicting across the gap with the leader's commands \(\d+ heard, [1-9]\d* from its history",
+                     again), again[-2000:]
+    rec = next(c for c in m["verdict"]["checks"] if c["name"] == "recovery")
+    assert rec["passed"] and rec["value"] < 5.0, rec
+    if clock == "lockstep":
+        assert re.search(r"robot 3 is back after [\d.]+ s: stepping on", (out / "logs/world.log").read_text())
     assert m["steps"] == 1600 and m["bus"]["ticks"] == 1600  # the run completed
     assert [(e["phase"], e["step"] >= 400) for e in m["fault_plan"]["events"]] == [("start", True), ("end", True)]
     assert "3" in m["fault_plan"]["outages"] and m["fault_plan"]["planned_losses"] == []

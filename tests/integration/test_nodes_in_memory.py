@@ -25,9 +25,11 @@ from world.node import WorldNode
 KEY = bytes(range(32))
 
 
-def _run_on_hub(sc, kill: tuple[int, int] | None = None):
+def _run_on_hub(sc, kill: tuple[int, int] | None = None, hang: tuple[int, int, float] | None = None):
     """Run ``sc`` on one hub; ``kill = (robot_id, step)``: that robot dies as by SIGKILL (its node
-    stops, its session closes and its token vanishes) once the world's truth reaches ``step``."""
+    stops, its session closes and its token vanishes) once the world's truth reaches ``step``;
+    ``hang = (robot_id, step, until)``: that robot's node blocks in its step ``step`` until the
+    world's tick reaches step ``until``, as a SIGSTOPped process (its frames wait in its rings)."""
     hub = MemoryHub()
     tap = Bus(Codec(keys.LAUNCHER_ID, 9, KEY), hub.session())
     s = sc.bus.swarm
@@ -52,6 +54,22 @@ def _run_on_hub(sc, kill: tuple[int, int] | None = None):
         cls = LeaderNode if r.role == "leader" else FollowerNode
         node = nodes[r.id] = cls(sc, bus, r.id, logging.getLogger(f"{r.role}{r.id}"))
         threads.append(threading.Thread(target=run, args=(f"robot{r.id}", node.run), daemon=True))
+    if hang is not None:
+        rid, at, until = hang
+        node, inner = nodes[rid], nodes[rid].step
+        ticks = tap.subscribe(keys.tick(s), maxlen=1_000_000)
+        done = []
+
+        def hung_step(k: int, previous: int) -> None:
+            if k >= at and not done:
+                done.append(k)
+                while True:  # blocked until the world's clock reaches `until`
+                    rx = ticks.get(timeout=30.0)
+                    if rx is None or rx.msg.step >= until:
+                        break
+            inner(k, previous)
+
+        node.step = hung_step
     if kill is not None:
         victim, at_step = kill
         seen = tap.subscribe(keys.tick(s), maxlen=1_000_000)
@@ -134,4 +152,31 @@ def test_a_dead_leader_orphans_its_follower_who_holds_or_heals(policy: str) -> N
         assert err[k5:].max() < 0.05, f"robot 3 not within 5 cm of robot 2's place 5 s after: {err[k5:].max():.3f} m"
     # nobody ran into anybody (the dead robot 2 stands where it stopped)
     for a, b in ((1, 3), (2, 3), (3, 4), (2, 4)):
+        assert _rho(poses, ids, a, b).min() >= sc.control.rho_min_m, (a, b)
+
+
+def test_a_hung_follower_comes_back_and_closes_its_gap() -> None:
+    """Robot 3 hangs in its step 400 until the world is at step 700 (lockstep): the world declares it lost and steps
+    on without it (its leader drives on); when it is back it predicts across the gap with robot
+    2's commands and its own motion as the world applied it (stopped), so its range estimate is
+    right, and the catch-up gain brings robots 3 and 4 within 5 cm of their set points within 5 s
+    of its return; nobody comes closer than rho_min."""
+    sc = load("paper_2lm")
+    sc = sc.replace(clock=dataclasses.replace(sc.clock, duration_s=14.0, mode="lockstep"))
+    results, alive, poses, commands, world, nodes = _run_on_hub(sc, hang=(3, 400, 700))
+    assert not alive and results["world"] == 0, results
+    ids = tuple(sorted(r.id for r in sc.robots))
+    dt = sc.clock.dt_s
+    lost = next(e["step"] for e in world.failsafe_events if e["kind"] == "lost" and e["sysid"] == 3)
+    back = next(e["step"] for e in world.failsafe_events if e["kind"] == "back" and e["sysid"] == 3)
+    assert 400 <= lost <= 403 and back - lost > 50, (lost, back)  # the world went on without it
+    rho32 = _rho(poses[:-1], ids, 3, 2)
+    assert rho32[back] - sc.robot(3).rho_des_m > 0.3  # its leader drove away meanwhile
+    k5 = back + int(5.0 / dt)
+    assert k5 < sc.n_steps
+    for f in (3, 4):
+        err = np.abs(_rho(poses[:-1], ids, f, sc.robot(f).leader_id) - sc.robot(f).rho_des_m)
+        assert err[k5:].max() < 0.05, f"robot {f} {err[k5:].max():.3f} m off 5 s after robot 3 is back"
+    assert not nodes[3].core.recovering  # the catch-up ended
+    for a, b in ((1, 2), (2, 3), (3, 4), (2, 4), (1, 3)):
         assert _rho(poses, ids, a, b).min() >= sc.control.rho_min_m, (a, b)
