@@ -271,8 +271,13 @@ class RobotNode:
         self.declare_alive()
         self.log.info("robot %d ready (%s clock, %d steps); waiting for the world",
                       self.id, self.sc.clock.mode, self.sc.n_steps)
+        wt = self.sc.failsafe.world_timeout_s
         while not self._stop:
-            k = next_step(0.05)
+            # wake up in time for the world-silence failsafe (timeout + about a step, not + 50 ms)
+            wait = 0.05
+            if self.realtime and self.last_step >= 0 and not self.world_hold:
+                wait = min(wait, max(0.002, self.last_sensing + wt - time.monotonic() + 0.001))
+            k = next_step(wait)
             self._poll_alive()
             if self._world_stopped():
                 self.mode = FormationMode.STOPPED
