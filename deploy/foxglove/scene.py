@@ -5,21 +5,25 @@ the messages they decode and write or serve what it returns. Topics (no leading 
 log's other topics):
 
 ================  ==========================  ==================================================
-topic             schema                      content, one message per simulation step
+topic             schema                      content, one message per ``scene_every`` steps
 ================  ==========================  ==================================================
 ``scene/tf``      ``foxglove.FrameTransforms``  ``world`` -> ``truth/<id>`` (TRUE_POSES) and
                                               ``world`` -> ``estimate/<id>``: the leader's PF
                                               mean; a follower's pose composed from its leader's
                                               estimate and its own (rho, phi, alpha) estimate
 ``scene/entities`` ``foxglove.SceneUpdate``   robots (true pose: solid arrow + label; estimate:
-                                              translucent arrow), landmarks, bearing rays (the
-                                              step's measurements drawn from the true poses),
-                                              the formation graph (leader -> follower), the
-                                              leader's 2-sigma position ellipse; every
-                                              ``scene_every`` steps
+                                              translucent arrow; both frame-locked to their
+                                              frames), landmarks, bearing rays (the step's
+                                              measurements drawn from the true poses), the
+                                              formation graph (leader -> follower), the
+                                              leader's 2-sigma position ellipse
 ``scene/formation`` ``formation.scene_errors`` per follower: true rho - rho_des, phi - phi_des,
                                               UKF rho estimate - true rho; leader position error
 ================  ==========================  ==================================================
+
+Rate: the messages of steps 0, N, 2N, ... (N = ``scene_every``) and of the final state; the
+state is still taken in at every step. Foxglove's 3D panel interpolates transforms between
+messages, so N = 5 (20 Hz at dt = 0.01 s) moves the robots smoothly at a fifth of the cost.
 
 Timing: step j is emitted when the world's tick j + ``lag_steps`` arrives (truth and estimates
 of step j come after tick j: the world sends truth after the robots' sensing, a robot its
@@ -179,10 +183,22 @@ def _color(r: float, g: float, b: float, a: float = 1.0) -> dict[str, float]:
     return {"r": r, "g": g, "b": b, "a": a}
 
 
-def _entity(ts: dict[str, int], eid: str, **prims: list[dict[str, Any]]) -> dict[str, Any]:
-    e: dict[str, Any] = {"timestamp": ts, "frame_id": WORLD_FRAME, "id": eid, "lifetime": {"sec": 0, "nsec": 0},
-                         "frame_locked": False, "metadata": [], "arrows": [], "cubes": [], "spheres": [],
-                         "cylinders": [], "lines": [], "triangles": [], "texts": [], "models": []}
+_ENTITY = {"timestamp": None, "frame_id": WORLD_FRAME, "id": "", "lifetime": {"sec": 0, "nsec": 0},
+           "frame_locked": False, "metadata": [], "arrows": [], "cubes": [], "spheres": [], "cylinders": [],
+           "lines": [], "triangles": [], "texts": [], "models": []}
+"""Every field a ``foxglove.SceneEntity`` requires; the entities below are copies (the shared empty
+lists are only ever serialised, never appended to)."""
+
+
+def _entity(ts: dict[str, int], eid: str, frame: str = WORLD_FRAME, **prims: list[dict[str, Any]]) -> dict[str, Any]:
+    """A scene entity; one drawn in a robot's own frame (``frame`` not the world) follows that
+    frame's transforms (``frame_locked``), so it moves with every step's ``scene/tf``."""
+    e = _ENTITY.copy()
+    e["timestamp"] = ts
+    e["id"] = eid
+    if frame != WORLD_FRAME:
+        e["frame_id"] = frame
+        e["frame_locked"] = True
     e.update(prims)
     return e
 
@@ -223,7 +239,8 @@ class SceneBuilder:
 
     ``feed(msg, sender, recv_ns)`` takes one decoded message (``sender`` = the frame's sysid) and
     returns the :class:`Out` messages now due; ``flush()`` returns the rest at the end of a run.
-    ``scenario`` (optional, also later with :meth:`set_scenario`) gives the landmarks and the
+    ``scene_every``: emit every N-th step (module docstring). ``scenario`` (optional, also later
+    with :meth:`set_scenario`) gives the landmarks and the
     desired formation; the graph itself comes from the messages (each follower names its leader).
     """
 
@@ -237,6 +254,11 @@ class SceneBuilder:
         self.scene_every = scene_every
         self.n_sigma = n_sigma
         self.arrow_m = arrow_m
+        origin = (0.0, 0.0, 0.0)
+        self._arrows = [_arrow(origin, _LEADER, arrow_m), _arrow(origin, _FOLLOWER, arrow_m),
+                        _arrow(origin, {**_LEADER, "a": _EST_ALPHA}, arrow_m),
+                        _arrow(origin, {**_FOLLOWER, "a": _EST_ALPHA}, arrow_m)]  # truth/estimate x leader/follower
+        self._labels: dict[int, dict[str, Any]] = {}
         self.landmarks: list[tuple[int, float, float]] = []
         self.desired: dict[int, tuple[float, float]] = {}  # follower -> (rho_des, phi_des)
         self.leader_of: dict[int, int] = {}
@@ -258,8 +280,18 @@ class SceneBuilder:
         self._held_step: dict[tuple[str, int], int] = {}
         self.emitted = 0
 
+    def _label(self, rid: int) -> dict[str, Any]:
+        t = self._labels.get(rid)
+        if t is None:
+            t = self._labels[rid] = _text(0.0, 0.0, str(rid), _WHITE)
+        return t
+
     def set_scenario(self, sc: Any) -> None:
         self.landmarks = [(lm.id, lm.x_m, lm.y_m) for lm in sc.landmarks]
+        self._landmark_prims = {
+            "cylinders": [{"pose": _pose(x, y, z=0.1), "size": {"x": 0.08, "y": 0.08, "z": 0.2}, "bottom_scale": 1.0,
+                           "top_scale": 1.0, "color": _LANDMARK} for _i, x, y in self.landmarks],
+            "texts": [_text(x, y, f"L{i}", _LANDMARK, z=0.3) for i, x, y in self.landmarks]}
         for r in sc.robots:
             if r.role == "follower":
                 self.desired[r.id] = (r.rho_des_m, r.phi_des_rad)
@@ -321,10 +353,10 @@ class SceneBuilder:
         if self._next is None:
             return []
         last = max([self._last_tick, *self._pending]) if self._pending else self._last_tick
-        return self._emit_until(last)
+        return self._emit_until(last, final=True)
 
     # ---- output
-    def _emit_until(self, until: int) -> list[Out]:
+    def _emit_until(self, until: int, final: bool = False) -> list[Out]:
         out: list[Out] = []
         while self._next is not None and self._next <= until:
             j = self._next
@@ -337,7 +369,8 @@ class SceneBuilder:
                 ns = self._prev_ns + self._dt_ns
             if ns is not None:
                 self._prev_ns = ns
-                out.extend(self.step_messages(j, ns))
+                if j % self.scene_every == 0 or (final and j == until):
+                    out.extend(self.step_messages(j, ns))
             self._next = j + 1
         return out
 
@@ -367,10 +400,8 @@ class SceneBuilder:
         est = self.estimates()
         tfs = [frame_transform(ts, f"truth/{rid}", p) for rid, p in sorted(self.truth.items())]
         tfs += [frame_transform(ts, f"estimate/{rid}", p) for rid, p in sorted(est.items())]
-        out = [Out(TF_TOPIC, {"transforms": tfs}, ns)]
-        if self.emitted % self.scene_every == 0:
-            out.append(Out(ENTITIES_TOPIC, self.scene_update(ts, est), ns))
-        out.append(Out(ERRORS_TOPIC, self.errors(j, est), ns))
+        out = [Out(TF_TOPIC, {"transforms": tfs}, ns), Out(ENTITIES_TOPIC, self.scene_update(ts, est), ns),
+               Out(ERRORS_TOPIC, self.errors(j, est), ns)]
         self.emitted += 1
         return out
 
@@ -395,21 +426,16 @@ class SceneBuilder:
 
     def scene_update(self, ts: dict[str, int], est: dict[int, Pose]) -> dict[str, Any]:
         """The ``foxglove.SceneUpdate`` of the held state."""
-        s = self.arrow_m
         ents = []
-        for rid, p in sorted(self.truth.items()):
-            c = _FOLLOWER if rid in self.leader_of else _LEADER
-            ents.append(_entity(ts, f"robot/{rid}", arrows=[_arrow(p, c, s)],
-                                texts=[_text(p[0], p[1], f"{rid}", _WHITE)]))
-        for rid, p in sorted(est.items()):
-            c = _FOLLOWER if rid in self.leader_of else _LEADER
-            ents.append(_entity(ts, f"estimate/{rid}", arrows=[_arrow(p, {**c, "a": _EST_ALPHA}, s)]))
+        # robots in their own frames (frame-locked): they move with scene/tf, every step
+        for rid in sorted(self.truth):
+            ents.append(_entity(ts, f"robot/{rid}", f"truth/{rid}", arrows=[self._arrows[rid in self.leader_of]],
+                                texts=[self._label(rid)]))
+        for rid in sorted(est):
+            ents.append(_entity(ts, f"estimate/{rid}", f"estimate/{rid}",
+                                arrows=[self._arrows[2 + (rid in self.leader_of)]]))
         if self.landmarks:
-            ents.append(_entity(ts, "landmarks",
-                                cylinders=[{"pose": _pose(x, y, z=0.1), "size": {"x": 0.08, "y": 0.08, "z": 0.2},
-                                            "bottom_scale": 1.0, "top_scale": 1.0, "color": _LANDMARK}
-                                           for _i, x, y in self.landmarks],
-                                texts=[_text(x, y, f"L{i}", _LANDMARK, z=0.3) for i, x, y in self.landmarks]))
+            ents.append(_entity(ts, "landmarks", **self._landmark_prims))
         # bearing rays: each measurement drawn from the true pose it was taken at
         lm_pos = {i: (x, y) for i, x, y in self.landmarks}
         pts: list[tuple[float, float]] = []
@@ -441,8 +467,8 @@ class SceneBuilder:
                 gpts += [self.truth[lid][:2], self.truth[f][:2]]
         if gpts:
             ents.append(_entity(ts, "formation", lines=[_lines(gpts, _GRAPH, 3.0)]))
-        for rid, v in sorted(self.pf.items()):
+        for rid, v in sorted(self.pf.items()):  # in the estimate's frame: the ellipse's angle relative to it
             a, b, ang = covariance_ellipse(v[3], self.n_sigma)
-            ents.append(_entity(ts, f"covariance/{rid}", spheres=[
-                {"pose": _pose(v[0], v[1], ang), "size": {"x": 2 * a, "y": 2 * b, "z": 0.005}, "color": _COV}]))
+            ents.append(_entity(ts, f"covariance/{rid}", f"estimate/{rid}", spheres=[
+                {"pose": _pose(0.0, 0.0, ang - v[2]), "size": {"x": 2 * a, "y": 2 * b, "z": 0.005}, "color": _COV}]))
         return {"deletions": [], "entities": ents}

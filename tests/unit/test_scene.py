@@ -201,11 +201,13 @@ def test_a_missing_estimate_is_held_from_the_step_before(run):
     assert _tf(steps[11][TF_TOPIC], f"estimate/{lead}")[:2] == pytest.approx(tuple(run.leader_mean[11, :2]))
 
 
-def test_scene_every_thins_only_the_scene_update(run):
-    out = _feed(SceneBuilder(run.scenario, scene_every=5), _bus_messages(run))
-    n = {t: sum(o.topic == t for o in out) for t in TOPICS}
-    assert n[TF_TOPIC] == n[ERRORS_TOPIC] == N_STEPS + 1
-    assert n[ENTITIES_TOPIC] == math.ceil((N_STEPS + 1) / 5)
+def test_scene_every_n_steps_keeps_the_state_of_every_step(run):
+    out = _feed(SceneBuilder(run.scenario, scene_every=7), _bus_messages(run, drop={("pf", 14)}))
+    steps = _by_step(out)
+    assert sorted(steps) == list(range(0, N_STEPS, 7)) + [N_STEPS]  # and the final state
+    assert len(out) == 3 * len(steps)
+    lead = run.scenario.leader_robot.id  # step 14's estimate is missing: 13's, not 7's, is held
+    assert _tf(steps[14][TF_TOPIC], f"estimate/{lead}")[:2] == pytest.approx(tuple(run.leader_mean[13, :2]))
     with pytest.raises(ValueError):
         SceneBuilder(scene_every=0)
 
@@ -214,3 +216,4 @@ def test_committed_schemas_are_foxglove_sdks():
     pytest.importorskip("foxglove")
     for name in gen_schemas.SCHEMAS:
         assert (gen_schemas.SCHEMA_DIR / f"{name}.json").read_text() == gen_schemas.render(gen_schemas.generate(name))
+
