@@ -9,6 +9,9 @@ missed). Each frame is written as it travelled on a channel named by its key, pl
 decoding as JSON on ``<key>/json`` (Foxglove reads json/jsonschema). Frames that fail decoding
 (garbled, forged, replayed, wrong sender) are still written raw, counted, and their reason goes
 in the JSON view and on ``_recorder/rejected``. Layout: :mod:`deploy.mcap_io` and docs/log.md.
+The decoded messages also feed the Foxglove scene (:mod:`deploy.foxglove.scene`): ``scene/tf``,
+``scene/entities`` and ``scene/formation`` in Foxglove's well-known JSON schemas, every
+``--scene-every`` steps (docs/foxglove.md; ``--no-scene`` to leave it out).
 
 Crash safety: zstd chunks, finished and flushed every ``--flush-period`` (0.25 s), so a SIGKILLed
 recorder loses at most about that much; ``--recover`` rewrites the cut file into a finished,
@@ -32,6 +35,9 @@ from pathlib import Path
 from typing import Any
 
 from deploy import mcap_io
+from deploy.foxglove.scene import TOPICS as SCENE_TOPICS
+from deploy.foxglove.scene import Out, SceneBuilder
+from deploy.foxglove.scene import schema as scene_schema
 from protocol import keys
 from protocol.bus import RAW_RING_FRAMES, Bus
 from protocol.cli import (
@@ -51,6 +57,10 @@ from protocol.signing import unix_ns_from_10us
 log = logging.getLogger("recorder")
 
 __all__ = ["Recorder", "main", "package_versions", "STATUS_PERIOD_S"]
+
+DEFAULT_SCENE_EVERY = 5
+"""The scene's period in steps (``--scene-every``): 20 Hz at the usual dt = 0.01 s, a fifth of the cost of
+every step (docs/foxglove.md); Foxglove interpolates the transforms in between."""
 
 STATUS_PERIOD_S = 0.1
 """AGENT_STATUS period: 10 Hz, so that a lockstep world that paces itself on the log's progress
@@ -85,8 +95,10 @@ class Recorder:
     """
 
     def __init__(self, bus: Bus, writer: mcap_io.LogWriter, swarm: str, *, json_view: bool = True,
-                 ring: int = RAW_RING_FRAMES, batch_s: float = 0.002) -> None:
+                 ring: int = RAW_RING_FRAMES, batch_s: float = 0.002, scene: SceneBuilder | None = None) -> None:
         self.bus = bus
+        self.scene = scene  # the Foxglove scene (deploy/foxglove/scene.py): fed every decoded frame
+        self._scene_ch: dict[str, int] = {}
         self.w = writer
         self.swarm = swarm
         self.json_view = json_view
@@ -130,6 +142,10 @@ class Recorder:
         ts = h.timestamp_10us
         pub_ns = recv_ns if ts is None else unix_ns_from_10us(ts)
         self.w.add(per[0], payload, recv_ns, pub_ns, idx)
+        if self.scene is not None:
+            out = self.scene.feed(d.msg, h.sysid, recv_ns)
+            if out:
+                self._write_scene(out)
         if self.json_view:
             obj = mcap_io.message_to_json(d.msg)
             obj["_msg"] = mcap_io.MESSAGE_NAME.get(h.msgid, str(h.msgid))
@@ -138,6 +154,14 @@ class Recorder:
             if view is None:
                 view = per[2] = self.w.view_channel(key, h.msgid if h.msgid in mcap_io.MESSAGE_NAME else None)
             self.w.add_json(view, obj, recv_ns, pub_ns, idx)
+
+    def _write_scene(self, out: list[Out]) -> None:
+        for topic, obj, ns in out:
+            cid = self._scene_ch.get(topic)
+            if cid is None:
+                name = SCENE_TOPICS[topic]
+                cid = self._scene_ch[topic] = self.w.json_channel(topic, name, scene_schema(name), {"kind": "scene"})
+            self.w.add_json(cid, obj, ns, ns)
 
     def _write_rejected(self, key: str, payload: bytes, recv_ns: int, idx: int, raw_cid: int, e: DecodeError) -> None:
         hdr = peek_header(payload)
@@ -211,6 +235,8 @@ class Recorder:
             self.write_sample(s.key, s.payload, s.recv_ns)
         for ev in self.alive_sub.drain():
             self.write_alive(ev.key, ev.alive, ev.sysid, ev.recv_ns)
+        if self.scene is not None:
+            self._write_scene(self.scene.flush())
 
 
 class _StopFlag:
@@ -272,6 +298,11 @@ def build_parser() -> argparse.ArgumentParser:
                         "in one go (default 0.002 s: one wake-up per burst instead of per frame; a frame's "
                         "log time is when the recorder took it, at most about this much after it arrived)")
     p.add_argument("--no-json", action="store_true", help="do not write the decoded JSON view (raw frames only)")
+    p.add_argument("--no-scene", action="store_true",
+                   help="do not write the Foxglove scene (scene/tf, scene/entities, scene/formation: docs/foxglove.md)")
+    p.add_argument("--scene-every", type=int, default=DEFAULT_SCENE_EVERY, metavar="N",
+                   help=f"write the scene (transforms, SceneUpdate, errors) of every N-th step (default "
+                        f"{DEFAULT_SCENE_EVERY}: 20 Hz at dt = 0.01 s; 1: every step)")
     p.add_argument("--duration", type=float, metavar="S", help="stop after this many seconds")
     p.add_argument("--stop-when-world-stops", action="store_true",
                    help="finish the file 1 s after the world reports STOPPED")
@@ -288,6 +319,8 @@ def _run(args: argparse.Namespace) -> int:
         keys.prefix(swarm)
     except ValueError as e:
         die(str(e))
+    if args.scene_every < 1:
+        die(f"--scene-every must be >= 1, got {args.scene_every}")
     if not args.batch_period >= 0:
         die(f"--batch-period must be >= 0 s, got {args.batch_period}")
     local_sc = None
@@ -316,7 +349,8 @@ def _run(args: argparse.Namespace) -> int:
         if local_sc is not None:
             writer.add_metadata("scenario", scenario_metadata(local_sc, f"file:{args.scenario}"))
         with open_bus(args, keys.RECORDER_ID, key) as bus:
-            rec = Recorder(bus, writer, swarm, json_view=not args.no_json, batch_s=args.batch_period)
+            scene = None if args.no_scene else SceneBuilder(local_sc, scene_every=args.scene_every)
+            rec = Recorder(bus, writer, swarm, json_view=not args.no_json, batch_s=args.batch_period, scene=scene)
             world_status = bus.subscribe(keys.status(swarm, keys.WORLD_ID), maxlen=16)
             fetched: list[bytes] = []
             stop_fetch = threading.Event()
@@ -351,6 +385,8 @@ def _run(args: argparse.Namespace) -> int:
                         try:
                             sc = from_msgpack(fetched[0])
                             writer.add_metadata("scenario", scenario_metadata(sc, f"queryable:{keys.scenario(swarm)}"))
+                            if scene is not None:
+                                scene.set_scenario(sc)
                             log.info("scenario %s (seed %d) recorded in the metadata", sc.name, sc.seed)
                         except ScenarioError as e:
                             log.warning("scenario served on the bus is invalid: %s", e)
