@@ -45,11 +45,12 @@ from protocol import keys  # noqa: E402
 SWARM = "benchrec"
 
 
-def one_run(tmp: Path, robots: int, rate: float, seconds: float, json_view: bool) -> dict:
+def one_run(tmp: Path, robots: int, rate: float, seconds: float, json_view: bool,
+            recorder_args: tuple[str, ...] = ()) -> dict:
     procs = Procs(tmp)
     out = tmp / "bench.mcap"
     try:
-        extra = [] if json_view else ["--no-json"]
+        extra = ([] if json_view else ["--no-json"]) + list(recorder_args)
         rec = procs.module("recorder", "deploy.record", "--out", str(out), "--swarm", SWARM, "--log-level", "WARNING",
                            *extra, listen=True)
         sent_file = tmp / "sent.json"
@@ -78,6 +79,7 @@ def one_run(tmp: Path, robots: int, rate: float, seconds: float, json_view: bool
     t_last = max(v[-1] for v in sent["sent_ns"].values())
     win = [(t, c) for t, c in samples if t_first <= t <= t_last]
     cpu_share = (win[-1][1] - win[0][1]) / ((win[-1][0] - win[0][0]) / 1e9) if len(win) >= 2 else float("nan")
+    steps = int(seconds * rate)
     log = load_log(out)
     sent_total = sum(sent["counts"].values())
     logged = sum(log.raw_counts.get(k, 0) for k in sent["counts"])
@@ -97,6 +99,8 @@ def one_run(tmp: Path, robots: int, rate: float, seconds: float, json_view: bool
         "traffic_s": span,
         "frames_per_s": sent_total / span if span > 0 else float("nan"),
         "achieved_steps_per_s": int(seconds * rate) / span if span > 0 else float("nan"),
+        "steps": steps,
+        "recorder_cpu_s": win[-1][1] - win[0][1] if len(win) >= 2 else float("nan"),
         "log_mb": size / 1e6,
         "log_mb_per_s": size / 1e6 / span if span > 0 else float("nan"),
         "complete": log.complete,
