@@ -16,6 +16,9 @@ world's progress, and at the end writes to DIR:
     faults_executed.json  with a fault plan: every event as executed (step, times), and those the
                     run did not reach
 
+``--live [PORT]`` also starts ``python -m deploy.live``: the running swarm served to Foxglove on
+ws://127.0.0.1:PORT (8765 by default; the 'live' extra, foxglove-sdk; docs/foxglove.md).
+
 A fault plan (``--faults FILE``, or the scenario's own ``[[faults]]``; docs/faults.md) kills,
 stops, restarts, clones or misconfigures processes at given simulation times; its link faults
 are applied by the processes themselves. Each event is logged here and published as a
@@ -27,7 +30,7 @@ its verdict (the scenario's ``[expect]``, printed at the end; docs/verdict.md); 
 scenario, fault plan or output paths (checked before anything starts); 130 on Ctrl-C. Ctrl-C stops
 every child and still leaves a readable log; a second Ctrl-C kills them and exits at once. A child
 that dies is named, with its exit code and the last lines of its log; it ends the run unless the
-plan caused it or ``--keep-going`` is given. A dead router or recorder never ends the run: the
+plan caused it or ``--keep-going`` is given. A dead router, recorder or live server never ends the run: the
 robots and the world go on, and a cut log is recovered into bus.mcap (the cut file kept as
 bus.cut.mcap).
 """
@@ -60,6 +63,10 @@ log = logging.getLogger("launch")
 
 __all__ = ["main", "Launcher"]
 
+DEFAULT_LIVE_PORT = 8765  # Foxglove's default WebSocket port (deploy.live.DEFAULT_PORT)
+_SIDE = ("router", "recorder", "live")
+"""Children whose death never ends the run: the robots and the world go on without them."""
+
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m deploy.launch", description=__doc__.split("\n\n")[0],
@@ -89,6 +96,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "scenario's), appended to the scenario's own; docs/faults.md")
     p.add_argument("--keep-going", action="store_true",
                    help="a child that dies unplanned does not end the run: the verdict judges what it did")
+    p.add_argument("--live", type=int, nargs="?", const=DEFAULT_LIVE_PORT, default=None, metavar="PORT",
+                   help=f"also serve the running swarm to Foxglove on ws://127.0.0.1:PORT (default {DEFAULT_LIVE_PORT}): "
+                        "python -m deploy.live, read-only, needs the 'live' extra (foxglove-sdk); docs/foxglove.md")
     p.add_argument("--no-signing", action="store_true", help="unsigned frames (debugging only)")
     p.add_argument("--no-report", action="store_true", help="skip the report, and so the verdict, at the end")
     p.add_argument("--timeout", type=float, metavar="S", help="wall-clock limit for the run (default: generous)")
@@ -154,6 +164,10 @@ class Launcher:
         self.children.append(Child("recorder", [self.py, "-m", "deploy.record", "--out", str(self.out / "bus.mcap"),
                                                 "--swarm", self.sc.bus.swarm] + self._bus_args(mode),
                                    L / "recorder.log", nice=self._recorder_nice(), sysid=keys.RECORDER_ID))
+        if self.args.live is not None:
+            self.children.append(Child("live", [self.py, "-m", "deploy.live", "--port", str(self.args.live),
+                                                "--swarm", self.sc.bus.swarm, "--scenario", str(self.out / "scenario.toml")]
+                                       + self._bus_args(mode), L / "live.log", essential=False))
         self.children.append(Child("world", self._world_argv(), L / "world.log", sysid=keys.WORLD_ID))
         for r in self.sc.robots:
             mod = "agents.leader" if r.role == "leader" else "agents.follower"
@@ -366,11 +380,11 @@ class Launcher:
                 continue
             # A robot exits 0 only once it has seen the world's STOPPED status; anything else
             # ending before the world is a failure.
-            if c.returncode == 0 and c.name not in ("router", "recorder"):
+            if c.returncode == 0 and c.name not in _SIDE:
                 continue
             self._report_death(c, f"exited with code {c.returncode} before the world finished")
             self.unplanned.append(c.name)
-            if c.name in ("router", "recorder"):
+            if c.name in _SIDE:
                 log.error("the run goes on without the %s%s", c.name,
                           " (the log is cut: recovered at the end)" if c.name == "recorder" else "")
                 continue
@@ -381,7 +395,7 @@ class Launcher:
     def _wait_robots(self, world: Child) -> int:
         """The world is done: robots stop on its STOPPED status. Those the plan stopped or
         misconfigured cannot see it: they are stopped here; a world the plan killed sent none."""
-        robots = [c for c in self.children if c.name not in ("router", "recorder", "world") and c.proc is not None]
+        robots = [c for c in self.children if c.name not in (*_SIDE, "world") and c.proc is not None]
         if world.planned_exit:
             # let the robots notice the world is gone and hold (their failsafe, and its log line)
             time.sleep(self.sc.failsafe.world_timeout_s + 0.5)
@@ -543,6 +557,13 @@ def main(argv: list[str] | None = None) -> int:
         sc = sc.with_overrides(duration_s=args.duration, clock=args.clock, seed=args.seed)
     except ScenarioError as e:
         return _die(str(e))
+    if args.live is not None:
+        if not 0 < args.live <= 65535:
+            return _die(f"--live: PORT must be 1..65535, got {args.live}")
+        try:
+            import foxglove  # noqa: F401  (the live server's own process imports it again)
+        except ImportError:
+            return _die("--live: foxglove-sdk is not installed: pip install -e '.[live]' (the 'live' extra)")
     late = [i for i, f in enumerate(sc.faults) if f.at_s >= sc.clock.duration_s]
     if late:
         log.warning("fault plan: entries %s start at or after the run's end (%.2f s): never executed", late,
