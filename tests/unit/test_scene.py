@@ -217,3 +217,26 @@ def test_committed_schemas_are_foxglove_sdks():
     for name in gen_schemas.SCHEMAS:
         assert (gen_schemas.SCHEMA_DIR / f"{name}.json").read_text() == gen_schemas.render(gen_schemas.generate(name))
 
+
+def test_shipped_layout_opens_the_scene_and_plots_rho_errors():
+    from deploy.foxglove import make_layout
+
+    text = make_layout.LAYOUT.read_text()
+    layout = json.loads(text)
+    panels = []
+
+    def walk(node):
+        if node.get("type") == "panel":
+            panels.append(node)
+        for it in node.get("items", []):
+            walk(it["content"])
+
+    walk(layout["content"])
+    three_d = next(p for p in panels if p["panelType"] == "ThreeDee")
+    assert set(three_d["config"]["topics"]) == {TF_TOPIC, ENTITIES_TOPIC}
+    assert three_d["config"]["followTf"] == three_d["config"]["fixedFrame"] == "world"
+    plotted = [s["value"] for p in panels if p["panelType"] == "Plot" for s in p["config"]["paths"]]
+    assert f'"{ERRORS_TOPIC}".rho_err_m.robot2' in plotted
+    assert all(v.startswith(f'"{ERRORS_TOPIC}".') for v in plotted)  # the topics the log has, quoted
+    pytest.importorskip("foxglove")
+    assert text == make_layout.build()  # what foxglove-sdk's layout types make
