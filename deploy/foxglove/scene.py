@@ -240,8 +240,9 @@ class SceneBuilder:
     ``feed(msg, sender, recv_ns)`` takes one decoded message (``sender`` = the frame's sysid) and
     returns the :class:`Out` messages now due; ``flush()`` returns the rest at the end of a run.
     ``scene_every``: emit every N-th step (module docstring). ``scenario`` (optional, also later
-    with :meth:`set_scenario`) gives the landmarks and the
-    desired formation; the graph itself comes from the messages (each follower names its leader).
+    with :meth:`set_scenario`) gives the landmarks and the desired formation; the graph itself
+    comes from the messages (each follower names its leader, so a healed formation is drawn as
+    it is).
     """
 
     def __init__(self, scenario: Any = None, *, lag_steps: int = 2, scene_every: int = 1,
