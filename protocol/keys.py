@@ -15,6 +15,7 @@ key                                    payload             published by (sender)
 ``swarm/<s>/<id>/status``              AGENT_STATUS        robot <id>                launcher, rec.
 ``swarm/<s>/<id>/heartbeat``           HEARTBEAT           every process <id>        everyone
 ``swarm/<s>/252/fault``                FAULT_EVENT         launcher (252)            recorder/report
+``swarm/<s>/253/operator``             OPERATOR_HOLD       GCS bridge (253)          every robot
 ``swarm/<s>/truth/<id>``               TRUE_POSES (**)     world (250)               recorder/report
 ``swarm/<s>/alive/<id>``               liveliness token    process <id>              launcher, world
 ``swarm/<s>/scenario``                 queryable (msgpack) world / launcher          agents at start
@@ -38,9 +39,11 @@ ROOT = "swarm"
 WORLD_ID = 250
 RECORDER_ID = 251
 LAUNCHER_ID = 252
+GCS_ID = 253
+"""The ground-station bridge (deploy/gcs.py): its frames on the bus, and the operator's requests."""
 MIN_ROBOT_ID = 1
 MAX_ROBOT_ID = 249
-"""Robots use system ids 1..249 (the scenario's robot ids); 250-252 are infrastructure."""
+"""Robots use system ids 1..249 (the scenario's robot ids); 250-253 are infrastructure."""
 
 TOPIC_TICK = "tick"
 TOPIC_BEARING = "bearing"
@@ -50,8 +53,9 @@ TOPIC_ESTIMATE = "estimate"
 TOPIC_STATUS = "status"
 TOPIC_HEARTBEAT = "heartbeat"
 TOPIC_FAULT = "fault"
+TOPIC_OPERATOR = "operator"
 TOPICS = (TOPIC_TICK, TOPIC_BEARING, TOPIC_RELOBS, TOPIC_CMD, TOPIC_ESTIMATE, TOPIC_STATUS, TOPIC_HEARTBEAT,
-          TOPIC_FAULT)
+          TOPIC_FAULT, TOPIC_OPERATOR)
 SEG_TRUTH = "truth"
 SEG_ALIVE = "alive"
 SEG_SCENARIO = "scenario"
@@ -77,7 +81,7 @@ def _robot(robot_id: int) -> int:
     return robot_id
 
 
-_ROLE_NAMES = {WORLD_ID: "world", RECORDER_ID: "recorder", LAUNCHER_ID: "launcher"}
+_ROLE_NAMES = {WORLD_ID: "world", RECORDER_ID: "recorder", LAUNCHER_ID: "launcher", GCS_ID: "gcs bridge"}
 
 
 def role_name(sysid: int) -> str:
@@ -140,6 +144,12 @@ def heartbeat(swarm: str, sysid: int) -> str:
 def fault(swarm: str) -> str:
     """The fault plan's events as the launcher executes them: ``swarm/<s>/252/fault``."""
     return topic(swarm, LAUNCHER_ID, TOPIC_FAULT)
+
+
+def operator(swarm: str) -> str:
+    """An operator's hold/resume requests (OPERATOR_HOLD) from the ground-station bridge:
+    ``swarm/<s>/253/operator``; every robot reads it."""
+    return topic(swarm, GCS_ID, TOPIC_OPERATOR)
 
 
 def truth(swarm: str, robot_id: int) -> str:
@@ -211,14 +221,16 @@ def parse(key: str) -> ParsedKey:
 def expected_sender(key: str) -> int | None:
     """System id whose frames are legitimate on ``key`` (None: any sender, e.g. heartbeats of ...).
 
-    tick/bearing/relobs/truth are sent by the world; fault by the launcher; cmd/estimate/
-    status/heartbeat by the system named in the key.
+    tick/bearing/relobs/truth are sent by the world; fault by the launcher; operator by the GCS
+    bridge; cmd/estimate/status/heartbeat by the system named in the key.
     """
     p = parse(key)
     if p.kind in (TOPIC_TICK, TOPIC_BEARING, TOPIC_RELOBS, SEG_TRUTH):
         return WORLD_ID
     if p.kind == TOPIC_FAULT:
         return LAUNCHER_ID
+    if p.kind == TOPIC_OPERATOR:
+        return GCS_ID
     if p.kind in (TOPIC_CMD, TOPIC_ESTIMATE, TOPIC_STATUS, TOPIC_HEARTBEAT):
         return p.sysid
     return None

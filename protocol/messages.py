@@ -55,6 +55,8 @@ class FormationMode(IntEnum):
     FAILSAFE = 2
     WAITING = 3
     STOPPED = 4
+    HOLD = 5
+    """Held by the operator (:class:`OperatorHold`): v = w = 0, the estimator runs, until resumed."""
 
 
 class FaultAction(IntEnum):
@@ -271,6 +273,19 @@ class FaultEvent:
 
 
 @dataclass(frozen=True, slots=True)
+class OperatorHold:
+    """OPERATOR_HOLD (59010): an operator asks robot ``target_system`` (0: every robot) to hold
+    (``hold`` True: v = w = 0, estimator running) or to resume (False). Sent by the ground-station
+    bridge (deploy/gcs.py, system 253) on ``keys.operator(s)``; ``request_id`` numbers its requests.
+    A robot reports :attr:`FormationMode.HOLD` while it holds."""
+
+    MSG_ID: ClassVar[int] = 59010
+    target_system: int
+    hold: bool
+    request_id: int
+
+
+@dataclass(frozen=True, slots=True)
 class Heartbeat:
     """Standard MAVLink HEARTBEAT (0), sent at 1 Hz by every process.
 
@@ -307,6 +322,7 @@ Message = Union[
     TruePose,
     TruePoses,
     FaultEvent,
+    OperatorHold,
     Heartbeat,
 ]
 

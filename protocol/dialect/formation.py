@@ -370,9 +370,11 @@ enums["FORMATION_MODE"][2] = EnumEntry("FORMATION_MODE_FAILSAFE", """Data lost b
 FORMATION_MODE_WAITING = 3
 enums["FORMATION_MODE"][3] = EnumEntry("FORMATION_MODE_WAITING", """Started, waiting for the scenario, the world or the leader.""")
 FORMATION_MODE_STOPPED = 4
-enums["FORMATION_MODE"][4] = EnumEntry("FORMATION_MODE_STOPPED", """Stopped (end of run or operator request).""")
-FORMATION_MODE_ENUM_END = 5
-enums["FORMATION_MODE"][5] = EnumEntry("FORMATION_MODE_ENUM_END", """""")
+enums["FORMATION_MODE"][4] = EnumEntry("FORMATION_MODE_STOPPED", """Stopped (end of run).""")
+FORMATION_MODE_HOLD = 5
+enums["FORMATION_MODE"][5] = EnumEntry("FORMATION_MODE_HOLD", """Held by the operator (OPERATOR_HOLD): commanding zero velocity, estimator running, until resumed.""")
+FORMATION_MODE_ENUM_END = 6
+enums["FORMATION_MODE"][6] = EnumEntry("FORMATION_MODE_ENUM_END", """""")
 
 # FAULT_ACTION
 enums["FAULT_ACTION"] = Enum()
@@ -6398,6 +6400,7 @@ MAVLINK_MSG_ID_AGENT_STATUS = 59006
 MAVLINK_MSG_ID_TRUE_POSE = 59007
 MAVLINK_MSG_ID_TRUE_POSES = 59008
 MAVLINK_MSG_ID_FAULT_EVENT = 59009
+MAVLINK_MSG_ID_OPERATOR_HOLD = 59010
 MAVLINK_MSG_ID_SYS_STATUS = 1
 MAVLINK_MSG_ID_SYSTEM_TIME = 2
 MAVLINK_MSG_ID_PING = 4
@@ -7054,6 +7057,50 @@ class MAVLink_fault_event_message(MAVLink_message):
 # Define name on the class for backwards compatibility (it is now msgname).
 # Done with setattr to hide the class variable from mypy.
 setattr(MAVLink_fault_event_message, "name", mavlink_msg_deprecated_name_property())
+
+
+class MAVLink_operator_hold_message(MAVLink_message):
+    """
+    An operator's request (a ground station, through the bridge
+    deploy/gcs.py) that a robot, or every robot, hold (v = w = 0,
+    estimator running) or resume. Sent by the bridge (system 253) on
+    swarm/<s>/253/operator; a robot reports FORMATION_MODE_HOLD in
+    AGENT_STATUS and HEARTBEAT while it holds.
+    """
+
+    id = MAVLINK_MSG_ID_OPERATOR_HOLD
+    msgname = "OPERATOR_HOLD"
+    fieldnames = ["target_system", "hold", "request_id"]
+    ordered_fieldnames = ["request_id", "target_system", "hold"]
+    fieldtypes = ["uint8_t", "uint8_t", "uint32_t"]
+    fielddisplays_by_name: Dict[str, str] = {}
+    fieldenums_by_name: Dict[str, str] = {}
+    fieldunits_by_name: Dict[str, str] = {}
+    native_format = bytearray(b"<IBB")
+    orders = [1, 2, 0]
+    lengths = [1, 1, 1]
+    array_lengths = [0, 0, 0]
+    crc_extra = 213
+    unpacker = struct.Struct("<IBB")
+    instance_field = None
+    instance_offset = -1
+
+    def __init__(self, target_system: int, hold: int, request_id: int):
+        MAVLink_message.__init__(self, MAVLink_operator_hold_message.id, MAVLink_operator_hold_message.msgname)
+        self._fieldnames = MAVLink_operator_hold_message.fieldnames
+        self._instance_field = MAVLink_operator_hold_message.instance_field
+        self._instance_offset = MAVLink_operator_hold_message.instance_offset
+        self.target_system = target_system
+        self.hold = hold
+        self.request_id = request_id
+
+    def pack(self, mav: "MAVLink", force_mavlink1: bool = False) -> bytes:
+        return self._pack(mav, self.crc_extra, self.unpacker.pack(self.request_id, self.target_system, self.hold), force_mavlink1=force_mavlink1)
+
+
+# Define name on the class for backwards compatibility (it is now msgname).
+# Done with setattr to hide the class variable from mypy.
+setattr(MAVLink_operator_hold_message, "name", mavlink_msg_deprecated_name_property())
 
 
 class MAVLink_sys_status_message(MAVLink_message):
@@ -17139,6 +17186,7 @@ mavlink_map: Dict[int, Type[MAVLink_message]] = {
     MAVLINK_MSG_ID_TRUE_POSE: MAVLink_true_pose_message,
     MAVLINK_MSG_ID_TRUE_POSES: MAVLink_true_poses_message,
     MAVLINK_MSG_ID_FAULT_EVENT: MAVLink_fault_event_message,
+    MAVLINK_MSG_ID_OPERATOR_HOLD: MAVLink_operator_hold_message,
     MAVLINK_MSG_ID_SYS_STATUS: MAVLink_sys_status_message,
     MAVLINK_MSG_ID_SYSTEM_TIME: MAVLink_system_time_message,
     MAVLINK_MSG_ID_PING: MAVLink_ping_message,
@@ -18060,6 +18108,36 @@ class MAVLink(object):
 
         """
         self.send(self.fault_event_encode(step, sim_time_s, at_s, fault_index, action, phase, target_kind, target_system), force_mavlink1=force_mavlink1)
+
+    def operator_hold_encode(self, target_system: int, hold: int, request_id: int) -> MAVLink_operator_hold_message:
+        """
+        An operator's request (a ground station, through the bridge
+        deploy/gcs.py) that a robot, or every robot, hold (v = w = 0,
+        estimator running) or resume. Sent by the bridge (system 253)
+        on swarm/<s>/253/operator; a robot reports FORMATION_MODE_HOLD
+        in AGENT_STATUS and HEARTBEAT while it holds.
+
+        target_system             : System id of the robot to hold or resume; 0 for every robot. (type:uint8_t)
+        hold                      : 1: hold; 0: resume. (type:uint8_t)
+        request_id                : The sender's number for this request (robots log it). (type:uint32_t)
+
+        """
+        return MAVLink_operator_hold_message(target_system, hold, request_id)
+
+    def operator_hold_send(self, target_system: int, hold: int, request_id: int, force_mavlink1: bool = False) -> None:
+        """
+        An operator's request (a ground station, through the bridge
+        deploy/gcs.py) that a robot, or every robot, hold (v = w = 0,
+        estimator running) or resume. Sent by the bridge (system 253)
+        on swarm/<s>/253/operator; a robot reports FORMATION_MODE_HOLD
+        in AGENT_STATUS and HEARTBEAT while it holds.
+
+        target_system             : System id of the robot to hold or resume; 0 for every robot. (type:uint8_t)
+        hold                      : 1: hold; 0: resume. (type:uint8_t)
+        request_id                : The sender's number for this request (robots log it). (type:uint32_t)
+
+        """
+        self.send(self.operator_hold_encode(target_system, hold, request_id), force_mavlink1=force_mavlink1)
 
     def sys_status_encode(self, onboard_control_sensors_present: int, onboard_control_sensors_enabled: int, onboard_control_sensors_health: int, load: int, voltage_battery: int, current_battery: int, battery_remaining: int, drop_rate_comm: int, errors_comm: int, errors_count1: int, errors_count2: int, errors_count3: int, errors_count4: int, onboard_control_sensors_present_extended: int = 0, onboard_control_sensors_enabled_extended: int = 0, onboard_control_sensors_health_extended: int = 0) -> MAVLink_sys_status_message:
         """

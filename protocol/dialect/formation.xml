@@ -26,7 +26,10 @@
         <description>Started, waiting for the scenario, the world or the leader.</description>
       </entry>
       <entry value="4" name="FORMATION_MODE_STOPPED">
-        <description>Stopped (end of run or operator request).</description>
+        <description>Stopped (end of run).</description>
+      </entry>
+      <entry value="5" name="FORMATION_MODE_HOLD">
+        <description>Held by the operator (OPERATOR_HOLD): commanding zero velocity, estimator running, until resumed.</description>
       </entry>
     </enum>
     <enum name="FAULT_ACTION">
@@ -148,6 +151,12 @@
       <field type="uint8_t" name="phase" enum="FAULT_PHASE">Start or end.</field>
       <field type="uint8_t" name="target_kind" enum="FAULT_TARGET">The kind of process it acts on.</field>
       <field type="uint8_t" name="target_system">System id of the robot it acts on; 0 for any other target.</field>
+    </message>
+    <message id="59010" name="OPERATOR_HOLD">
+      <description>An operator's request (a ground station, through the bridge deploy/gcs.py) that a robot, or every robot, hold (v = w = 0, estimator running) or resume. Sent by the bridge (system 253) on swarm/&lt;s&gt;/253/operator; a robot reports FORMATION_MODE_HOLD in AGENT_STATUS and HEARTBEAT while it holds.</description>
+      <field type="uint8_t" name="target_system">System id of the robot to hold or resume; 0 for every robot.</field>
+      <field type="uint8_t" name="hold">1: hold; 0: resume.</field>
+      <field type="uint32_t" name="request_id">The sender's number for this request (robots log it).</field>
     </message>
   </messages>
 </mavlink>

@@ -46,7 +46,7 @@ def random_message(rng: np.random.Generator, cls: type | None = None) -> m.Messa
     if cls is m.RelativeStateEstimate:
         return m.RelativeStateEstimate(_u32(rng), _u8(rng), _f(rng), _f(rng, 3), _f(rng, 3), _cov(rng))
     if cls is m.AgentStatus:
-        return m.AgentStatus(m.FormationMode(int(rng.integers(0, 5))), _u32(rng), _u32(rng), _u32(rng), _u32(rng), _u32(rng), _u32(rng))
+        return m.AgentStatus(m.FormationMode(int(rng.integers(0, len(m.FormationMode)))), _u32(rng), _u32(rng), _u32(rng), _u32(rng), _u32(rng), _u32(rng))
     if cls is m.TruePose:
         return m.TruePose(_u32(rng), _u8(rng), _f(rng), _f(rng), _f(rng, 3))
     if cls is m.TruePoses:
@@ -55,6 +55,8 @@ def random_message(rng: np.random.Generator, cls: type | None = None) -> m.Messa
     if cls is m.FaultEvent:
         return m.FaultEvent(_u32(rng), abs(_f(rng, 1e3)), abs(_f(rng, 1e3)), int(rng.integers(0, 2**16)),
                             int(rng.integers(0, 12)), int(rng.integers(0, 2)), int(rng.integers(0, 5)), _u8(rng))
+    if cls is m.OperatorHold:
+        return m.OperatorHold(_u8(rng), bool(rng.integers(0, 2)), _u32(rng))
     if cls is m.Heartbeat:
         return m.Heartbeat(_u8(rng), _u8(rng), _u8(rng), _u32(rng), _u8(rng), _u8(rng))
     raise TypeError(cls)

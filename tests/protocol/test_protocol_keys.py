@@ -85,6 +85,8 @@ def test_parse_roundtrip_and_expected_sender() -> None:
     assert keys.expected_sender(keys.heartbeat(SWARM, 251)) == 251
     assert keys.fault(SWARM) == f"swarm/{SWARM}/252/fault"
     assert keys.expected_sender(keys.fault(SWARM)) == keys.LAUNCHER_ID
+    assert keys.operator(SWARM) == f"swarm/{SWARM}/253/operator"
+    assert keys.expected_sender(keys.operator(SWARM)) == keys.GCS_ID
     with pytest.raises(ValueError):
         keys.parse("swarm/x/3/unknown")
     with pytest.raises(ValueError):
@@ -104,8 +106,8 @@ def test_bad_robot_ids_rejected(bad) -> None:
 
 
 def test_infrastructure_ids_distinct_from_robots() -> None:
-    infra = {keys.WORLD_ID, keys.RECORDER_ID, keys.LAUNCHER_ID}
-    assert len(infra) == 3
+    infra = {keys.WORLD_ID, keys.RECORDER_ID, keys.LAUNCHER_ID, keys.GCS_ID}
+    assert len(infra) == 4
     assert all(i > keys.MAX_ROBOT_ID for i in infra)
 
 
