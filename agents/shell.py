@@ -41,7 +41,7 @@ from protocol.cli import (
     setup_logging,
     signing_key,
 )
-from protocol.messages import AgentStatus, FormationMode, Heartbeat, UnicycleCommand
+from protocol.messages import AgentStatus, FormationMode, Heartbeat, OperatorHold, UnicycleCommand
 from protocol.scenario import Scenario
 
 __all__ = ["RobotNode", "agent_main", "agent_parser", "run_agent", "upper6", "role_problem"]
@@ -104,6 +104,9 @@ class RobotNode:
         s = sc.bus.swarm
         self.swarm = s
         self.world_status = bus.subscribe(keys.status(s, keys.WORLD_ID), maxlen=16, types=(AgentStatus,))
+        # an operator's hold/resume (OPERATOR_HOLD from the ground-station bridge, docs/gcs.md)
+        self.operator_in = bus.subscribe(keys.operator(s), maxlen=32, types=(OperatorHold,))
+        self.operator_hold = False  # held by the operator: v = w = 0 until resumed (mode HOLD)
         self.alive_sub = bus.watch_alive(keys.all_alive(s))
         self.pub_cmd = bus.publisher(keys.cmd(s, robot_id))
         # only when someone listens (a recorder, a viewer): in a run without one an estimate costs
@@ -190,6 +193,18 @@ class RobotNode:
                     self.world_gone_since = time.monotonic()
                     self.mode = FormationMode.FAILSAFE
 
+    def _poll_operator(self) -> None:
+        """Apply the operator's requests addressed to this robot (or to every robot: 0)."""
+        if not self.operator_in.ready():
+            return
+        for rx in self.operator_in.drain():
+            req = rx.msg
+            if req.target_system not in (0, self.id) or bool(req.hold) == self.operator_hold:
+                continue
+            self.operator_hold = bool(req.hold)
+            self.log.warning("operator: %s (request %d%s) after step %d", "HOLD" if req.hold else "resume",
+                             req.request_id, ", every robot" if req.target_system == 0 else "", self.last_step)
+
     def _world_stopped(self) -> bool:
         if not self.world_status.ready():  # once a second
             return False
@@ -251,6 +266,7 @@ class RobotNode:
         while not self._stop:
             k = next_step(0.05)
             self._poll_alive()
+            self._poll_operator()
             if self._world_stopped():
                 self.mode = FormationMode.STOPPED
                 self.pub_status.put(self.status())
@@ -275,7 +291,8 @@ class RobotNode:
             self.last_sensing = now
             if self.fault_clock is not None:
                 self.fault_clock.see(k * self.sc.clock.dt_s)
-            self.mode = FormationMode.OK  # a node's step sets FAILSAFE while a failsafe holds it
+            # a node's step sets FAILSAFE while a failsafe holds it (it outranks the operator's HOLD)
+            self.mode = FormationMode.HOLD if self.operator_hold else FormationMode.OK
             step(k, self.last_step)
             self.last_step = k
             # 1 Hz, and at once when the mode changes (a failsafe is seen in the log when it acts)

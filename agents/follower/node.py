@@ -244,10 +244,11 @@ class FollowerNode(RobotNode):
         # the leader's command of k - 1 (held: the newest; lost: stopped, as the world stops it)
         u1 = (0.0, 0.0) if k == 0 or self.orphan else self.lead.get(k - 1, self.newest_lead_cmd)
         o = self.obs.get(k)
+        hold = self.orphan or self.operator_hold  # the operator's hold: (0, 0), the leader's u1 as heard
         if o is None:
-            out = self.core.step(k, float("nan"), float("nan"), False, u1, hold=self.orphan, gap_leader_cmds=gap_u1)
+            out = self.core.step(k, float("nan"), float("nan"), False, u1, hold=hold, gap_leader_cmds=gap_u1)
         else:
-            out = self.core.step(k, o.phi_rad, o.alpha_rad, bool(o.valid), u1, hold=self.orphan,
+            out = self.core.step(k, o.phi_rad, o.alpha_rad, bool(o.valid), u1, hold=hold,
                                  gap_leader_cmds=gap_u1)
         for old in [j for j in self.obs if j <= k]:
             del self.obs[old]

@@ -88,11 +88,14 @@ class LeaderNode(RobotNode):
         for old in [j for j in self.pending if j <= k]:
             del self.pending[old]
         self.complete[:] = [j for j in self.complete if j > k]
-        planned = core.planned_command(k)  # profile mode: known before the filter runs
+        held = self.operator_hold  # the operator's hold: v = w = 0, the filter predicts with that
+        planned = (0.0, 0.0) if held else core.planned_command(k)  # profile mode: known before the filter runs
         if planned is not None:
             self.pub_cmd.put(UnicycleCommand(k, rid, planned[0], planned[1]))
         out = core.step(k, readings)
-        if planned is None:
+        if held:
+            core.hold()
+        elif planned is None:
             v, w = out.command
             self.pub_cmd.put(UnicycleCommand(k, rid, float(v), float(w)))
         if self.pub_est.wanted():  # else not even the message is built

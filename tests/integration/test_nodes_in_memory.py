@@ -17,7 +17,7 @@ from deploy.sim import run_in_process
 from protocol import keys
 from protocol.bus import Bus
 from protocol.mavlink import Codec
-from protocol.messages import TruePoses, UnicycleCommand
+from protocol.messages import OperatorHold, TruePoses, UnicycleCommand
 from protocol.scenario import load
 from protocol.transport import MemoryHub
 from world.node import WorldNode
@@ -25,9 +25,10 @@ from world.node import WorldNode
 KEY = bytes(range(32))
 
 
-def _run_on_hub(sc, kill: tuple[int, int] | None = None):
+def _run_on_hub(sc, kill: tuple[int, int] | None = None, operator: list[tuple[int, int, bool]] | None = None):
     """Run ``sc`` on one hub; ``kill = (robot_id, step)``: that robot dies as by SIGKILL (its node
-    stops, its session closes and its token vanishes) once the world's truth reaches ``step``."""
+    stops, its session closes and its token vanishes) once the world's truth reaches ``step``.
+    ``operator``: (step, target_system, hold) requests sent as the GCS bridge would, at those ticks."""
     hub = MemoryHub()
     tap = Bus(Codec(keys.LAUNCHER_ID, 9, KEY), hub.session())
     s = sc.bus.swarm
@@ -65,6 +66,21 @@ def _run_on_hub(sc, kill: tuple[int, int] | None = None):
             nodes[victim].bus.close()
 
         threads.append(threading.Thread(target=killer, daemon=True))
+    if operator:
+        gcs = Bus(Codec(keys.GCS_ID, 1, KEY), hub.session())
+        buses.append(gcs)
+        ticks = gcs.subscribe(keys.tick(s), maxlen=1_000_000)
+        pub_op = gcs.publisher(keys.operator(s))
+
+        def operate() -> None:
+            for i, (at, target, hold) in enumerate(operator):
+                while True:
+                    rx = ticks.get(timeout=30.0)
+                    if rx is None or rx.msg.step >= at:
+                        break
+                pub_op.put(OperatorHold(target, hold, i))
+
+        threads.append(threading.Thread(target=operate, daemon=True))
     threads.append(threading.Thread(target=run, args=("world", world.run), daemon=True))
     for t in threads:
         t.start()
@@ -134,4 +150,27 @@ def test_a_dead_leader_orphans_its_follower_who_holds_or_heals(policy: str) -> N
         assert err[k5:].max() < 0.05, f"robot 3 not within 5 cm of robot 2's place 5 s after: {err[k5:].max():.3f} m"
     # nobody ran into anybody (the dead robot 2 stands where it stopped)
     for a, b in ((1, 3), (2, 3), (3, 4), (2, 4)):
+        assert _rho(poses, ids, a, b).min() >= sc.control.rho_min_m, (a, b)
+
+
+def test_the_operator_holds_a_robot_then_every_robot_and_they_resume() -> None:
+    """OPERATOR_HOLD (what deploy.gcs sends for a ground station's SET_MODE HOLD): robot 3 holds
+    (v = w = 0) within a few steps of the request and drives again once resumed; then target 0
+    holds every robot, and they all resume."""
+    sc = load("paper_2lm")
+    sc = sc.replace(clock=dataclasses.replace(sc.clock, duration_s=5.0, mode="lockstep"))
+    plan = [(150, 3, True), (250, 3, False), (350, 0, True), (420, 0, False)]
+    results, alive, poses, commands, world, nodes = _run_on_hub(sc, operator=plan)
+    assert not alive and all(v == 0 for v in results.values()), results
+    ids = tuple(sorted(r.id for r in sc.robots))
+    zero = np.all(commands == 0.0, axis=2)  # (steps, robots)
+    r3 = zero[:, ids.index(3)]
+    lag = 10  # a request is applied at the robot's next step; the world may be a few steps on
+    assert r3[150 + lag:250].all(), "robot 3 moved while held"
+    assert not r3[250 + lag:350].any(), "robot 3 did not resume"
+    assert not zero[250 + lag:350, ids.index(2)].any(), "robot 2 was held with robot 3"
+    assert zero[350 + lag:420].all(), "some robot moved while the swarm was held"
+    assert not zero[420 + lag:].any(axis=1).any(), "some robot did not resume"
+    assert not nodes[3].operator_hold and world.missed == 0
+    for a, b in ((1, 2), (2, 3), (3, 4)):
         assert _rho(poses, ids, a, b).min() >= sc.control.rho_min_m, (a, b)
