@@ -318,6 +318,7 @@ class RobotView:
     status: Any = None  # its newest AGENT_STATUS
     cmd: tuple[int, float, float] | None = None  # (step, v, w): its newest command
     announced: bool = False
+    gone_at: float | None = None  # when its token vanished (its STATUSTEXT waits for a last status)
 
 
 _MODE_TEXT = {
@@ -340,9 +341,11 @@ class SwarmView:
     ever shown (the world, recorder, launcher and bridge never are). ``silence_s``: a robot whose
     token is up but that has sent nothing for this long is no longer shown (a hung process)."""
 
-    def __init__(self, robots: list[tuple[int, bool, int | None]], silence_s: float = 3.0) -> None:
+    def __init__(self, robots: list[tuple[int, bool, int | None]], silence_s: float = 3.0,
+                 gone_grace_s: float = 0.5) -> None:
         self.robots = {rid: RobotView(rid, lead, lid) for rid, lead, lid in robots}
         self.silence_s = silence_s
+        self.gone_grace_s = gone_grace_s
 
     def heard(self, sysid: int, now: float) -> None:
         r = self.robots.get(sysid)
@@ -376,16 +379,26 @@ class SwarmView:
         return [Text(r.rid, MAV_SEVERITY_INFO, f"robot {r.rid} ({what}) on the bus")]
 
     def set_alive(self, sysid: int, alive: bool, now: float) -> list[Text]:
-        """The robot's liveliness token appeared or vanished."""
+        """The robot's liveliness token appeared or vanished. A vanished one is named by :meth:`due`
+        ``gone_grace_s`` later: its last AGENT_STATUS (STOPPED at the end of a run) may come after."""
         r = self.robots.get(sysid)
         if r is None or alive == r.alive:
             return []
         r.alive = alive
-        if alive:
-            return []
-        if r.mode == FormationMode.STOPPED:
-            return [Text(sysid, MAV_SEVERITY_INFO, f"robot {sysid} exited")]
-        return [Text(sysid, MAV_SEVERITY_CRITICAL, f"robot {sysid} LOST: its process is gone")]
+        r.gone_at = None if alive else now
+        return []
+
+    def due(self, now: float) -> list[Text]:
+        """STATUSTEXT of robots gone ``gone_grace_s`` ago: exited after the run, or LOST."""
+        out = []
+        for r in self.robots.values():
+            if r.gone_at is not None and now - r.gone_at >= self.gone_grace_s:
+                r.gone_at = None
+                if r.mode == FormationMode.STOPPED:
+                    out.append(Text(r.rid, MAV_SEVERITY_INFO, f"robot {r.rid} exited"))
+                else:
+                    out.append(Text(r.rid, MAV_SEVERITY_CRITICAL, f"robot {r.rid} LOST: its process is gone"))
+        return out
 
     def fault(self, action: int, phase: int, target_kind: int, target_system: int, index: int,
               now: float) -> list[Text]:

@@ -175,9 +175,14 @@ def test_swarm_view_shows_robots_only_and_names_changes() -> None:
     assert t == [g.Text(3, g.MAV_SEVERITY_CRITICAL, "robot 3 FAILSAFE: holding (v = w = 0)")]
     assert v.set_mode(3, FormationMode.FAILSAFE, 1.1) == []  # no repeat
     assert v.shown(3.5) == [3]  # the others have been silent for more than 3 s
-    lost = v.set_alive(3, False, 3.6)
-    assert lost[0].severity == g.MAV_SEVERITY_CRITICAL and "LOST" in lost[0].text
-    assert 3 not in v.shown(3.6)
+    assert v.set_alive(3, False, 3.6) == [] and 3 not in v.shown(3.6)
+    assert v.due(3.7) == []  # its last status may still come
+    lost = v.due(4.2)
+    assert lost == [g.Text(3, g.MAV_SEVERITY_CRITICAL, "robot 3 LOST: its process is gone")] and v.due(5.0) == []
+    v.set_mode(2, FormationMode.STOPPED, 5.0)
+    v.set_alive(2, False, 5.0)
+    v.set_mode(2, FormationMode.STOPPED, 5.1)
+    assert v.due(5.6) == [g.Text(2, g.MAV_SEVERITY_INFO, "robot 2 exited")]
     assert all(len(x.text) <= 50 for x in t + lost)  # STATUSTEXT.text is 50 characters
     f = v.fault(0, 0, 0, 2, 0, 1.0)
     assert f == [g.Text(2, g.MAV_SEVERITY_WARNING, "FAULT 0: kill robot 2 start")]
