@@ -11,7 +11,8 @@ world's progress, and at the end writes to DIR:
     metrics.json    the run's figures (same keys as the in-process reproduction, plus bus figures)
     *.png           the report's figures
     logs/*.log      each process's log
-    swarm.key       the run's MAVLink signing key (generated)
+    swarm.key       the run's MAVLink signing key (generated, or derived from --passphrase; with
+                    --key-file or the scenario's bus.key_file that file is used and none is written)
 
     faults_executed.json  with a fault plan: every event as executed (step, times), and those the
                     run did not reach
@@ -54,7 +55,7 @@ from protocol.transport.zenoh_transport import free_tcp_endpoint, make_config
 from protocol.mavlink import Codec
 from protocol.messages import AgentStatus, Heartbeat, Tick
 from protocol.scenario import Scenario, ScenarioError, load, load_fault_plan, to_dict, to_toml
-from protocol.signing import generate_key, load_key, save_key
+from protocol.signing import generate_key, key_from_passphrase, load_key, save_key
 
 log = logging.getLogger("launch")
 
@@ -90,6 +91,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--keep-going", action="store_true",
                    help="a child that dies unplanned does not end the run: the verdict judges what it did")
     p.add_argument("--no-signing", action="store_true", help="unsigned frames (debugging only)")
+    p.add_argument("--key-file", metavar="FILE",
+                   help="sign with this swarm key (32 raw bytes or 64 hex digits) instead of a new random one: "
+                        "processes started by hand with the same file can join the run")
+    p.add_argument("--passphrase", metavar="TEXT",
+                   help="sign with sha256(TEXT) as key, as MAVProxy's and QGroundControl's signing setup derive it "
+                        "(written to DIR/swarm.key)")
     p.add_argument("--no-report", action="store_true", help="skip the report, and so the verdict, at the end")
     p.add_argument("--timeout", type=float, metavar="S", help="wall-clock limit for the run (default: generous)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -103,9 +110,64 @@ def _die(msg: str, code: int = 2) -> int:
     return code
 
 
+class KeyPolicy:
+    """How this run signs: ``kind`` random (a new key in DIR/swarm.key), file (``path``, the user's),
+    passphrase (``key`` = sha256, written to DIR/swarm.key) or unsigned; ``why`` says where it came from."""
+
+    def __init__(self, kind: str, why: str, path: Path | None = None, key: bytes | None = None) -> None:
+        self.kind, self.why, self.path, self.key = kind, why, path, key
+
+
+def key_policy(args: argparse.Namespace, sc: Scenario) -> KeyPolicy | str:
+    """The run's signing from the command line and the scenario's [bus] table, or a one-line reason
+    why they contradict each other (nothing is ignored: a scenario's bus.signing = false makes an
+    unsigned run, its bus.key_file the run's key)."""
+    cli = [n for n, v in (("--no-signing", args.no_signing), ("--key-file", args.key_file),
+                          ("--passphrase", args.passphrase)) if v]
+    if len(cli) > 1:
+        return f"{' and '.join(cli)} contradict each other: give one"
+    name = sc.name
+    if not sc.bus.signing:
+        if args.key_file or args.passphrase:
+            return (f"scenario {name!r} has bus.signing = false but {cli[0]} asks for a signed run: "
+                    "drop one of them")
+        if sc.bus.key_file:
+            return f"scenario {name!r} has bus.signing = false and a bus.key_file: drop one of them"
+        return KeyPolicy("unsigned", f"scenario {name!r} has bus.signing = false")
+    if args.no_signing:
+        if sc.bus.key_file:
+            return f"--no-signing, but scenario {name!r} names bus.key_file = {sc.bus.key_file!r}: drop one of them"
+        return KeyPolicy("unsigned", "--no-signing")
+    path, why = None, ""
+    if args.key_file:
+        path, why = Path(args.key_file), "--key-file"
+        if sc.bus.key_file and Path(sc.bus.key_file).resolve() != path.resolve():
+            return (f"--key-file {args.key_file} and scenario {name!r}'s bus.key_file = {sc.bus.key_file!r} "
+                    "are different files: drop one of them")
+    elif sc.bus.key_file:
+        if args.passphrase:
+            return f"--passphrase, but scenario {name!r} names bus.key_file = {sc.bus.key_file!r}: drop one of them"
+        path, why = Path(sc.bus.key_file), f"scenario {name!r}'s bus.key_file (relative to the current directory)"
+    if path is not None:
+        try:
+            key = load_key(path)
+        except FileNotFoundError:
+            return f"signing key file not found: {path} ({why})"
+        except (ValueError, OSError) as e:
+            return f"bad signing key file {path} ({why}): {e}"
+        return KeyPolicy("file", why, path.resolve(), key)
+    if args.passphrase is not None:
+        if not args.passphrase:
+            return "--passphrase: an empty passphrase is no secret"
+        return KeyPolicy("passphrase", "--passphrase", key=key_from_passphrase(args.passphrase))
+    return KeyPolicy("random", "a new random key")
+
+
 class Launcher:
-    def __init__(self, args: argparse.Namespace, sc: Scenario, out: Path) -> None:
+    def __init__(self, args: argparse.Namespace, sc: Scenario, out: Path, keys_: KeyPolicy | None = None) -> None:
         self.args = args
+        self.keys = keys_ or KeyPolicy("unsigned" if args.no_signing else "random", "")
+        self.unsigned = self.keys.kind == "unsigned"
         self.sc = sc
         self.out = out
         self.logs = out / "logs"
@@ -116,7 +178,7 @@ class Launcher:
         self.children: list[Child] = []
         self.py = sys.executable
         self.endpoint = free_tcp_endpoint()
-        self.key_path = out / "swarm.key"
+        self.key_path = self.keys.path if self.keys.kind == "file" else out / "swarm.key"
         self.wrong_key_path = out / "wrong.key"  # a misconfigure fault's key: not the swarm's
         self.max_rss: dict[str, int] = {}
         self.faults: FaultRunner | None = None
@@ -130,7 +192,7 @@ class Launcher:
         a = ["--connect", self.endpoint, "--mode", mode, "--exit-with-parent", "--log-level", self.args.log_level]
         if mode == "peer":
             a += ["--listen", "tcp/127.0.0.1:0"]
-        a += ["--no-signing"] if self.args.no_signing else ["--key-file", str(self.key_path)]
+        a += ["--no-signing"] if self.unsigned else ["--key-file", str(self.key_path)]
         return a
 
     def _world_argv(self) -> list[str]:
@@ -227,9 +289,13 @@ class Launcher:
 
     # ---- run ---------------------------------------------------------------------------------
     def run(self) -> int:
-        if not self.args.no_signing:
+        if self.keys.kind in ("random", "passphrase"):
             self.key_path.unlink(missing_ok=True)  # a new run into the same --out gets a new key
-            save_key(self.key_path, generate_key())
+            save_key(self.key_path, generate_key() if self.keys.kind == "random" else self.keys.key)
+        if self.unsigned:
+            log.warning("signing OFF (%s): frames are not authenticated", self.keys.why)
+        elif self.keys.kind != "random":
+            log.info("signing with the key of %s", self.keys.why)
         self.plan()
         (self.out / "scenario.json").write_text(json.dumps(to_dict(self.sc), indent=1))
         (self.out / "scenario.toml").write_text(to_toml(self.sc))
@@ -286,7 +352,7 @@ class Launcher:
 
             bar = tqdm(total=n, unit="step", desc=f"{sc.name} ({sc.clock.mode})", file=sys.stderr,
                        dynamic_ncols=True, mininterval=0.2)
-        key = None if self.args.no_signing else load_key(self.key_path)
+        key = None if self.unsigned else load_key(self.key_path)
         codec = Codec(keys.LAUNCHER_ID, 1, key)
         if sc.faults and self.args.zenoh_mode == "peer":
             # With a plan, a peer that links to the world and the recorder directly: the plan goes
@@ -552,7 +618,10 @@ def main(argv: list[str] | None = None) -> int:
     if problem:
         return _die(problem)
     out = out.resolve()
-    launcher = Launcher(args, sc, out)
+    policy = key_policy(args, sc)
+    if isinstance(policy, str):
+        return _die(policy)
+    launcher = Launcher(args, sc, out, policy)
     _CURRENT[0] = launcher
     try:
         rc = launcher.run()
