@@ -28,9 +28,13 @@ its verdict (the scenario's ``[expect]``, printed at the end; docs/verdict.md); 
 scenario, fault plan or output paths (checked before anything starts); 130 on Ctrl-C. Ctrl-C stops
 every child and still leaves a readable log; a second Ctrl-C kills them and exits at once. A child
 that dies is named, with its exit code and the last lines of its log; it ends the run unless the
-plan caused it or ``--keep-going`` is given. A dead router or recorder never ends the run: the
-robots and the world go on, and a cut log is recovered into bus.mcap (the cut file kept as
-bus.cut.mcap).
+plan caused it or ``--keep-going`` is given. A dead router, recorder or ground-station bridge
+never ends the run: the robots and the world go on, and a cut log is recovered into bus.mcap (the
+cut file kept as bus.cut.mcap).
+
+``--gcs ENDPOINT`` starts the ground-station bridge (``python -m deploy.gcs``) as one more child:
+MAVProxy or QGroundControl on ENDPOINT (e.g. udpout:127.0.0.1:14550) see every robot as a vehicle
+and can hold or resume it (docs/gcs.md).
 """
 
 from __future__ import annotations
@@ -97,6 +101,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--passphrase", metavar="TEXT",
                    help="sign with sha256(TEXT) as key, as MAVProxy's and QGroundControl's signing setup derive it "
                         "(written to DIR/swarm.key)")
+    p.add_argument("--gcs", metavar="ENDPOINT",
+                   help="also start the ground-station bridge (python -m deploy.gcs) on ENDPOINT, e.g. "
+                        "udpout:127.0.0.1:14550 (MAVProxy or QGroundControl listening there see every robot as "
+                        "a vehicle; docs/gcs.md)")
+    p.add_argument("--gcs-origin", metavar="LAT,LON[,ALT]",
+                   help="the bridge's map origin of the world frame (python -m deploy.gcs --origin)")
     p.add_argument("--no-report", action="store_true", help="skip the report, and so the verdict, at the end")
     p.add_argument("--timeout", type=float, metavar="S", help="wall-clock limit for the run (default: generous)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -217,6 +227,11 @@ class Launcher:
                                                 "--swarm", self.sc.bus.swarm] + self._bus_args(mode),
                                    L / "recorder.log", nice=self._recorder_nice(), sysid=keys.RECORDER_ID))
         self.children.append(Child("world", self._world_argv(), L / "world.log", sysid=keys.WORLD_ID))
+        if getattr(self.args, "gcs", None):
+            origin = ["--origin", self.args.gcs_origin] if self.args.gcs_origin else []
+            argv = [self.py, "-m", "deploy.gcs", self.args.gcs, "--swarm", self.sc.bus.swarm] + origin
+            self.children.append(Child("gcs", argv + self._bus_args(mode), L / "gcs.log", essential=False,
+                                       nice=self._recorder_nice(), sysid=keys.GCS_ID))
         for r in self.sc.robots:
             mod = "agents.leader" if r.role == "leader" else "agents.follower"
             name = robot_child_name(self.sc, r.id)
@@ -436,7 +451,7 @@ class Launcher:
                 continue
             self._report_death(c, f"exited with code {c.returncode} before the world finished")
             self.unplanned.append(c.name)
-            if c.name in ("router", "recorder"):
+            if c.name in ("router", "recorder", "gcs"):
                 log.error("the run goes on without the %s%s", c.name,
                           " (the log is cut: recovered at the end)" if c.name == "recorder" else "")
                 continue
@@ -447,7 +462,8 @@ class Launcher:
     def _wait_robots(self, world: Child) -> int:
         """The world is done: robots stop on its STOPPED status. Those the plan stopped or
         misconfigured cannot see it: they are stopped here; a world the plan killed sent none."""
-        robots = [c for c in self.children if c.name not in ("router", "recorder", "world") and c.proc is not None]
+        robots = [c for c in self.children
+                  if c.name not in ("router", "recorder", "world", "gcs") and c.proc is not None]
         if world.planned_exit:
             # let the robots notice the world is gone and hold (their failsafe, and its log line)
             time.sleep(self.sc.failsafe.world_timeout_s + 0.5)
@@ -621,6 +637,17 @@ def main(argv: list[str] | None = None) -> int:
     policy = key_policy(args, sc)
     if isinstance(policy, str):
         return _die(policy)
+    if args.gcs:
+        from deploy.gcs_core import parse_endpoint, parse_origin
+
+        try:
+            parse_endpoint(args.gcs)
+            if args.gcs_origin is not None:
+                parse_origin(args.gcs_origin)
+        except ValueError as e:
+            return _die(f"--gcs: {e}")
+    elif args.gcs_origin is not None:
+        return _die("--gcs-origin needs --gcs ENDPOINT")
     launcher = Launcher(args, sc, out, policy)
     _CURRENT[0] = launcher
     try:
