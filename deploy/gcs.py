@@ -71,6 +71,7 @@ __all__ = ["Bridge", "main", "build_parser"]
 MAV_TYPE_GROUND_ROVER = 10
 AUTOPILOTS = {"generic": 0, "ardupilotmega": 3}
 SENSORS = 2048 | 32768  # MAV_SYS_STATUS_SENSOR_VISION_POSITION (the bearing camera) | MOTOR_OUTPUTS
+GEOFENCE = 1 << 20  # MAV_SYS_STATUS_GEOFENCE: no fence, so never breached (MAVProxy says "fence breach" without)
 CMD_SET_MODE_MSG = 11  # ArduPilot answers a SET_MODE message with COMMAND_ACK.command = its message id
 MAV_CMD_DO_SET_MODE = 176
 MAV_CMD_DO_PAUSE_CONTINUE = 193
@@ -235,7 +236,7 @@ class Bridge:
             errors = _clip(st.rx_rejected, 0, 65535)
             missed = _clip(st.missed_deadlines, 0, 65535)
         self.senders.send(r.rid, self.mod.MAVLink_sys_status_message(
-            SENSORS, SENSORS, health, 0, 65535, -1, -1, drop, errors, missed, 0, 0, 0))
+            SENSORS, SENSORS, health | GEOFENCE, 0, 65535, -1, -1, drop, errors, missed, 0, 0, 0))
 
     def _pose_messages(self, sysid: int, step: int, pose: tuple[float, float, float], v: float, w: float) -> None:
         north, east, yaw = g.ned(pose)
