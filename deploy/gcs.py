@@ -446,9 +446,11 @@ def main(argv: list[str] | None = None) -> int:
             finally:
                 conn.close()
                 if bridge is not None:
-                    log.info("sent %d frames to the GCS (per system: %s), received %d; %d hold/resume requests",
+                    c = bus.counters()["codec"]
+                    log.info("sent %d frames to the GCS (per system: %s), received %d; %d hold/resume requests; "
+                             "bus frames in %d (rejected %d, lost %d); CPU %.2f s",
                              sum(bridge.senders.sent.values()), dict(sorted(bridge.senders.sent.items())),
-                             bridge.rx_gcs, bridge.requests)
+                             bridge.rx_gcs, bridge.requests, c["rx"], c["rejected"], c["lost"], time.process_time())
     except StopRequested as e:
         log.info("stopped by %s", e)
         return 0
