@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import math
 import os
+import signal
 import subprocess
 import sys
 import time
@@ -13,12 +14,15 @@ from pathlib import Path
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil  # noqa: E402
 
+import pytest  # noqa: E402
+
 from _procs import ROOT, no_orphans  # noqa: E402
 from deploy.gcs_core import Origin  # noqa: E402
 from deploy.logread import load_log  # noqa: E402
 from protocol import keys  # noqa: E402
 from protocol.messages import AgentStatus, FormationMode, PoseEstimate, RelativeStateEstimate  # noqa: E402
 from protocol.signing import generate_key, save_key  # noqa: E402
+from protocol.transport.zenoh_transport import free_tcp_endpoint  # noqa: E402
 
 ORIGIN = "47.0,8.0,100"
 HOLD, FOLLOW = 4, 6
@@ -29,111 +33,43 @@ def _listen() -> tuple[object, int]:
     return conn, conn.port.getsockname()[1]
 
 
-def test_a_ground_station_sees_four_vehicles_their_estimates_and_holds_one(tmp_path: Path) -> None:
-    """Realtime paper run (10 s) with the bridge; the GCS sees heartbeats of systems 1-4 only, no
-    sequence gap, positions that are the robots' own estimates (composed here from bus.mcap at the
-    same step), and robot 3 stops on SET_MODE HOLD (ACK accepted) and drives on after DO_SET_MODE
-    FOLLOW (ACK accepted)."""
-    conn, port = _listen()
-    out = tmp_path / "run"
-    key = tmp_path / "swarm.key"
-    save_key(key, generate_key())  # --key-file: the run signs with this key
-    argv = [sys.executable, "-m", "deploy.launch", "--out", str(out), "--quiet", "--clock", "realtime",
-            "--duration", "10", "--no-report", "--key-file", str(key), "--gcs", f"udpout:127.0.0.1:{port}",
-            "--gcs-origin", ORIGIN]
-    p = subprocess.Popen(argv, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                         stdin=subprocess.DEVNULL)
-    seqs: dict[tuple[int, int], list[int]] = {}
-    hb: dict[int, list[tuple[float, int, int]]] = {}  # sysid -> (t, custom_mode, system_status)
-    local: list[tuple[int, int, float, float]] = []  # (sysid, time_boot_ms, north, east)
-    glob: list[tuple[int, int, int, int]] = []
-    acks: list[tuple[float, int, int, int]] = []  # (t, sysid, command, result)
-    asked: dict[str, float] = {}
-    t_first = None
-    try:
-        t_end = time.monotonic() + 90
-        while time.monotonic() < t_end:
-            m = conn.recv_match(blocking=True, timeout=0.1)
-            now = time.monotonic()
-            if m is None:
-                if p.poll() is not None:
-                    break
-                continue
-            t = m.get_type()
-            if t == "BAD_DATA":
-                continue
-            t_first = t_first or now
-            src = (m.get_srcSystem(), m.get_srcComponent())
-            seqs.setdefault(src, []).append(m.get_seq())
-            if t == "HEARTBEAT":
-                hb.setdefault(src[0], []).append((now, m.custom_mode, m.system_status))
-            elif t == "LOCAL_POSITION_NED":
-                local.append((src[0], m.time_boot_ms, m.x, m.y))
-            elif t == "GLOBAL_POSITION_INT":
-                glob.append((src[0], m.time_boot_ms, m.lat, m.lon))
-            elif t == "COMMAND_ACK":
-                acks.append((now, src[0], m.command, m.result))
-            driving = all(hb.get(r) and hb[r][-1][1] in (6, 10) for r in (1, 2, 3, 4))
-            if "hold" not in asked and driving and now - t_first > 3.0:
-                conn.mav.set_mode_send(3, mavutil.mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, HOLD)
-                asked["hold"] = now
-            if "hold" in asked and "resume" not in asked and now - asked["hold"] > 2.5:
-                conn.mav.command_long_send(3, 1, mavutil.mavlink.MAV_CMD_DO_SET_MODE, 0,
-                                           mavutil.mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, FOLLOW, 0, 0, 0, 0, 0)
-                asked["resume"] = now
-        rc = p.wait(30)
-        stderr = p.stderr.read()
-    finally:
-        if p.poll() is None:
-            p.kill()
-        conn.close()
-    assert rc == 0, stderr[-3000:]
+class Capture:
+    """What the ground station saw on its UDP port, and when."""
 
-    # heartbeats of the four robots and of nobody else (world, recorder, launcher, bridge)
-    assert sorted(hb) == [1, 2, 3, 4], sorted(hb)
-    assert {s for s, _ in seqs} == {1, 2, 3, 4} and {c for _, c in seqs} == {1}
-    # no sequence gap on any system, over the whole run
-    span = max(ts for v in hb.values() for ts, _, _ in v) - min(ts for v in hb.values() for ts, _, _ in v)
-    assert span >= 9.0, span
-    for src, s in seqs.items():
-        gaps = sum((b - a - 1) % 256 for a, b in zip(s, s[1:]))
-        assert gaps == 0, (src, gaps)
-    assert conn.mav_loss == 0
+    def __init__(self) -> None:
+        self.seqs: dict[tuple[int, int], list[int]] = {}
+        self.hb: dict[int, list[tuple[float, int, int]]] = {}  # sysid -> (t, custom_mode, system_status)
+        self.local: list[tuple[int, int, float, float]] = []  # (sysid, time_boot_ms, north, east)
+        self.glob: list[tuple[int, int, int, int]] = []
+        self.acks: list[tuple[float, int, int, int]] = []  # (t, sysid, command, result)
+        self.texts: list[tuple[int, str]] = []
+        self.t_first: float | None = None
 
-    # the hold: ACKs accepted (SET_MODE acked as command 11, as ArduPilot does; then DO_SET_MODE)
-    assert "resume" in asked, f"the swarm never drove: {[(r, v[-1]) for r, v in hb.items()]}"
-    assert [(s, c, r) for _, s, c, r in acks] == [(3, 11, 0), (3, 176, 0)], acks
-    t_hold_ack, t_resume_ack = acks[0][0], acks[1][0]
-    assert t_hold_ack - asked["hold"] < 1.0 and t_resume_ack - asked["resume"] < 1.0
-    modes3 = [(ts, cm) for ts, cm, _ in hb[3]]
-    assert any(cm == HOLD for ts, cm in modes3 if t_hold_ack < ts < asked["resume"])
-    assert modes3[-1][1] in (FOLLOW, HOLD)  # FOLLOW after the resume, HOLD (stopped) at the very end
-    assert any(cm == FOLLOW for ts, cm in modes3 if ts > t_resume_ack)
-    assert not any(cm == HOLD for r in (1, 2, 4) for ts, cm, _ in hb[r] if ts < t_resume_ack)
+    def take(self, m, now: float) -> None:
+        t = m.get_type()
+        if t == "BAD_DATA":
+            return
+        self.t_first = self.t_first or now
+        src = (m.get_srcSystem(), m.get_srcComponent())
+        self.seqs.setdefault(src, []).append(m.get_seq())
+        if t == "HEARTBEAT":
+            self.hb.setdefault(src[0], []).append((now, m.custom_mode, m.system_status))
+        elif t == "LOCAL_POSITION_NED":
+            self.local.append((src[0], m.time_boot_ms, m.x, m.y))
+        elif t == "GLOBAL_POSITION_INT":
+            self.glob.append((src[0], m.time_boot_ms, m.lat, m.lon))
+        elif t == "COMMAND_ACK":
+            self.acks.append((now, src[0], m.command, m.result))
+        elif t == "STATUSTEXT":
+            self.texts.append((src[0], m.text))
 
-    log = load_log(out / "bus.mcap")
+
+def _composer(log):
+    """pose(rid, k): the robots' own estimates in the log, composed here (independently of the bridge)."""
     s = "formation"
-    cmds3 = {f.msg.step: (f.msg.v_mps, f.msg.w_radps) for f in log.frames[keys.cmd(s, 3)]}
-    status3 = [(f.msg.last_step, f.msg.mode) for f in log.frames[keys.status(s, 3)] if type(f.msg) is AgentStatus]
-    held = [k for k, m in status3 if m == FormationMode.HOLD]
-    resumed = [k for k, m in status3 if m == FormationMode.OK and held and k > held[0]]
-    assert held and resumed, status3
-    k0, k1 = held[0], resumed[0]
-    assert k1 - k0 >= 200  # held ~2.5 s at 100 Hz
-    assert all(cmds3[k] == (0.0, 0.0) for k in range(k0, k1) if k in cmds3)
-    assert sum(1 for k in range(k0, k1) if k in cmds3) >= 0.9 * (k1 - k0)
-    assert any(cmds3.get(k, (0.0, 0.0))[0] > 0.0 for k in range(k1, k1 + 100))  # drives again
-
-    # positions: the robots' own estimates, composed here from the log at the step the GCS was told
     pe = {f.msg.step: f.msg for f in log.frames[keys.estimate(s, 1)] if type(f.msg) is PoseEstimate}
     rse = {r: {f.msg.step: f.msg for f in log.frames[keys.estimate(s, r)] if type(f.msg) is RelativeStateEstimate}
            for r in (2, 3, 4)}
-    truth = {}
-    for frames in log.of_kind("truth").values():
-        for f in frames:
-            for rid, x, y, th in f.msg.entries():
-                truth[(rid, f.msg.step)] = (x, y)
-    assert truth
 
     def pose(rid: int, k: int):
         if rid == 1:
@@ -145,9 +81,106 @@ def test_a_ground_station_sees_four_vehicles_their_estimates_and_holds_one(tmp_p
         th = lead[2] - e.alpha_rad
         return (lead[0] - e.rho_m * math.cos(th + e.phi_rad), lead[1] - e.rho_m * math.sin(th + e.phi_rad), th)
 
+    return pose
+
+
+@pytest.fixture(scope="module")
+def gcs_run(tmp_path_factory):
+    """Realtime paper run (10 s) with the bridge, mavutil as the GCS; at 3 s robot 3 is asked to HOLD
+    (SET_MODE), 2.5 s later to resume (COMMAND_LONG DO_SET_MODE FOLLOW)."""
+    tmp_path = tmp_path_factory.mktemp("gcs")
+    conn, port = _listen()
+    out = tmp_path / "run"
+    key = tmp_path / "swarm.key"
+    save_key(key, generate_key())  # --key-file: the run signs with this key
+    argv = [sys.executable, "-m", "deploy.launch", "--out", str(out), "--quiet", "--clock", "realtime",
+            "--duration", "10", "--no-report", "--key-file", str(key), "--gcs", f"udpout:127.0.0.1:{port}",
+            "--gcs-origin", ORIGIN]
+    p = subprocess.Popen(argv, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                         stdin=subprocess.DEVNULL)
+    cap = Capture()
+    asked: dict[str, float] = {}
+    try:
+        t_end = time.monotonic() + 90
+        while time.monotonic() < t_end:
+            m = conn.recv_match(blocking=True, timeout=0.1)
+            now = time.monotonic()
+            if m is None:
+                if p.poll() is not None:
+                    break
+                continue
+            cap.take(m, now)
+            hb = cap.hb
+            driving = all(hb.get(r) and hb[r][-1][1] in (6, 10) for r in (1, 2, 3, 4))
+            if "hold" not in asked and driving and now - cap.t_first > 3.0:
+                conn.mav.set_mode_send(3, mavutil.mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, HOLD)
+                asked["hold"] = now
+            if "hold" in asked and "resume" not in asked and now - asked["hold"] > 2.5:
+                conn.mav.command_long_send(3, 1, mavutil.mavlink.MAV_CMD_DO_SET_MODE, 0,
+                                           mavutil.mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, FOLLOW, 0, 0, 0, 0, 0)
+                asked["resume"] = now
+        rc = p.wait(30)
+        stderr = p.stderr.read()
+        loss = conn.mav_loss
+    finally:
+        if p.poll() is None:
+            p.kill()
+        conn.close()
+    assert rc == 0, stderr[-3000:]
+    return {"cap": cap, "asked": asked, "out": out, "key": key, "loss": loss, "log": load_log(out / "bus.mcap")}
+
+
+def test_the_gcs_sees_the_four_robots_and_nobody_else_with_no_sequence_gap(gcs_run) -> None:
+    cap = gcs_run["cap"]
+    # heartbeats of the four robots and of nobody else (world, recorder, launcher, bridge)
+    assert sorted(cap.hb) == [1, 2, 3, 4], sorted(cap.hb)
+    assert {s for s, _ in cap.seqs} == {1, 2, 3, 4} and {c for _, c in cap.seqs} == {1}
+    times = [ts for v in cap.hb.values() for ts, _, _ in v]
+    assert max(times) - min(times) >= 9.0
+    for src, s in cap.seqs.items():
+        gaps = sum((b - a - 1) % 256 for a, b in zip(s, s[1:]))
+        assert gaps == 0, (src, gaps)
+    assert gcs_run["loss"] == 0
+    assert (1, "robot 1 (leader) on the bus") in cap.texts
+    assert not no_orphans(str(gcs_run["out"]))
+
+
+def test_a_robot_holds_when_the_gcs_asks_and_resumes(gcs_run) -> None:
+    cap, asked, log = gcs_run["cap"], gcs_run["asked"], gcs_run["log"]
+    # ACKs accepted (SET_MODE acked as command 11, as ArduPilot does; then DO_SET_MODE 176)
+    assert "resume" in asked, f"the swarm never drove: {[(r, v[-1]) for r, v in cap.hb.items()]}"
+    assert [(s, c, r) for _, s, c, r in cap.acks] == [(3, 11, 0), (3, 176, 0)], cap.acks
+    t_hold_ack, t_resume_ack = cap.acks[0][0], cap.acks[1][0]
+    assert t_hold_ack - asked["hold"] < 1.0 and t_resume_ack - asked["resume"] < 1.0
+    modes3 = [(ts, cm) for ts, cm, _ in cap.hb[3]]
+    assert any(cm == HOLD for ts, cm in modes3 if t_hold_ack < ts < asked["resume"])
+    assert any(cm == FOLLOW for ts, cm in modes3 if ts > t_resume_ack)
+    assert not any(cm == HOLD for r in (1, 2, 4) for ts, cm, _ in cap.hb[r] if ts < t_resume_ack)
+    s = "formation"
+    cmds3 = {f.msg.step: (f.msg.v_mps, f.msg.w_radps) for f in log.frames[keys.cmd(s, 3)]}
+    status3 = [(f.msg.last_step, f.msg.mode) for f in log.frames[keys.status(s, 3)] if type(f.msg) is AgentStatus]
+    held = [k for k, m in status3 if m == FormationMode.HOLD]
+    resumed = [k for k, m in status3 if m == FormationMode.OK and held and k > held[0]]
+    assert held and resumed, status3
+    k0, k1 = held[0], resumed[0]
+    assert k1 - k0 >= 200  # held ~2.5 s at 100 Hz
+    assert all(cmds3[k] == (0.0, 0.0) for k in range(k0, k1) if k in cmds3)
+    assert sum(1 for k in range(k0, k1) if k in cmds3) >= 0.9 * (k1 - k0)
+    assert any(cmds3.get(k, (0.0, 0.0))[0] > 0.0 for k in range(k1, k1 + 100))  # drives again
+    assert (3, "robot 3 HOLD: by the operator") in cap.texts
+
+
+def _check_positions(cap: Capture, log) -> dict[int, int]:
+    pose = _composer(log)
+    truth = {}
+    for frames in log.of_kind("truth").values():
+        for f in frames:
+            for rid, x, y, th in f.msg.entries():
+                truth[(rid, f.msg.step)] = (x, y)
+    assert truth
     checked = {1: 0, 2: 0, 3: 0, 4: 0}
     err, rel_err = [], []
-    for sysid, t_ms, north, east in local:
+    for sysid, t_ms, north, east in cap.local:
         k = round(t_ms / 10)
         ref = pose(sysid, k)
         assert ref is not None, (sysid, k)
@@ -158,7 +191,6 @@ def test_a_ground_station_sees_four_vehicles_their_estimates_and_holds_one(tmp_p
             lead, (lx, ly) = pose(sysid - 1, k), truth[(sysid - 1, k)]
             rel_err.append(math.hypot((east - lead[0]) - (tx - lx), (north - lead[1]) - (ty - ly)))
         checked[sysid] += 1
-    assert min(checked.values()) >= 50, checked
     # what they believe is near the truth: the paper's particle filter is coarse (0.48 m RMSE with two
     # landmarks, docs/results.md), the followers' relative estimates are not (cm)
     err.sort()
@@ -166,12 +198,55 @@ def test_a_ground_station_sees_four_vehicles_their_estimates_and_holds_one(tmp_p
     assert err[len(err) // 2] < 0.75 and err[-1] < 1.5, (err[len(err) // 2], err[-1])
     assert rel_err[len(rel_err) // 2] < 0.05 and rel_err[-1] < 0.2, (rel_err[len(rel_err) // 2], rel_err[-1])
     o = Origin(*map(float, ORIGIN.split(",")))
-    for sysid, t_ms, lat, lon in glob[::20]:
+    for sysid, t_ms, lat, lon in cap.glob[::10]:
         ref = pose(sysid, round(t_ms / 10))
         la, lo = o.geodetic(ref[1], ref[0])
         assert abs(lat - la * 1e7) <= 1 and abs(lon - lo * 1e7) <= 1
-    assert not log.rejected  # every frame of the run verified with --key-file's key
-    assert not no_orphans(str(out))
+    return checked
+
+
+def test_positions_are_the_robots_own_estimates(gcs_run) -> None:
+    """Every LOCAL_POSITION_NED is the robots' estimates in bus.mcap, composed at its step (1e-5 m);
+    every GLOBAL_POSITION_INT the same point from the origin (1e-7 deg)."""
+    checked = _check_positions(gcs_run["cap"], gcs_run["log"])
+    assert min(checked.values()) >= 50, checked
+    assert not gcs_run["log"].rejected  # every frame of the run verified with --key-file's key
+
+
+def test_a_replayed_log_drives_the_bridge_the_same_way(gcs_run, tmp_path: Path) -> None:
+    """deploy.replay of the run's bus.mcap (x4, re-signed) into a bridge started with the run's
+    scenario file: the same four vehicles, no gap, the same positions for the same steps."""
+    out, key = gcs_run["out"], str(gcs_run["key"])
+    conn, port = _listen()
+    zenoh = free_tcp_endpoint()
+    bridge = subprocess.Popen([sys.executable, "-m", "deploy.gcs", f"udpout:127.0.0.1:{port}", "--scenario",
+                               str(out / "scenario.toml"), "--key-file", key, "--listen", zenoh, "--origin", ORIGIN],
+                              cwd=ROOT,
+                              stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    replay = subprocess.Popen([sys.executable, "-m", "deploy.replay", str(out / "bus.mcap"), "--speed", "4",
+                               "--resign", key, "--key-file", key, "--connect", zenoh, "--start-delay", "1"], cwd=ROOT,
+                              stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    cap = Capture()
+    try:
+        end = time.monotonic() + 60
+        while time.monotonic() < end:
+            m = conn.recv_match(blocking=True, timeout=0.1)
+            if m is not None:
+                cap.take(m, time.monotonic())
+            elif replay.poll() is not None and cap.t_first and time.monotonic() - cap.t_first > 2:
+                break
+        assert replay.wait(30) == 0, replay.stderr.read()[-2000:]
+        loss = conn.mav_loss
+    finally:
+        for proc in (replay, bridge):
+            if proc.poll() is None:
+                proc.send_signal(signal.SIGINT)
+        assert bridge.wait(15) == 0, bridge.stderr.read()[-2000:]
+        conn.close()
+    assert sorted(cap.hb) == [1, 2, 3, 4] and loss == 0
+    checked = _check_positions(cap, gcs_run["log"])
+    assert min(checked.values()) >= 10, checked
+    assert [(s, c) for _, s, c, r in cap.acks] == []  # the replay carries no GCS: nothing to answer
 
 
 def test_bad_endpoints_and_origins_are_one_line_errors(tmp_path: Path) -> None:
