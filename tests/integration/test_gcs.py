@@ -21,7 +21,7 @@ from deploy.gcs_core import Origin  # noqa: E402
 from deploy.logread import load_log  # noqa: E402
 from protocol import keys  # noqa: E402
 from protocol.messages import AgentStatus, FormationMode, PoseEstimate, RelativeStateEstimate  # noqa: E402
-from protocol.signing import generate_key, save_key  # noqa: E402
+from protocol.signing import generate_key, key_from_passphrase, save_key  # noqa: E402
 from protocol.transport.zenoh_transport import free_tcp_endpoint  # noqa: E402
 
 ORIGIN = "47.0,8.0,100"
@@ -213,27 +213,43 @@ def test_positions_are_the_robots_own_estimates(gcs_run) -> None:
     assert not gcs_run["log"].rejected  # every frame of the run verified with --key-file's key
 
 
-def test_a_replayed_log_drives_the_bridge_the_same_way(gcs_run, tmp_path: Path) -> None:
+def test_a_replayed_log_drives_the_bridge_the_same_way_on_a_signed_link(gcs_run, tmp_path: Path) -> None:
     """deploy.replay of the run's bus.mcap (x4, re-signed) into a bridge started with the run's
-    scenario file: the same four vehicles, no gap, the same positions for the same steps."""
+    scenario file and a GCS passphrase: the same four vehicles, every frame signed, no gap, the same
+    positions for the same steps; an unsigned SET_MODE is ignored, a signed one answered."""
     out, key = gcs_run["out"], str(gcs_run["key"])
     conn, port = _listen()
+    conn.setup_signing(key_from_passphrase("replay pass"), sign_outgoing=True)
     zenoh = free_tcp_endpoint()
     bridge = subprocess.Popen([sys.executable, "-m", "deploy.gcs", f"udpout:127.0.0.1:{port}", "--scenario",
-                               str(out / "scenario.toml"), "--key-file", key, "--listen", zenoh, "--origin", ORIGIN],
-                              cwd=ROOT,
-                              stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+                               str(out / "scenario.toml"), "--key-file", key, "--listen", zenoh, "--origin", ORIGIN,
+                               "--gcs-passphrase", "replay pass"],
+                              cwd=ROOT, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                              text=True)
     replay = subprocess.Popen([sys.executable, "-m", "deploy.replay", str(out / "bus.mcap"), "--speed", "4",
                                "--resign", key, "--key-file", key, "--connect", zenoh, "--start-delay", "1"], cwd=ROOT,
                               stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     cap = Capture()
+    unsigned_at = signed_at = None
+    signed = []
     try:
         end = time.monotonic() + 60
         while time.monotonic() < end:
             m = conn.recv_match(blocking=True, timeout=0.1)
+            now = time.monotonic()
             if m is not None:
-                cap.take(m, time.monotonic())
-            elif replay.poll() is not None and cap.t_first and time.monotonic() - cap.t_first > 2:
+                cap.take(m, now)
+                if m.get_type() != "BAD_DATA":
+                    signed.append(bool(getattr(m, "_signed", False)))
+            if unsigned_at is None and len(cap.hb) == 4:
+                conn.mav.signing.sign_outgoing = False
+                conn.mav.set_mode_send(3, 1, HOLD)  # no key: must be ignored
+                conn.mav.signing.sign_outgoing = True
+                unsigned_at = now
+            if signed_at is None and unsigned_at is not None and now - unsigned_at > 0.5:
+                conn.mav.set_mode_send(3, 1, HOLD)
+                signed_at = now
+            if replay.poll() is not None and cap.acks and now - cap.acks[-1][0] > 0.5:
                 break
         assert replay.wait(30) == 0, replay.stderr.read()[-2000:]
         loss = conn.mav_loss
@@ -244,9 +260,13 @@ def test_a_replayed_log_drives_the_bridge_the_same_way(gcs_run, tmp_path: Path) 
         assert bridge.wait(15) == 0, bridge.stderr.read()[-2000:]
         conn.close()
     assert sorted(cap.hb) == [1, 2, 3, 4] and loss == 0
+    assert signed and all(signed)
     checked = _check_positions(cap, gcs_run["log"])
     assert min(checked.values()) >= 10, checked
-    assert [(s, c) for _, s, c, r in cap.acks] == []  # the replay carries no GCS: nothing to answer
+    # one answer, to the signed request (the replayed robot 3 does not obey: FAILED, unless its recorded
+    # HOLD happens to be replayed within the confirmation time)
+    assert len(cap.acks) == 1 and cap.acks[0][0] > signed_at, (cap.acks, unsigned_at, signed_at)
+    assert cap.acks[0][1:3] == (3, 11) and cap.acks[0][3] in (0, 4)
 
 
 def test_bad_endpoints_and_origins_are_one_line_errors(tmp_path: Path) -> None:
