@@ -215,15 +215,16 @@ def test_positions_are_the_robots_own_estimates(gcs_run) -> None:
 
 def test_a_replayed_log_drives_the_bridge_the_same_way_on_a_signed_link(gcs_run, tmp_path: Path) -> None:
     """deploy.replay of the run's bus.mcap (x4, re-signed) into a bridge started with the run's
-    scenario file and a GCS passphrase: the same four vehicles, every frame signed, no gap, the same
-    positions for the same steps; an unsigned SET_MODE is ignored, a signed one answered."""
+    scenario file, a GCS passphrase and --ghost-truth: the same four vehicles, every frame signed, no
+    gap, the same positions for the same steps, and truth ghosts 101-104 at the true poses; an
+    unsigned SET_MODE is ignored, a signed one answered."""
     out, key = gcs_run["out"], str(gcs_run["key"])
     conn, port = _listen()
     conn.setup_signing(key_from_passphrase("replay pass"), sign_outgoing=True)
     zenoh = free_tcp_endpoint()
     bridge = subprocess.Popen([sys.executable, "-m", "deploy.gcs", f"udpout:127.0.0.1:{port}", "--scenario",
                                str(out / "scenario.toml"), "--key-file", key, "--listen", zenoh, "--origin", ORIGIN,
-                               "--gcs-passphrase", "replay pass"],
+                               "--gcs-passphrase", "replay pass", "--ghost-truth"],
                               cwd=ROOT, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
                               text=True)
     replay = subprocess.Popen([sys.executable, "-m", "deploy.replay", str(out / "bus.mcap"), "--speed", "4",
@@ -241,7 +242,7 @@ def test_a_replayed_log_drives_the_bridge_the_same_way_on_a_signed_link(gcs_run,
                 cap.take(m, now)
                 if m.get_type() != "BAD_DATA":
                     signed.append(bool(getattr(m, "_signed", False)))
-            if unsigned_at is None and len(cap.hb) == 4:
+            if unsigned_at is None and {1, 2, 3, 4} <= set(cap.hb):
                 conn.mav.signing.sign_outgoing = False
                 conn.mav.set_mode_send(3, 1, HOLD)  # no key: must be ignored
                 conn.mav.signing.sign_outgoing = True
@@ -259,8 +260,16 @@ def test_a_replayed_log_drives_the_bridge_the_same_way_on_a_signed_link(gcs_run,
                 proc.send_signal(signal.SIGINT)
         assert bridge.wait(15) == 0, bridge.stderr.read()[-2000:]
         conn.close()
-    assert sorted(cap.hb) == [1, 2, 3, 4] and loss == 0
+    assert sorted(cap.hb) == [1, 2, 3, 4, 101, 102, 103, 104] and loss == 0
     assert signed and all(signed)
+    truth = {(rid, f.msg.step): (x, y) for frames in gcs_run["log"].of_kind("truth").values() for f in frames
+             for rid, x, y, th in f.msg.entries()}
+    ghosts = [(sysid - 100, round(t_ms / 10), north, east) for sysid, t_ms, north, east in cap.local if sysid > 100]
+    assert len(ghosts) >= 40
+    for rid, k, north, east in ghosts:
+        assert abs(east - truth[(rid, k)][0]) < 1e-5 and abs(north - truth[(rid, k)][1]) < 1e-5
+    cap.local = [x for x in cap.local if x[0] <= 4]
+    cap.glob = [x for x in cap.glob if x[0] <= 4]
     checked = _check_positions(cap, gcs_run["log"])
     assert min(checked.values()) >= 10, checked
     # one answer, to the signed request (the replayed robot 3 does not obey: FAILED, unless its recorded
