@@ -16,6 +16,7 @@ key                                    payload             published by (sender)
 ``swarm/<s>/<id>/heartbeat``           HEARTBEAT           every process <id>        everyone
 ``swarm/<s>/252/fault``                FAULT_EVENT         launcher (252)            recorder/report
 ``swarm/<s>/253/operator``             OPERATOR_HOLD       GCS bridge (253)          every robot
+``swarm/<s>/253/mission``              LEADER_WAYPOINTS    GCS bridge (253)          the leader
 ``swarm/<s>/truth/<id>``               TRUE_POSES (**)     world (250)               recorder/report
 ``swarm/<s>/alive/<id>``               liveliness token    process <id>              launcher, world
 ``swarm/<s>/scenario``                 queryable (msgpack) world / launcher          agents at start
@@ -54,8 +55,9 @@ TOPIC_STATUS = "status"
 TOPIC_HEARTBEAT = "heartbeat"
 TOPIC_FAULT = "fault"
 TOPIC_OPERATOR = "operator"
+TOPIC_MISSION = "mission"
 TOPICS = (TOPIC_TICK, TOPIC_BEARING, TOPIC_RELOBS, TOPIC_CMD, TOPIC_ESTIMATE, TOPIC_STATUS, TOPIC_HEARTBEAT,
-          TOPIC_FAULT, TOPIC_OPERATOR)
+          TOPIC_FAULT, TOPIC_OPERATOR, TOPIC_MISSION)
 SEG_TRUTH = "truth"
 SEG_ALIVE = "alive"
 SEG_SCENARIO = "scenario"
@@ -152,6 +154,12 @@ def operator(swarm: str) -> str:
     return topic(swarm, GCS_ID, TOPIC_OPERATOR)
 
 
+def mission(swarm: str) -> str:
+    """Missions for a waypoint leader (LEADER_WAYPOINTS) from the ground-station bridge:
+    ``swarm/<s>/253/mission``."""
+    return topic(swarm, GCS_ID, TOPIC_MISSION)
+
+
 def truth(swarm: str, robot_id: int) -> str:
     """Truth key ``swarm/<s>/truth/<id>`` (recorder/report only): TRUE_POSES of the group of up to
     10 robots whose first robot is ``robot_id`` (TRUE_POSE of that one robot in older logs)."""
@@ -221,15 +229,15 @@ def parse(key: str) -> ParsedKey:
 def expected_sender(key: str) -> int | None:
     """System id whose frames are legitimate on ``key`` (None: any sender, e.g. heartbeats of ...).
 
-    tick/bearing/relobs/truth are sent by the world; fault by the launcher; operator by the GCS
-    bridge; cmd/estimate/status/heartbeat by the system named in the key.
+    tick/bearing/relobs/truth are sent by the world; fault by the launcher; operator and mission
+    by the GCS bridge; cmd/estimate/status/heartbeat by the system named in the key.
     """
     p = parse(key)
     if p.kind in (TOPIC_TICK, TOPIC_BEARING, TOPIC_RELOBS, SEG_TRUTH):
         return WORLD_ID
     if p.kind == TOPIC_FAULT:
         return LAUNCHER_ID
-    if p.kind == TOPIC_OPERATOR:
+    if p.kind in (TOPIC_OPERATOR, TOPIC_MISSION):
         return GCS_ID
     if p.kind in (TOPIC_CMD, TOPIC_ESTIMATE, TOPIC_STATUS, TOPIC_HEARTBEAT):
         return p.sysid

@@ -41,6 +41,7 @@ _CONSTRAINTS: dict[type, dict[str, str]] = {
     m.TruePoses: {"count": _COUNT},
     m.FaultEvent: {"sim_time_s": _NONNEG, "at_s": _NONNEG},
     m.OperatorHold: {"hold": _BOOL},
+    m.LeaderWaypoints: {"count": _COUNT},
 }
 _COV_DIAG = (0, 3, 5)  # xx, yy, tt in the upper-triangle layout
 
@@ -131,6 +132,7 @@ _GEN_CLASSES = {
     m.TruePoses: _Gen(_GEN_LAYOUTS["TRUE_POSES"]),
     m.FaultEvent: _Gen(_GEN_LAYOUTS["FAULT_EVENT"]),
     m.OperatorHold: _Gen(_GEN_LAYOUTS["OPERATOR_HOLD"]),
+    m.LeaderWaypoints: _Gen(_GEN_LAYOUTS["LEADER_WAYPOINTS"]),
     m.Heartbeat: _Gen(_GEN_LAYOUTS["HEARTBEAT"]),
 }
 LAYOUTS: dict[type, _Layout] = {cls: _Layout(cls, gen) for cls, gen in _GEN_CLASSES.items()}

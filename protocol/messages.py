@@ -285,6 +285,38 @@ class OperatorHold:
     request_id: int
 
 
+LEADER_WAYPOINTS_MAX = 12
+"""Waypoints of one LEADER_WAYPOINTS frame (two double[12] arrays: 198 bytes of payload)."""
+Floats12 = tuple[float, float, float, float, float, float, float, float, float, float, float, float]
+
+
+@dataclass(frozen=True, slots=True)
+class LeaderWaypoints:
+    """LEADER_WAYPOINTS (59011): a mission for waypoint leader ``target_system``: its new waypoints
+    (world frame), entries ``0..count-1`` of ``x_m``, ``y_m``. Sent by the ground-station bridge on
+    ``keys.mission(s)``. Build with :meth:`of`, read with :meth:`points`."""
+
+    MSG_ID: ClassVar[int] = 59011
+    MAX_ENTRIES: ClassVar[int] = LEADER_WAYPOINTS_MAX
+    target_system: int
+    count: int
+    mission_id: int
+    x_m: Floats12
+    y_m: Floats12
+
+    @classmethod
+    def of(cls, target_system: int, mission_id: int, points: Iterable[tuple[float, float]]) -> "LeaderWaypoints":
+        pts = [(float(x), float(y)) for x, y in points]
+        if len(pts) > LEADER_WAYPOINTS_MAX:
+            raise ValueError(f"LEADER_WAYPOINTS.count: at most {LEADER_WAYPOINTS_MAX} waypoints (got {len(pts)})")
+        pad = [0.0] * (LEADER_WAYPOINTS_MAX - len(pts))
+        return cls(target_system, len(pts), mission_id, tuple([p[0] for p in pts] + pad),  # type: ignore[arg-type]
+                   tuple([p[1] for p in pts] + pad))  # type: ignore[arg-type]
+
+    def points(self) -> list[tuple[float, float]]:
+        return list(zip(self.x_m[:self.count], self.y_m[:self.count]))
+
+
 @dataclass(frozen=True, slots=True)
 class Heartbeat:
     """Standard MAVLink HEARTBEAT (0), sent at 1 Hz by every process.
@@ -323,6 +355,7 @@ Message = Union[
     TruePoses,
     FaultEvent,
     OperatorHold,
+    LeaderWaypoints,
     Heartbeat,
 ]
 

@@ -6401,6 +6401,7 @@ MAVLINK_MSG_ID_TRUE_POSE = 59007
 MAVLINK_MSG_ID_TRUE_POSES = 59008
 MAVLINK_MSG_ID_FAULT_EVENT = 59009
 MAVLINK_MSG_ID_OPERATOR_HOLD = 59010
+MAVLINK_MSG_ID_LEADER_WAYPOINTS = 59011
 MAVLINK_MSG_ID_SYS_STATUS = 1
 MAVLINK_MSG_ID_SYSTEM_TIME = 2
 MAVLINK_MSG_ID_PING = 4
@@ -7101,6 +7102,52 @@ class MAVLink_operator_hold_message(MAVLink_message):
 # Define name on the class for backwards compatibility (it is now msgname).
 # Done with setattr to hide the class variable from mypy.
 setattr(MAVLink_operator_hold_message, "name", mavlink_msg_deprecated_name_property())
+
+
+class MAVLink_leader_waypoints_message(MAVLink_message):
+    """
+    A mission for a waypoint leader, uploaded by a ground station
+    (MISSION_ITEM_INT protocol, through the bridge deploy/gcs.py,
+    system 253) on swarm/<s>/253/mission: the leader replaces its
+    waypoints with these (world frame) and tracks them from the first.
+    Entries 0..count-1 are used, the others are 0.
+    """
+
+    id = MAVLINK_MSG_ID_LEADER_WAYPOINTS
+    msgname = "LEADER_WAYPOINTS"
+    fieldnames = ["target_system", "count", "mission_id", "x_m", "y_m"]
+    ordered_fieldnames = ["x_m", "y_m", "mission_id", "target_system", "count"]
+    fieldtypes = ["uint8_t", "uint8_t", "uint32_t", "double", "double"]
+    fielddisplays_by_name: Dict[str, str] = {}
+    fieldenums_by_name: Dict[str, str] = {}
+    fieldunits_by_name: Dict[str, str] = {"x_m": "m", "y_m": "m"}
+    native_format = bytearray(b"<ddIBB")
+    orders = [3, 4, 2, 0, 1]
+    lengths = [12, 12, 1, 1, 1]
+    array_lengths = [12, 12, 0, 0, 0]
+    crc_extra = 10
+    unpacker = struct.Struct("<12d12dIBB")
+    instance_field = None
+    instance_offset = -1
+
+    def __init__(self, target_system: int, count: int, mission_id: int, x_m: Sequence[float], y_m: Sequence[float]):
+        MAVLink_message.__init__(self, MAVLink_leader_waypoints_message.id, MAVLink_leader_waypoints_message.msgname)
+        self._fieldnames = MAVLink_leader_waypoints_message.fieldnames
+        self._instance_field = MAVLink_leader_waypoints_message.instance_field
+        self._instance_offset = MAVLink_leader_waypoints_message.instance_offset
+        self.target_system = target_system
+        self.count = count
+        self.mission_id = mission_id
+        self.x_m = x_m
+        self.y_m = y_m
+
+    def pack(self, mav: "MAVLink", force_mavlink1: bool = False) -> bytes:
+        return self._pack(mav, self.crc_extra, self.unpacker.pack(self.x_m[0], self.x_m[1], self.x_m[2], self.x_m[3], self.x_m[4], self.x_m[5], self.x_m[6], self.x_m[7], self.x_m[8], self.x_m[9], self.x_m[10], self.x_m[11], self.y_m[0], self.y_m[1], self.y_m[2], self.y_m[3], self.y_m[4], self.y_m[5], self.y_m[6], self.y_m[7], self.y_m[8], self.y_m[9], self.y_m[10], self.y_m[11], self.mission_id, self.target_system, self.count), force_mavlink1=force_mavlink1)
+
+
+# Define name on the class for backwards compatibility (it is now msgname).
+# Done with setattr to hide the class variable from mypy.
+setattr(MAVLink_leader_waypoints_message, "name", mavlink_msg_deprecated_name_property())
 
 
 class MAVLink_sys_status_message(MAVLink_message):
@@ -17187,6 +17234,7 @@ mavlink_map: Dict[int, Type[MAVLink_message]] = {
     MAVLINK_MSG_ID_TRUE_POSES: MAVLink_true_poses_message,
     MAVLINK_MSG_ID_FAULT_EVENT: MAVLink_fault_event_message,
     MAVLINK_MSG_ID_OPERATOR_HOLD: MAVLink_operator_hold_message,
+    MAVLINK_MSG_ID_LEADER_WAYPOINTS: MAVLink_leader_waypoints_message,
     MAVLINK_MSG_ID_SYS_STATUS: MAVLink_sys_status_message,
     MAVLINK_MSG_ID_SYSTEM_TIME: MAVLink_system_time_message,
     MAVLINK_MSG_ID_PING: MAVLink_ping_message,
@@ -18138,6 +18186,40 @@ class MAVLink(object):
 
         """
         self.send(self.operator_hold_encode(target_system, hold, request_id), force_mavlink1=force_mavlink1)
+
+    def leader_waypoints_encode(self, target_system: int, count: int, mission_id: int, x_m: Sequence[float], y_m: Sequence[float]) -> MAVLink_leader_waypoints_message:
+        """
+        A mission for a waypoint leader, uploaded by a ground station
+        (MISSION_ITEM_INT protocol, through the bridge deploy/gcs.py,
+        system 253) on swarm/<s>/253/mission: the leader replaces its
+        waypoints with these (world frame) and tracks them from the
+        first. Entries 0..count-1 are used, the others are 0.
+
+        target_system             : System id of the leader. (type:uint8_t)
+        count                     : Number of used entries (0..12; 0: no waypoint left, the leader stops). (type:uint8_t)
+        mission_id                : The sender's number for this mission (the leader logs it). (type:uint32_t)
+        x_m                       : Waypoint x of each entry (world frame, east), metres. [m] (type:double)
+        y_m                       : Waypoint y of each entry (world frame, north), metres. [m] (type:double)
+
+        """
+        return MAVLink_leader_waypoints_message(target_system, count, mission_id, x_m, y_m)
+
+    def leader_waypoints_send(self, target_system: int, count: int, mission_id: int, x_m: Sequence[float], y_m: Sequence[float], force_mavlink1: bool = False) -> None:
+        """
+        A mission for a waypoint leader, uploaded by a ground station
+        (MISSION_ITEM_INT protocol, through the bridge deploy/gcs.py,
+        system 253) on swarm/<s>/253/mission: the leader replaces its
+        waypoints with these (world frame) and tracks them from the
+        first. Entries 0..count-1 are used, the others are 0.
+
+        target_system             : System id of the leader. (type:uint8_t)
+        count                     : Number of used entries (0..12; 0: no waypoint left, the leader stops). (type:uint8_t)
+        mission_id                : The sender's number for this mission (the leader logs it). (type:uint32_t)
+        x_m                       : Waypoint x of each entry (world frame, east), metres. [m] (type:double)
+        y_m                       : Waypoint y of each entry (world frame, north), metres. [m] (type:double)
+
+        """
+        self.send(self.leader_waypoints_encode(target_system, count, mission_id, x_m, y_m), force_mavlink1=force_mavlink1)
 
     def sys_status_encode(self, onboard_control_sensors_present: int, onboard_control_sensors_enabled: int, onboard_control_sensors_health: int, load: int, voltage_battery: int, current_battery: int, battery_remaining: int, drop_rate_comm: int, errors_comm: int, errors_count1: int, errors_count2: int, errors_count3: int, errors_count4: int, onboard_control_sensors_present_extended: int = 0, onboard_control_sensors_enabled_extended: int = 0, onboard_control_sensors_health_extended: int = 0) -> MAVLink_sys_status_message:
         """

@@ -158,5 +158,13 @@
       <field type="uint8_t" name="hold">1: hold; 0: resume.</field>
       <field type="uint32_t" name="request_id">The sender's number for this request (robots log it).</field>
     </message>
+    <message id="59011" name="LEADER_WAYPOINTS">
+      <description>A mission for a waypoint leader, uploaded by a ground station (MISSION_ITEM_INT protocol, through the bridge deploy/gcs.py, system 253) on swarm/&lt;s&gt;/253/mission: the leader replaces its waypoints with these (world frame) and tracks them from the first. Entries 0..count-1 are used, the others are 0.</description>
+      <field type="uint8_t" name="target_system">System id of the leader.</field>
+      <field type="uint8_t" name="count">Number of used entries (0..12; 0: no waypoint left, the leader stops).</field>
+      <field type="uint32_t" name="mission_id">The sender's number for this mission (the leader logs it).</field>
+      <field type="double[12]" name="x_m" units="m">Waypoint x of each entry (world frame, east), metres.</field>
+      <field type="double[12]" name="y_m" units="m">Waypoint y of each entry (world frame, north), metres.</field>
+    </message>
   </messages>
 </mavlink>

@@ -57,6 +57,9 @@ def random_message(rng: np.random.Generator, cls: type | None = None) -> m.Messa
                             int(rng.integers(0, 12)), int(rng.integers(0, 2)), int(rng.integers(0, 5)), _u8(rng))
     if cls is m.OperatorHold:
         return m.OperatorHold(_u8(rng), bool(rng.integers(0, 2)), _u32(rng))
+    if cls is m.LeaderWaypoints:
+        n = int(rng.integers(0, m.LEADER_WAYPOINTS_MAX + 1))
+        return m.LeaderWaypoints.of(_u8(rng), _u32(rng), [(_f(rng), _f(rng)) for _ in range(n)])
     if cls is m.Heartbeat:
         return m.Heartbeat(_u8(rng), _u8(rng), _u8(rng), _u32(rng), _u8(rng), _u8(rng))
     raise TypeError(cls)

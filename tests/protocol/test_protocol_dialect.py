@@ -20,7 +20,7 @@ def test_generation_is_wire_protocol_2() -> None:
 
 def test_project_ids_in_reserved_range_and_match_dataclasses() -> None:
     ours = {k: v for k, v in d.mavlink_map.items() if 59000 <= k <= 59099}
-    assert sorted(ours) == list(range(59000, 59011))
+    assert sorted(ours) == list(range(59000, 59012))
     for cls in m.ALL_MESSAGES:
         assert cls.MSG_ID in d.mavlink_map, cls
     # no project message outside the range
@@ -28,7 +28,7 @@ def test_project_ids_in_reserved_range_and_match_dataclasses() -> None:
     assert names == {
         "FORMATION_TICK", "LANDMARK_BEARING", "RELATIVE_OBSERVATION", "UNICYCLE_COMMAND",
         "POSE_ESTIMATE", "RELATIVE_STATE_ESTIMATE", "AGENT_STATUS", "TRUE_POSE", "TRUE_POSES",
-        "FAULT_EVENT", "OPERATOR_HOLD",
+        "FAULT_EVENT", "OPERATOR_HOLD", "LEADER_WAYPOINTS",
     }
 
 

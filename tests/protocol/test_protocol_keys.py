@@ -87,6 +87,8 @@ def test_parse_roundtrip_and_expected_sender() -> None:
     assert keys.expected_sender(keys.fault(SWARM)) == keys.LAUNCHER_ID
     assert keys.operator(SWARM) == f"swarm/{SWARM}/253/operator"
     assert keys.expected_sender(keys.operator(SWARM)) == keys.GCS_ID
+    assert keys.mission(SWARM) == f"swarm/{SWARM}/253/mission"
+    assert keys.expected_sender(keys.mission(SWARM)) == keys.GCS_ID
     with pytest.raises(ValueError):
         keys.parse("swarm/x/3/unknown")
     with pytest.raises(ValueError):
