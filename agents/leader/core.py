@@ -112,6 +112,7 @@ class LeaderCore:
         self._last_step: int | None = None
         self._next_step = 0
         self._wp_index = 0
+        self.waypoints: tuple[tuple[float, float], ...] = tuple(scenario.leader.waypoints)
         win = obs_window if obs_window is not None else max(3, int(round(0.5 / self.dt_s)))
         # Ring buffers of the last `win` estimates, commands and masks (oldest first when read).
         self._win = win
@@ -139,6 +140,17 @@ class LeaderCore:
             return None
         c0, c1 = self.scenario.leader_input(step * self.dt_s)
         return (float(c0), float(c1))
+
+    def set_waypoints(self, points: Sequence[tuple[float, float]]) -> None:
+        """Waypoints mode: track ``points`` (world frame) from the first, instead of the scenario's
+        (a mission uploaded by a ground station). An empty list: the leader stops (as after its last)."""
+        if self.scenario.leader.mode != "waypoints":
+            raise ValueError(f"the leader flies a velocity profile in scenario {self.scenario.name!r}, not waypoints")
+        pts = tuple((float(x), float(y)) for x, y in points)
+        if not all(math.isfinite(v) for p in pts for v in p):
+            raise ValueError(f"waypoints must be finite, got {pts}")
+        self.waypoints = pts
+        self._wp_index = 0
 
     def hold(self) -> None:
         """The robot was stopped (v = w = 0) outside :meth:`step`: predict with that next."""
@@ -178,7 +190,7 @@ class LeaderCore:
             cmd = self.planned_command(step)
         else:
             cmd, self._wp_index = waypoint_command(
-                mean, lead.waypoints, self._wp_index, lead.waypoint_speed_mps, lead.waypoint_radius_m,
+                mean, self.waypoints, self._wp_index, lead.waypoint_speed_mps, lead.waypoint_radius_m,
                 lead.waypoint_gain, self.scenario.control.w_max_radps,
             )
         win = self._win

@@ -22,7 +22,7 @@ from agents.leader.core import LeaderCore
 from agents.shell import RobotNode, agent_main, upper6
 from protocol import keys
 from protocol.bus import Bus
-from protocol.messages import LandmarkBearing, PoseEstimate, Tick, UnicycleCommand
+from protocol.messages import LandmarkBearing, LeaderWaypoints, PoseEstimate, Tick, UnicycleCommand
 from protocol.scenario import Scenario
 
 __all__ = ["LeaderNode", "main"]
@@ -48,6 +48,24 @@ class LeaderNode(RobotNode):
                         else bus.inbox(keys.tick(s), maxlen=256, types=(Tick,)))
         self.pending: dict[int, dict[int, tuple[int, float, bool]]] = {}
         self.complete: list[int] = []
+        # a ground station's mission (LEADER_WAYPOINTS through the bridge, docs/gcs.md)
+        self.mission_in = bus.subscribe(keys.mission(s), maxlen=16, types=(LeaderWaypoints,))
+
+    def _take_mission(self) -> None:
+        """A mission for this leader replaces its waypoints (waypoints mode; refused in profile mode)."""
+        if not self.mission_in.ready():
+            return
+        for rx in self.mission_in.drain():
+            msg = rx.msg
+            if msg.target_system != self.id:
+                continue
+            try:
+                self.core.set_waypoints(msg.points())
+            except ValueError as e:
+                self.log.warning("mission %d refused: %s", msg.mission_id, e)
+                continue
+            self.log.warning("mission %d from the ground station after step %d: %d waypoints %s", msg.mission_id,
+                             self.last_step, msg.count, [(round(x, 2), round(y, 2)) for x, y in msg.points()])
 
     def _take(self) -> None:
         n_lm, rid = self.n_lm, self.id
@@ -82,6 +100,7 @@ class LeaderNode(RobotNode):
 
     def step(self, k: int, previous: int) -> None:
         rid, core = self.id, self.core
+        self._take_mission()
         for j in range(previous + 1, k):  # steps without a complete set of bearings: predict only
             core.step(j, [])
         readings = sorted(self.pending.get(k, {}).values())

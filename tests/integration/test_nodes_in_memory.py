@@ -17,7 +17,7 @@ from deploy.sim import run_in_process
 from protocol import keys
 from protocol.bus import Bus
 from protocol.mavlink import Codec
-from protocol.messages import OperatorHold, TruePoses, UnicycleCommand
+from protocol.messages import LeaderWaypoints, OperatorHold, TruePoses, UnicycleCommand
 from protocol.scenario import load
 from protocol.transport import MemoryHub
 from world.node import WorldNode
@@ -25,10 +25,12 @@ from world.node import WorldNode
 KEY = bytes(range(32))
 
 
-def _run_on_hub(sc, kill: tuple[int, int] | None = None, operator: list[tuple[int, int, bool]] | None = None):
+def _run_on_hub(sc, kill: tuple[int, int] | None = None, operator: list[tuple[int, int, bool]] | None = None,
+                mission: tuple[int, list[tuple[float, float]]] | None = None):
     """Run ``sc`` on one hub; ``kill = (robot_id, step)``: that robot dies as by SIGKILL (its node
     stops, its session closes and its token vanishes) once the world's truth reaches ``step``.
-    ``operator``: (step, target_system, hold) requests sent as the GCS bridge would, at those ticks."""
+    ``operator``: (step, target_system, hold) requests sent as the GCS bridge would, at those ticks;
+    ``mission``: (step, waypoints) for robot 1, sent as the bridge would at that tick."""
     hub = MemoryHub()
     tap = Bus(Codec(keys.LAUNCHER_ID, 9, KEY), hub.session())
     s = sc.bus.swarm
@@ -66,19 +68,24 @@ def _run_on_hub(sc, kill: tuple[int, int] | None = None, operator: list[tuple[in
             nodes[victim].bus.close()
 
         threads.append(threading.Thread(target=killer, daemon=True))
-    if operator:
+    if operator or mission:
         gcs = Bus(Codec(keys.GCS_ID, 1, KEY), hub.session())
         buses.append(gcs)
         ticks = gcs.subscribe(keys.tick(s), maxlen=1_000_000)
         pub_op = gcs.publisher(keys.operator(s))
+        pub_mission = gcs.publisher(keys.mission(s))
+        plan = [(at, OperatorHold(target, hold, i)) for i, (at, target, hold) in enumerate(operator or [])]
+        if mission:
+            plan.append((mission[0], LeaderWaypoints.of(1, 7, mission[1])))
+        plan.sort(key=lambda e: e[0])
 
         def operate() -> None:
-            for i, (at, target, hold) in enumerate(operator):
+            for at, msg in plan:
                 while True:
                     rx = ticks.get(timeout=30.0)
                     if rx is None or rx.msg.step >= at:
                         break
-                pub_op.put(OperatorHold(target, hold, i))
+                (pub_mission if type(msg) is LeaderWaypoints else pub_op).put(msg)
 
         threads.append(threading.Thread(target=operate, daemon=True))
     threads.append(threading.Thread(target=run, args=("world", world.run), daemon=True))
@@ -174,3 +181,24 @@ def test_the_operator_holds_a_robot_then_every_robot_and_they_resume() -> None:
     assert not nodes[3].operator_hold and world.missed == 0
     for a, b in ((1, 2), (2, 3), (3, 4)):
         assert _rho(poses, ids, a, b).min() >= sc.control.rho_min_m, (a, b)
+
+
+def test_a_waypoint_leader_flies_an_uploaded_mission() -> None:
+    """LEADER_WAYPOINTS (what deploy.gcs sends after a GCS's MISSION_ITEM_INT upload) replaces a
+    waypoint leader's waypoints: it drives east towards its scenario's (8, 0) and, from the upload
+    on, turns left towards (2, 1.5) then (1, 3), and stops there (its last waypoint)."""
+    sc = load("paper_2lm")
+    sc = sc.replace(clock=dataclasses.replace(sc.clock, duration_s=13.0, mode="lockstep"),
+                    leader=dataclasses.replace(sc.leader, mode="waypoints", waypoints=((8.0, 0.0),)),
+                pf=dataclasses.replace(sc.pf, process_std=(0.005, 0.005, 0.005)))  # a PF of cm, not 0.5 m
+    results, alive, poses, commands, world, nodes = _run_on_hub(sc, mission=(300, [(2.0, 1.5), (1.0, 3.0)]))
+    assert not alive and all(v == 0 for v in results.values()), results
+    lead = poses[:, 0]
+    assert abs(lead[290, 1]) < 0.3  # straight east before the mission
+    assert commands[300:400, 0, 1].mean() > 0.2  # turning left after it
+    d1 = np.hypot(lead[300:, 0] - 2.0, lead[300:, 1] - 1.5)
+    k1 = 300 + int(np.argmin(d1))
+    d2 = np.hypot(lead[k1:, 0] - 1.0, lead[k1:, 1] - 3.0)
+    assert d1.min() < 0.3 and d2.min() < 0.3, (d1.min(), d2.min())  # radius 0.2 m on the estimate
+    assert nodes[1].core.waypoints == ((2.0, 1.5), (1.0, 3.0)) and nodes[1].core.waypoint_index == 2
+    assert (commands[-50:, 0] == 0.0).all()  # stopped at its last waypoint
