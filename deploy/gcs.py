@@ -18,6 +18,10 @@ holds), lost robots and faults. It shows what the robots believe; truth only wit
 ``--ghost-truth``, as separate vehicles (system ``--ghost-offset`` + id). The world (250),
 recorder (251), launcher (252) and the bridge are never shown as vehicles.
 
+Missions: a waypoint leader takes a mission upload (MISSION_COUNT, MISSION_REQUEST_INT /
+MISSION_ITEM_INT, MISSION_ACK; NAV_WAYPOINT items in a global frame from ``--origin``, or
+LOCAL_NED) as its new waypoints (LEADER_WAYPOINTS on the bus, up to 12).
+
 Commands back: SET_MODE, COMMAND_LONG/COMMAND_INT MAV_CMD_DO_SET_MODE (custom mode HOLD = 4 holds;
 FOLLOW 6, AUTO 10 or GUIDED 15 resumes) and MAV_CMD_DO_PAUSE_CONTINUE (0 hold, 1 resume), to a
 robot (target_system = its id) or to every robot (0). The bridge sends OPERATOR_HOLD on the bus
@@ -57,6 +61,7 @@ from protocol.messages import (
     FaultEvent,
     FormationMode,
     Heartbeat,
+    LeaderWaypoints,
     OperatorHold,
     PoseEstimate,
     RelativeStateEstimate,
@@ -139,6 +144,12 @@ class Bridge:
         self.senders = g.SystemSenders(mod, conn, 1, self._sign if sign_key else None)
         self.gcs_seen: set[tuple[int, int]] = set()
         self.requests = 0
+        # mission uploads (MISSION_ITEM_INT protocol) for a waypoint leader, per (leader, GCS)
+        self.waypoint_leaders = ({r.id for r in sc.robots if r.role == "leader"} if sc.leader.mode == "waypoints"
+                                 else set())
+        self.skip_home = autopilot == AUTOPILOTS["ardupilotmega"]  # ArduPilot's item 0 is home
+        self.uploads: dict[tuple[int, tuple[int, int]], g.MissionUpload] = {}
+        self.missions = 0
         self.rx_gcs = 0
         s = sc.bus.swarm
         self.hb_in = bus.subscribe(keys.all_of_topic(s, keys.TOPIC_HEARTBEAT), maxlen=1024, types=(Heartbeat,))
@@ -151,6 +162,7 @@ class Bridge:
         self.truth_in = (bus.inbox(keys.all_truth(s), maxlen=4096, types=(TruePoses,))
                          if ghost_offset is not None else None)
         self.pub_op = bus.publisher(keys.operator(s))
+        self.pub_mission = bus.publisher(keys.mission(s))
         self.pub_status = bus.publisher(keys.status(s, keys.GCS_ID), block=False)
         self.hb = bus.start_heartbeat(keys.heartbeat(s, keys.GCS_ID), lambda: Heartbeat.ground(onboard=True))
         self.token = bus.alive(keys.alive(s, keys.GCS_ID))  # only now: every subscription is up
@@ -315,9 +327,81 @@ class Bridge:
                     for rid in self._targets(m.target_system, now):
                         self.ack(rid, m.command, g.MAV_RESULT_UNSUPPORTED, src)
             elif t == "MISSION_REQUEST_LIST":
-                for rid in self._targets(m.target_system, now):  # no mission on board: an empty one
+                for rid in self._targets(m.target_system, now):  # no mission download: an empty one
                     self.senders.send(rid, self.mod.MAVLink_mission_count_message(src[0], src[1], 0,
                                                                                   getattr(m, "mission_type", 0)))
+            elif t == "MISSION_COUNT" and m.target_system in self.robots:
+                self._mission_start(m.target_system, m.count, getattr(m, "mission_type", 0), src, now)
+            elif t in ("MISSION_ITEM_INT", "MISSION_ITEM") and m.target_system in self.robots:
+                self._mission_item(m, t == "MISSION_ITEM_INT", src, now)
+            elif t == "MISSION_CLEAR_ALL" and m.target_system in self.robots:
+                self._mission_start(m.target_system, 0, getattr(m, "mission_type", 0), src, now)
+
+    # ---- missions -------------------------------------------------------------------------------
+    def _mission_ack(self, rid: int, gcs: tuple[int, int], result: int, mission_type: int = 0) -> None:
+        self.log.info("MISSION_ACK from %d: %d", rid, result)
+        self.senders.send(rid, self.mod.MAVLink_mission_ack_message(gcs[0], gcs[1], result, mission_type))
+
+    def _mission_request(self, up: g.MissionUpload, seq: int, now: float) -> None:
+        up.deadline = now + 1.0
+        self.senders.send(up.rid, self.mod.MAVLink_mission_request_int_message(up.gcs[0], up.gcs[1], seq,
+                                                                              up.mission_type))
+
+    def _mission_start(self, rid: int, count: int, mission_type: int, src: tuple[int, int], now: float) -> None:
+        if mission_type != 0 or rid not in self.waypoint_leaders:
+            why = ("not a mission" if mission_type != 0 else "not a waypoint leader" if rid not in
+                   {r.id for r in self.sc.robots if r.role == "leader"} else "the leader flies a velocity profile")
+            self.log.warning("mission upload to robot %d refused: %s", rid, why)
+            self._mission_ack(rid, src, g.MAV_MISSION_UNSUPPORTED, mission_type)
+            return
+        if count - (1 if self.skip_home and count else 0) > LeaderWaypoints.MAX_ENTRIES:
+            self._mission_ack(rid, src, g.MAV_MISSION_NO_SPACE)
+            return
+        up = g.MissionUpload(rid, src, count, self.origin, self.skip_home)
+        if count == 0:
+            self._mission_done(up)
+            return
+        self.uploads[(rid, src)] = up
+        self._mission_request(up, 0, now)
+
+    def _mission_item(self, m: Any, scaled: bool, src: tuple[int, int], now: float) -> None:
+        up = self.uploads.get((m.target_system, src))
+        if up is None:
+            return
+        what, arg = up.item(m.seq, m.frame, m.command, m.x, m.y, scaled)
+        if what == "request":
+            self._mission_request(up, arg, now)
+            return
+        del self.uploads[(up.rid, src)]
+        if what == "fail":
+            self._mission_ack(up.rid, src, arg)
+        else:
+            self._mission_done(up)
+
+    def _mission_done(self, up: g.MissionUpload) -> None:
+        self.missions += 1
+        if len(up.points) > LeaderWaypoints.MAX_ENTRIES:  # more items than counted: cannot happen
+            self._mission_ack(up.rid, up.gcs, g.MAV_MISSION_NO_SPACE)
+            return
+        self.pub_mission.put(LeaderWaypoints.of(up.rid, self.missions, up.points))
+        self.log.warning("mission %d for robot %d: %d waypoints %s%s", self.missions, up.rid, len(up.points),
+                         [(round(x, 2), round(y, 2)) for x, y in up.points],
+                         f" ({up.skipped} other items skipped)" if up.skipped else "")
+        self.statustext(g.Text(up.rid, g.MAV_SEVERITY_NOTICE, f"robot {up.rid} mission: {len(up.points)} waypoints"))
+        self._mission_ack(up.rid, up.gcs, g.MAV_MISSION_ACCEPTED)
+
+    def _mission_timeouts(self, now: float) -> None:
+        for key, up in list(self.uploads.items()):
+            if now < up.deadline:
+                continue
+            if up.retries >= 5:
+                del self.uploads[key]
+                self.log.warning("mission upload to robot %d: no item %d after 5 requests: cancelled", up.rid,
+                                 up.next_seq)
+                self._mission_ack(up.rid, up.gcs, g.MAV_MISSION_OPERATION_CANCELLED)
+                continue
+            up.retries += 1
+            self._mission_request(up, up.next_seq, now)
 
     def _targets(self, target: int, now: float) -> list[int]:
         if target == 0:
@@ -360,6 +444,8 @@ class Bridge:
             now = time.monotonic()
             self.pump_bus(now)
             self.pump_gcs(now)
+            if self.uploads:
+                self._mission_timeouts(now)
             self.send_due(now)
             if now - last_status >= 1.0:
                 last_status = now
@@ -447,10 +533,11 @@ def main(argv: list[str] | None = None) -> int:
                 conn.close()
                 if bridge is not None:
                     c = bus.counters()["codec"]
-                    log.info("sent %d frames to the GCS (per system: %s), received %d; %d hold/resume requests; "
-                             "bus frames in %d (rejected %d, lost %d); CPU %.2f s",
+                    log.info("sent %d frames to the GCS (per system: %s), received %d; %d hold/resume requests, "
+                             "%d missions; bus frames in %d (rejected %d, lost %d); CPU %.2f s",
                              sum(bridge.senders.sent.values()), dict(sorted(bridge.senders.sent.items())),
-                             bridge.rx_gcs, bridge.requests, c["rx"], c["rejected"], c["lost"], time.process_time())
+                             bridge.rx_gcs, bridge.requests, bridge.missions, c["rx"], c["rejected"], c["lost"],
+                             time.process_time())
     except StopRequested as e:
         log.info("stopped by %s", e)
         return 0

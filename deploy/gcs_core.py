@@ -30,7 +30,7 @@ from protocol.messages import FormationMode
 __all__ = [
     "ROVER_MODES", "VehicleMode", "vehicle_mode", "requested_hold", "follower_pose", "ned", "Origin",
     "parse_origin", "Endpoint", "parse_endpoint", "EstimateBook", "SystemSenders", "SwarmView", "Text",
-    "PendingCommand", "CommandBook",
+    "PendingCommand", "CommandBook", "mission_point", "MissionUpload",
 ]
 
 # --------------------------------------------------------------------------- modes
@@ -158,6 +158,15 @@ class Origin:
         lat = self.lat_deg + math.degrees(north / r_m)
         lon = self.lon_deg + math.degrees(east / (r_n * max(math.cos(phi), 1e-9)))
         return lat, (lon + 180.0) % 360.0 - 180.0
+
+    def local(self, lat_deg: float, lon_deg: float) -> tuple[float, float]:
+        """(north, east) in metres of a point: the inverse of :meth:`geodetic`."""
+        phi = math.radians(self.lat_deg)
+        s2 = math.sin(phi) ** 2
+        r_n = _WGS84_A / math.sqrt(1.0 - _WGS84_E2 * s2)
+        r_m = r_n * (1.0 - _WGS84_E2) / (1.0 - _WGS84_E2 * s2)
+        dlon = (lon_deg - self.lon_deg + 180.0) % 360.0 - 180.0
+        return (math.radians(lat_deg - self.lat_deg) * r_m, math.radians(dlon) * r_n * max(math.cos(phi), 1e-9))
 
 
 DEFAULT_ORIGIN = Origin(47.397742, 8.545594, 488.0)
@@ -471,3 +480,68 @@ class CommandBook:
                 keep.append(p)
         self.pending = keep
         return out
+
+
+# --------------------------------------------------------------------------- missions
+
+MAV_CMD_NAV_WAYPOINT = 16
+GLOBAL_FRAMES = (0, 3, 5, 6, 10, 11)  # MAV_FRAME_GLOBAL(_INT), _RELATIVE_ALT(_INT), _TERRAIN_ALT(_INT)
+MAV_FRAME_LOCAL_NED = 1
+MAV_MISSION_ACCEPTED = 0
+MAV_MISSION_UNSUPPORTED_FRAME = 2
+MAV_MISSION_UNSUPPORTED = 3
+MAV_MISSION_NO_SPACE = 4
+MAV_MISSION_OPERATION_CANCELLED = 15
+
+
+def mission_point(origin: Origin, frame: int, x: float, y: float, scaled: bool) -> tuple[float, float] | None:
+    """A mission item's position in the world frame (x east, y north), or None for a frame this
+    swarm does not fly. ``scaled``: MISSION_ITEM_INT (lat/lon in 1e-7 degrees, local metres x 1e4)
+    rather than MISSION_ITEM (degrees, metres)."""
+    if frame in GLOBAL_FRAMES:
+        k = 1e-7 if scaled else 1.0
+        north, east = origin.local(x * k, y * k)
+        return (east, north)
+    if frame == MAV_FRAME_LOCAL_NED:
+        k = 1e-4 if scaled else 1.0
+        return (y * k, x * k)  # x north, y east
+    return None
+
+
+@dataclass
+class MissionUpload:
+    """One GCS's mission upload to the leader ``rid`` (MISSION_COUNT, then MISSION_REQUEST_INT /
+    MISSION_ITEM_INT per item, then MISSION_ACK), as a pure state machine: :meth:`item` takes each
+    item and says what to send next. ``skip_home``: item 0 is ArduPilot's home position (with
+    ``--autopilot ardupilotmega``), not a waypoint. Items other than NAV_WAYPOINT are skipped."""
+
+    rid: int
+    gcs: tuple[int, int]
+    count: int
+    origin: Origin
+    skip_home: bool = False
+    mission_type: int = 0
+    deadline: float = 0.0
+    retries: int = 0
+    next_seq: int = 0
+    points: list[tuple[float, float]] = field(default_factory=list)
+    skipped: int = 0
+
+    def item(self, seq: int, frame: int, command: int, x: float, y: float, scaled: bool) -> tuple[str, int]:
+        """("request", seq) to ask for (the next one, or again the expected one), ("done", 0) when the
+        last is in (``points`` is the mission), ("fail", MAV_MISSION_RESULT) to abort with that ACK."""
+        if seq != self.next_seq:
+            return ("request", self.next_seq)
+        if not (self.skip_home and seq == 0):
+            if command == MAV_CMD_NAV_WAYPOINT:
+                p = mission_point(self.origin, frame, x, y, scaled)
+                if p is None:
+                    return ("fail", MAV_MISSION_UNSUPPORTED_FRAME)
+                if not all(math.isfinite(v) for v in p):
+                    return ("fail", MAV_MISSION_UNSUPPORTED)
+                self.points.append(p)
+            else:
+                self.skipped += 1
+        self.next_seq += 1
+        self.retries = 0
+        return ("done", 0) if self.next_seq >= self.count else ("request", self.next_seq)

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import math
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -26,6 +27,19 @@ from protocol.transport.zenoh_transport import free_tcp_endpoint  # noqa: E402
 
 ORIGIN = "47.0,8.0,100"
 HOLD, FOLLOW = 4, 6
+MISSION = [(2.0, 1.0), (1.5, 2.0)]  # world frame (x east, y north), uploaded as lat/lon from ORIGIN
+
+
+def _waypoint_scenario(tmp_path: Path) -> Path:
+    """The paper scenario with a waypoint leader (heading east to (8, 0)) whose particle filter's
+    noise is matched to the world's (cm, not the paper's 0.5 m): it flies the uploaded mission."""
+    text = (ROOT / "deploy" / "scenarios" / "paper_2lm.toml").read_text()
+    new = text.replace('[leader]\nmode = "profile"', '[leader]\nmode = "waypoints"\nwaypoints = [[8.0, 0.0]]')
+    new = new.replace("process_std = [0.05, 0.05, 0.05]", "process_std = [0.005, 0.005, 0.005]")
+    assert new.count("process_std = [0.005") == 1 and 'mode = "waypoints"' in new
+    p = tmp_path / "waypoints.toml"
+    p.write_text(new)
+    return p
 
 
 def _listen() -> tuple[object, int]:
@@ -42,6 +56,8 @@ class Capture:
         self.local: list[tuple[int, int, float, float]] = []  # (sysid, time_boot_ms, north, east)
         self.glob: list[tuple[int, int, int, int]] = []
         self.acks: list[tuple[float, int, int, int]] = []  # (t, sysid, command, result)
+        self.mission_acks: list[tuple[float, int, int]] = []  # (t, sysid, type)
+        self.mission_requests: list[tuple[int, int]] = []  # (sysid, seq)
         self.texts: list[tuple[int, str]] = []
         self.t_first: float | None = None
 
@@ -62,6 +78,10 @@ class Capture:
             self.acks.append((now, src[0], m.command, m.result))
         elif t == "STATUSTEXT":
             self.texts.append((src[0], m.text))
+        elif t == "MISSION_ACK":
+            self.mission_acks.append((now, src[0], m.type))
+        elif t == "MISSION_REQUEST_INT":
+            self.mission_requests.append((src[0], m.seq))
 
 
 def _composer(log):
@@ -86,20 +106,23 @@ def _composer(log):
 
 @pytest.fixture(scope="module")
 def gcs_run(tmp_path_factory):
-    """Realtime paper run (10 s) with the bridge, mavutil as the GCS; at 3 s robot 3 is asked to HOLD
-    (SET_MODE), 2.5 s later to resume (COMMAND_LONG DO_SET_MODE FOLLOW)."""
+    """Realtime run (12 s, the paper's robots, a waypoint leader) with the bridge, mavutil as the GCS:
+    2 s after the robots drive a mission of two waypoints is uploaded to the leader (and one to robot
+    2, which is no leader); at 3 s robot 3 is asked to HOLD (SET_MODE), 2.5 s later to resume
+    (COMMAND_LONG DO_SET_MODE FOLLOW)."""
     tmp_path = tmp_path_factory.mktemp("gcs")
     conn, port = _listen()
     out = tmp_path / "run"
     key = tmp_path / "swarm.key"
     save_key(key, generate_key())  # --key-file: the run signs with this key
     argv = [sys.executable, "-m", "deploy.launch", "--out", str(out), "--quiet", "--clock", "realtime",
-            "--duration", "10", "--no-report", "--key-file", str(key), "--gcs", f"udpout:127.0.0.1:{port}",
-            "--gcs-origin", ORIGIN]
+            "--duration", "12", "--no-report", "--key-file", str(key), "--gcs", f"udpout:127.0.0.1:{port}",
+            "--gcs-origin", ORIGIN, "--scenario", str(_waypoint_scenario(tmp_path))]
     p = subprocess.Popen(argv, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                          stdin=subprocess.DEVNULL)
     cap = Capture()
     asked: dict[str, float] = {}
+    origin = Origin(*map(float, ORIGIN.split(",")))
     try:
         t_end = time.monotonic() + 90
         while time.monotonic() < t_end:
@@ -112,6 +135,16 @@ def gcs_run(tmp_path_factory):
             cap.take(m, now)
             hb = cap.hb
             driving = all(hb.get(r) and hb[r][-1][1] in (6, 10) for r in (1, 2, 3, 4))
+            if "mission" not in asked and driving and now - cap.t_first > 2.0:
+                conn.mav.mission_count_send(1, 1, len(MISSION), 0)
+                conn.mav.mission_count_send(2, 1, 1, 0)  # a follower has no mission: UNSUPPORTED
+                asked["mission"] = now
+            if m.get_type() == "MISSION_REQUEST_INT" and m.get_srcSystem() == 1 and m.seq < len(MISSION):
+                x, y = MISSION[m.seq]
+                lat, lon = origin.geodetic(y, x)
+                conn.mav.mission_item_int_send(1, 1, m.seq, mavutil.mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT,
+                                               mavutil.mavlink.MAV_CMD_NAV_WAYPOINT, 0, 1, 0, 0, 0, 0,
+                                               round(lat * 1e7), round(lon * 1e7), 0.0, 0)
             if "hold" not in asked and driving and now - cap.t_first > 3.0:
                 conn.mav.set_mode_send(3, mavutil.mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, HOLD)
                 asked["hold"] = now
@@ -168,6 +201,31 @@ def test_a_robot_holds_when_the_gcs_asks_and_resumes(gcs_run) -> None:
     assert sum(1 for k in range(k0, k1) if k in cmds3) >= 0.9 * (k1 - k0)
     assert any(cmds3.get(k, (0.0, 0.0))[0] > 0.0 for k in range(k1, k1 + 100))  # drives again
     assert (3, "robot 3 HOLD: by the operator") in cap.texts
+
+
+def test_the_waypoint_leader_flies_a_mission_uploaded_by_the_gcs(gcs_run) -> None:
+    """MISSION_COUNT / MISSION_REQUEST_INT / MISSION_ITEM_INT / MISSION_ACK to the leader: ACCEPTED,
+    and it turns from its scenario's heading (east) to the uploaded waypoints (lat/lon from the
+    origin), passing within 0.3 m of the first; the upload to a follower is UNSUPPORTED."""
+    cap, asked, log = gcs_run["cap"], gcs_run["asked"], gcs_run["log"]
+    assert "mission" in asked
+    assert cap.mission_requests[:2] == [(1, 0), (1, 1)], cap.mission_requests
+    assert sorted((s, t) for _, s, t in cap.mission_acks) == [(1, 0), (2, 3)], cap.mission_acks
+    assert (1, f"robot 1 mission: {len(MISSION)} waypoints") in cap.texts
+    truth = sorted((f.msg.step, e[1], e[2]) for frames in log.of_kind("truth").values() for f in frames
+                   for e in f.msg.entries() if e[0] == 1)
+    cmds = {f.msg.step: f.msg.w_radps for f in log.frames[keys.cmd("formation", 1)]}
+    d1 = [math.hypot(x - MISSION[0][0], y - MISSION[0][1]) for k, x, y in truth]
+    assert min(d1) < 0.3, min(d1)
+    got = re.search(r"mission 1 from the ground station after step (\d+)",
+                    (gcs_run["out"] / "logs" / "leader1.log").read_text())
+    assert got, "the leader never logged the mission"
+    k_up = int(got.group(1))
+    assert truth[d1.index(min(d1))][0] > k_up
+    assert max(abs(y) for k, x, y in truth if k <= k_up) < 0.1  # straight east before the upload
+    turn = [cmds[k] for k in range(k_up + 1, k_up + 100) if k in cmds]
+    assert sum(turn) / len(turn) > 0.2  # left, towards the first waypoint, at once
+    assert max(y for k, x, y in truth) > MISSION[0][1]  # and on towards the second
 
 
 def _check_positions(cap: Capture, log) -> dict[int, int]:

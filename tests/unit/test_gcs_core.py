@@ -206,3 +206,32 @@ def test_command_book_acks_when_the_robot_reports_the_mode() -> None:
     assert book.request(v, 7, True, 176, gcs, 6.0) == ([], [])  # not a robot of this swarm: not ours
     v.set_alive(2, False, 6.0)
     assert book.request(v, 2, True, 176, gcs, 6.0) == ([], [(2, 176, g.MAV_RESULT_TEMPORARILY_REJECTED, gcs)])
+
+
+def test_origin_local_inverts_geodetic() -> None:
+    o = g.Origin(47.397742, 8.545594, 488.0)
+    rng = np.random.default_rng(3)
+    for north, east in rng.uniform(-500, 500, (50, 2)):
+        n, e = o.local(*o.geodetic(north, east))
+        assert abs(n - north) < 1e-6 and abs(e - east) < 1e-6
+
+
+def test_mission_upload_state_machine() -> None:
+    o = g.Origin(47.0, 8.0)
+    lat, lon = o.geodetic(1.5, 2.0)  # world (2, 1.5)
+    up = g.MissionUpload(1, (255, 190), 4, o, skip_home=True)
+    home = (0, 16, round(47.0 * 1e7), round(8.0 * 1e7))
+    assert up.item(0, 6, *home[1:], True) == ("request", 1)  # home skipped
+    assert up.item(2, 6, 16, 0, 0, True) == ("request", 1)  # out of order: ask for 1 again
+    assert up.item(1, 6, 16, round(lat * 1e7), round(lon * 1e7), True) == ("request", 2)
+    assert up.item(2, 6, 16, round(lat * 1e7), round(lon * 1e7), True) == ("request", 3)
+    assert up.item(3, 6, 16, round(lat * 1e7), round(lon * 1e7), True) == ("done", 0) and len(up.points) == 3
+    up2 = g.MissionUpload(1, (255, 190), 3, o)
+    assert up2.item(0, 1, 16, 30000, 10000, True) == ("request", 1)  # LOCAL_NED x north 3 m, y east 1 m
+    assert up2.item(1, 3, 178, 0.0, 0.0, False) == ("request", 2)  # DO_CHANGE_SPEED: skipped
+    assert up2.item(2, 3, 16, lat, lon, False) == ("done", 0)
+    assert up2.points[0] == pytest.approx((1.0, 3.0)) and up2.points[1] == pytest.approx((2.0, 1.5), abs=1e-6)
+    assert up2.skipped == 1
+    bad = g.MissionUpload(1, (255, 190), 1, o)
+    assert bad.item(0, 8, 16, 0, 0, True) == ("fail", g.MAV_MISSION_UNSUPPORTED_FRAME)  # MAV_FRAME_BODY_NED
+    assert up.points[0] == pytest.approx((2.0, 1.5), abs=2e-2)  # 1e-7 deg ~ 1 cm
