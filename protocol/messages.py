@@ -305,7 +305,8 @@ class LeaderWaypoints:
     y_m: Floats12
 
     @classmethod
-    def of(cls, target_system: int, mission_id: int, points: Iterable[tuple[float, float]]) -> "LeaderWaypoints":
+    def of(cls, target_system: int, mission_id: int,
+           points: Iterable[tuple[float, float]]) -> "LeaderWaypoints":
         pts = [(float(x), float(y)) for x, y in points]
         if len(pts) > LEADER_WAYPOINTS_MAX:
             raise ValueError(f"LEADER_WAYPOINTS.count: at most {LEADER_WAYPOINTS_MAX} waypoints (got {len(pts)})")
