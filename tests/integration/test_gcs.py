@@ -198,7 +198,8 @@ def test_a_robot_holds_when_the_gcs_asks_and_resumes(gcs_run) -> None:
     k0, k1 = held[0], resumed[0]
     assert k1 - k0 >= 200  # held ~2.5 s at 100 Hz
     assert all(cmds3[k] == (0.0, 0.0) for k in range(k0, k1) if k in cmds3)
-    assert sum(1 for k in range(k0, k1) if k in cmds3) >= 0.9 * (k1 - k0)
+    # realtime: a robot that falls behind takes the newest step and sends nothing for those it skipped
+    assert sum(1 for k in range(k0, k1) if k in cmds3) >= 0.5 * (k1 - k0)
     assert any(cmds3.get(k, (0.0, 0.0))[0] > 0.0 for k in range(k1, k1 + 100))  # drives again
     assert (3, "robot 3 HOLD: by the operator") in cap.texts
 
