@@ -186,8 +186,11 @@ class Bridge:
             sid = rx.header.sysid
             view.heard(sid, now)
             r = view.robots.get(sid)
-            if r is not None and r.mode is None and rx.msg.custom_mode in FormationMode._value2member_map_:
-                texts += view.set_mode(sid, FormationMode(rx.msg.custom_mode), now)
+            if r is not None and r.mode is None:  # its mode until its first AGENT_STATUS
+                try:
+                    texts += view.set_mode(sid, FormationMode(rx.msg.custom_mode), now)
+                except ValueError:
+                    pass
         for rx in self.status_in.drain():
             sid = rx.header.sysid
             if sid in view.robots:
@@ -455,7 +458,8 @@ class Bridge:
             self.est_in.wait(0.01)
 
 
-def _open_link(ep: g.Endpoint, log: logging.Logger) -> Any:
+def _open_link(ep: g.Endpoint, log: logging.Logger) -> tuple[Any, Any]:
+    """The mavutil connection of ``ep`` and the GCS-side dialect module (MAVLink 2, ardupilotmega)."""
     os.environ["MAVLINK20"] = "1"  # before pymavlink picks its dialect: MAVLink 2 on the GCS link
     from pymavlink import mavutil
 
