@@ -84,6 +84,7 @@ class FollowerNode(RobotNode):
         self.state_file = Path(state_file) if state_file else None
         self.saved = self._load_state()
         self._saved_lead_cmd = (0.0, 0.0)
+        self._operator_held = False
 
     def _take(self) -> None:
         rid, lid = self.id, self.leader_id
@@ -354,11 +355,15 @@ class FollowerNode(RobotNode):
         o = self.obs.get(k)
         recovering = self.core.recovering
         own = self._own_applied(k, previous, gap_from)
+        hold = self.orphan or self.operator_hold  # the operator's hold: (0, 0), the leader's u1 as heard
+        if self._operator_held and not self.operator_hold:
+            self._recover(k)  # resumed by the operator: its leader drove on meanwhile
+        self._operator_held = self.operator_hold
         if o is None:
-            out = self.core.step(k, float("nan"), float("nan"), False, u1, hold=self.orphan, gap_leader_cmds=gap_u1,
+            out = self.core.step(k, float("nan"), float("nan"), False, u1, hold=hold, gap_leader_cmds=gap_u1,
                                  own_cmds=own)
         else:
-            out = self.core.step(k, o.phi_rad, o.alpha_rad, bool(o.valid), u1, hold=self.orphan,
+            out = self.core.step(k, o.phi_rad, o.alpha_rad, bool(o.valid), u1, hold=hold,
                                  gap_leader_cmds=gap_u1, own_cmds=own)
         for old in [j for j in self.obs if j <= k]:
             del self.obs[old]
