@@ -13,26 +13,43 @@ import argparse
 import json
 import logging
 import threading
-
-import zenoh
+from pathlib import Path
+from typing import TYPE_CHECKING
 
 from protocol.cli import setup_logging
-from protocol.transport.zenoh_transport import open_session
+from protocol.transport.zenoh_transport import make_config, open_session
 
-__all__ = ["main"]
+if TYPE_CHECKING:
+    import zenoh
+
+__all__ = ["main", "router_config", "DEFAULT_LISTEN"]
+
+DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
 
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m deploy.router", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
-                   help="endpoint to listen on (repeatable; default tcp/127.0.0.1:7447)")
+                   help="endpoint to listen on (repeatable; default: the config file's, else tcp/127.0.0.1:7447)")
     p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
                    help="another router to connect to (repeatable)")
-    p.add_argument("--zenoh-config", metavar="FILE", help="Zenoh JSON5 config (auth, ACLs, TLS ...)")
+    p.add_argument("--zenoh-config", metavar="FILE",
+                   help="Zenoh JSON5 config (auth, ACLs, TLS ...; python -m deploy.secure init writes them) "
+                        "merged over the router's defaults (listen tcp/127.0.0.1:7447, multicast scouting "
+                        "and shared memory off): it wins for the keys it sets, --listen/--connect win over it")
     p.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
     p.add_argument("--exit-with-parent", action="store_true", help="stop when the parent process dies")
     return p
+
+
+def router_config(args: argparse.Namespace) -> "zenoh.Config":
+    """The router's Zenoh config: make_config's defaults (multicast scouting and shared memory
+    off), listening on :data:`DEFAULT_LISTEN` unless the file or ``--listen`` says otherwise, the
+    ``--zenoh-config`` file merged over them; connecting to other routers retries for ever
+    (Zenoh's router default)."""
+    return make_config(mode="router", listen=args.listen or None, connect=args.connect,
+                       config_file=args.zenoh_config, connect_timeout_ms=None, default_listen=[DEFAULT_LISTEN])
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -41,27 +58,22 @@ def main(argv: list[str] | None = None) -> int:
     from protocol.cli import StopRequested, die, install_stop_handlers
 
     install_stop_handlers(args.exit_with_parent)
+    if args.zenoh_config and not Path(args.zenoh_config).is_file():
+        die(f"Zenoh config file not found: {args.zenoh_config}")
     try:
-        cfg = zenoh.Config.from_file(args.zenoh_config) if args.zenoh_config else zenoh.Config()
-    except Exception as e:
-        die(f"bad Zenoh config {args.zenoh_config}: {e}")
-    cfg.insert_json5("mode", json.dumps("router"))
-    listen = args.listen or (["tcp/127.0.0.1:7447"] if not args.zenoh_config else [])
-    if listen:
-        cfg.insert_json5("listen/endpoints", json.dumps(listen))
-    if args.connect:
-        cfg.insert_json5("connect/endpoints", json.dumps(args.connect))
-    cfg.insert_json5("scouting/multicast/enabled", "false")
-    if not args.zenoh_config:  # as make_config: every frame is far below shared memory's 3 KB
-        cfg.insert_json5("transport/shared_memory/enabled", "false")
+        cfg = router_config(args)
+    except (ValueError, OSError) as e:
+        die(f"bad Zenoh config: {e}")
+    listen = json.loads(cfg.get_json("listen/endpoints"))
+    connect = json.loads(cfg.get_json("connect/endpoints"))
     try:
         session = open_session(cfg)
     except Exception as e:
         die(f"cannot start the router on {', '.join(listen)}: {e}")
     stop = threading.Event()
     try:
-        log.info("router up: listening on %s%s", ", ".join(listen) or "(config)",
-                 f", connected to {', '.join(args.connect)}" if args.connect else "")
+        log.info("router up: listening on %s%s", ", ".join(listen) or "nothing",
+                 f", connecting to {', '.join(connect)}" if connect else "")
         while not stop.wait(3600):
             pass
     except StopRequested as e:

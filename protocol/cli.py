@@ -5,7 +5,7 @@ One set of flags for every process, so a user on several hosts starts each the s
     --connect tcp/HOST:PORT   join a Zenoh router or peer (repeatable)
     --listen tcp/HOST:PORT    accept connections (repeatable)
     --mode peer|client        Zenoh session mode (client for a star around a router)
-    --zenoh-config FILE       a Zenoh JSON5 config (other flags override its endpoints)
+    --zenoh-config FILE       a Zenoh JSON5 config merged over the project's defaults (flags win)
     --key-file FILE           the swarm's 32-byte MAVLink signing key
     --no-signing              debugging only, loudly logged
     --log-level LEVEL
@@ -14,6 +14,7 @@ One set of flags for every process, so a user on several hosts starts each the s
 from __future__ import annotations
 
 import argparse
+import json
 import logging
 import os
 import signal
@@ -50,9 +51,14 @@ def add_bus_args(p: argparse.ArgumentParser) -> None:
                    help="Zenoh endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable)")
     g.add_argument("--listen", action="append", default=None, metavar="ENDPOINT",
                    help="Zenoh endpoint to listen on (repeatable; default tcp/127.0.0.1:0 for peers)")
-    g.add_argument("--mode", choices=("peer", "client"), default="peer",
-                   help="Zenoh session mode: 'client' for a star around a router (default: peer)")
-    g.add_argument("--zenoh-config", metavar="FILE", help="Zenoh JSON5 config file")
+    g.add_argument("--mode", choices=("peer", "client"), default=None,
+                   help="Zenoh session mode: 'client' for a star around a router (default: the "
+                        "--zenoh-config file's, else peer)")
+    g.add_argument("--zenoh-config", metavar="FILE",
+                   help="Zenoh JSON5 config (TLS, credentials, ...; python -m deploy.secure init writes "
+                        "them) merged over the project's defaults: it wins for the keys it sets; "
+                        "--mode/--listen/--connect/--lease-ms win over it; relative file paths in it are "
+                        "relative to the file")
     g.add_argument("--lease-ms", type=int, default=None,
                    help="Zenoh lease: how fast others notice this process hang (default: Zenoh's 10 s)")
     g.add_argument("--key-file", metavar="FILE", help="the swarm's 32-byte MAVLink 2 signing key")
@@ -100,6 +106,8 @@ def signing_key(args: argparse.Namespace, scenario: Scenario | None = None) -> b
 
 def open_bus(args: argparse.Namespace, sysid: int, key: bytes | None) -> Bus:
     codec = Codec(sysid, 1, key)
+    if args.zenoh_config and not Path(args.zenoh_config).is_file():
+        die(f"Zenoh config file not found: {args.zenoh_config}")
     try:
         cfg = make_config(
             mode=args.mode,
@@ -112,8 +120,7 @@ def open_bus(args: argparse.Namespace, sysid: int, key: bytes | None) -> Bus:
         die(f"bad Zenoh options: {e}")
     except Exception as e:  # zenoh raises its own ZError for a bad file or endpoint
         die(f"bad Zenoh config: {e}")
-    if args.zenoh_config and not Path(args.zenoh_config).is_file():
-        die(f"Zenoh config file not found: {args.zenoh_config}")
+    args.mode = json.loads(cfg.get_json("mode"))  # the effective mode (the file's when no --mode)
     try:
         return Bus.open(codec, cfg)
     except Exception as e:

@@ -23,6 +23,7 @@ import socket
 import threading
 import time
 from collections.abc import Callable, Sequence
+from pathlib import Path
 from typing import Any
 
 import zenoh
@@ -32,7 +33,7 @@ from protocol.transport.keyexpr import is_concrete
 
 log = logging.getLogger(__name__)
 
-__all__ = ["ZenohTransport", "make_config", "open_session", "free_tcp_endpoint", "LOOPBACK_LISTEN", "ZENOH_RUNTIME_DEFAULT"]
+__all__ = ["ZenohTransport", "make_config", "load_config_file", "open_session", "free_tcp_endpoint", "LOOPBACK_LISTEN", "ZENOH_RUNTIME_DEFAULT"]
 
 LOOPBACK_LISTEN = "tcp/127.0.0.1:0"
 
@@ -48,59 +49,125 @@ _monotonic = time.monotonic
 _tnew = tuple.__new__  # builds a Sample without a Python-level __new__ frame
 
 
+CONFIG_PATH_KEYS = (
+    ("transport", "link", "tls", "root_ca_certificate"),
+    ("transport", "link", "tls", "listen_private_key"),
+    ("transport", "link", "tls", "listen_certificate"),
+    ("transport", "link", "tls", "connect_private_key"),
+    ("transport", "link", "tls", "connect_certificate"),
+    ("transport", "auth", "usrpwd", "dictionary_file"),
+)
+"""Keys of a Zenoh config that name files: :func:`load_config_file` resolves a relative path in
+them against the config file's folder (Zenoh itself would take it relative to the working
+directory), so a folder of configs and certificates can be copied anywhere."""
+
+
+def load_config_file(path: str | os.PathLike[str]) -> dict[str, Any]:
+    """A Zenoh JSON5 config file as a dict, its relative file paths (:data:`CONFIG_PATH_KEYS`)
+    made absolute against the file's folder. Raises FileNotFoundError, or ValueError naming the
+    file for anything that is not a JSON5 object (Zenoh's YAML form is not read here)."""
+    import json5
+
+    p = Path(path)
+    if p.suffix.lower() in (".yaml", ".yml"):
+        raise ValueError(f"{p}: only JSON5 Zenoh configs are supported (not YAML)")
+    text = p.read_text()  # FileNotFoundError for a missing file
+    try:
+        tree = json5.loads(text)
+    except ValueError as e:
+        raise ValueError(f"{p}: not valid JSON5: {e}") from None
+    if not isinstance(tree, dict):
+        raise ValueError(f"{p}: a Zenoh config must be a JSON5 object, got {type(tree).__name__}")
+    for path_key in CONFIG_PATH_KEYS:
+        node = tree
+        for k in path_key[:-1]:
+            node = node.get(k) if isinstance(node, dict) else None
+        if isinstance(node, dict) and isinstance(node.get(path_key[-1]), str):
+            f = Path(node[path_key[-1]]).expanduser()
+            node[path_key[-1]] = str(f if f.is_absolute() else (p.parent / f).resolve())
+    return tree
+
+
+def _merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
+    """``over`` deep-merged into ``base``: objects merge key by key, anything else replaces."""
+    out = dict(base)
+    for k, v in over.items():
+        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
+def _has(tree: dict[str, Any], *path: str) -> bool:
+    for k in path:
+        if not isinstance(tree, dict) or k not in tree:
+            return False
+        tree = tree[k]
+    return True
+
+
 def make_config(
     *,
-    mode: str = "peer",
+    mode: str | None = None,
     listen: Sequence[str] | None = None,
     connect: Sequence[str] = (),
     multicast_scouting: bool = False,
     lease_ms: int | None = None,
     keep_alive: int | None = None,
-    config_file: str | None = None,
+    config_file: str | os.PathLike[str] | None = None,
     connect_timeout_ms: int | None = 10_000,
     extra: dict[str, Any] | None = None,
+    default_listen: Sequence[str] | None = None,
 ) -> zenoh.Config:
-    """A Zenoh config.
+    """A Zenoh config: the project's defaults, then ``config_file``'s keys, then the explicit options.
 
-    Default (no file): ``mode`` peer listening on ``tcp/127.0.0.1:0`` (a free port), multicast
-    scouting off, so nothing leaves the machine and runs do not find each other by accident; pass
-    ``connect=["tcp/127.0.0.1:PORT"]`` to join a peer/router. Zenoh's shared-memory transport is off:
-    it only carries payloads of 3 KB or more, every frame here is far smaller, and each put still
-    pays for it.
+    Defaults: ``mode`` peer listening on ``tcp/127.0.0.1:0`` (a free port; a client listens on
+    nothing; ``default_listen`` replaces that default), multicast scouting off, so nothing leaves
+    the machine and runs do not find each other by accident; pass ``connect=["tcp/127.0.0.1:PORT"]``
+    to join a peer/router. Zenoh's shared-memory transport is off: it only carries payloads of
+    3 KB or more, every frame here is far smaller, and each put still pays for it. With connect
+    endpoints, opening keeps retrying them for ``connect_timeout_ms`` (every 50 ms growing to 1 s),
+    so a client can start before its router; Zenoh's default for a client is to fail at once.
+    None keeps Zenoh's defaults.
 
-    ``config_file``: start from a Zenoh JSON5 file (then only the explicitly given options
-    override it). ``lease_ms``: ``transport/link/tx/lease``: set it short on processes that others
-    must see disappear quickly when hung or partitioned (a killed process's token goes at once).
-    ``connect_timeout_ms``: how long opening keeps retrying the ``connect`` endpoints (every 50 ms
-    growing to 1 s), so a client can start before its router; Zenoh's default for a client is to
-    fail at once. None keeps Zenoh's defaults. ``extra``: more ``key -> value`` pairs for
-    ``Config.insert_json5``.
+    ``config_file``: a Zenoh JSON5 file merged over those defaults (:func:`load_config_file`):
+    it wins for the keys it sets (objects merge key by key), the defaults stay for the others.
+    The explicit options win over both: ``mode`` (None: the file's, else peer), ``listen`` (None:
+    the file's, else the default), ``connect`` (added when non-empty), ``lease_ms``
+    (``transport/link/tx/lease``: set it short on processes that others must see disappear quickly
+    when hung or partitioned; a killed process's token goes at once), ``keep_alive``, and
+    ``extra`` (``"a/b/c" -> value`` pairs).
     """
-    if mode not in ("peer", "client", "router"):
+    if mode is not None and mode not in ("peer", "client", "router"):
         raise ValueError(f"zenoh mode must be peer, client or router (got {mode!r})")
-    if config_file is not None:
-        cfg = zenoh.Config.from_file(str(config_file))
-        if listen is not None:
-            cfg.insert_json5("listen/endpoints", json.dumps(list(listen)))
-        if connect:
-            cfg.insert_json5("connect/endpoints", json.dumps(list(connect)))
-    else:
-        cfg = zenoh.Config()
-        cfg.insert_json5("mode", json.dumps(mode))
-        if listen is None:
-            listen = [] if mode == "client" else [LOOPBACK_LISTEN]
-        cfg.insert_json5("listen/endpoints", json.dumps(list(listen)))
-        cfg.insert_json5("connect/endpoints", json.dumps(list(connect)))
-        cfg.insert_json5("scouting/multicast/enabled", json.dumps(bool(multicast_scouting)))
-        cfg.insert_json5("transport/shared_memory/enabled", "false")
-    if connect and connect_timeout_ms is not None:
-        cfg.insert_json5("connect/timeout_ms", json.dumps(int(connect_timeout_ms)))
-        cfg.insert_json5(
-            "connect/retry", json.dumps({"period_init_ms": 50, "period_max_ms": 1000, "period_increase_factor": 2})
-        )
+    if lease_ms is not None and lease_ms < 100:
+        raise ValueError(f"lease_ms must be >= 100 (got {lease_ms})")
+    user = load_config_file(config_file) if config_file is not None else {}
+    mode = mode or user.get("mode") or "peer"
+    if mode not in ("peer", "client", "router"):
+        raise ValueError(f"zenoh mode must be peer, client or router (got {mode!r} in {config_file})")
+    if default_listen is None:
+        default_listen = [] if mode == "client" else [LOOPBACK_LISTEN]
+    tree: dict[str, Any] = {
+        "mode": mode,
+        "listen": {"endpoints": list(default_listen)},
+        "connect": {"endpoints": []},
+        "scouting": {"multicast": {"enabled": bool(multicast_scouting)}},
+        "transport": {"shared_memory": {"enabled": False}},
+    }
+    connects = bool(connect) or (_has(user, "connect", "endpoints") and bool(user["connect"]["endpoints"]))
+    if connects and connect_timeout_ms is not None:
+        tree["connect"]["timeout_ms"] = int(connect_timeout_ms)
+        tree["connect"]["retry"] = {"period_init_ms": 50, "period_max_ms": 1000, "period_increase_factor": 2}
+    tree = _merge(tree, user)
+    tree["mode"] = mode
+    if listen is not None:
+        tree["listen"]["endpoints"] = list(listen)
+    if connect:
+        tree["connect"]["endpoints"] = list(connect)
+    try:
+        cfg = zenoh.Config.from_json5(json.dumps(tree))
+    except Exception as e:  # zenoh.ZError: an unknown key or a bad value in the file
+        raise ValueError(f"{config_file}: Zenoh refuses this config: {e}" if config_file else str(e)) from None
     if lease_ms is not None:
-        if lease_ms < 100:
-            raise ValueError(f"lease_ms must be >= 100 (got {lease_ms})")
         cfg.insert_json5("transport/link/tx/lease", json.dumps(int(lease_ms)))
     if keep_alive is not None:
         cfg.insert_json5("transport/link/tx/keep_alive", json.dumps(int(keep_alive)))
