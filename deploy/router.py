@@ -69,7 +69,9 @@ def main(argv: list[str] | None = None) -> int:
     try:
         session = open_session(cfg)
     except Exception as e:
-        die(f"cannot start the router on {', '.join(listen)}: {e}")
+        from protocol.transport.zenoh_diagnose import explain_open_failure
+
+        die(f"cannot start the router (listening on {', '.join(listen) or 'nothing'}): {explain_open_failure(cfg, e)}")
     stop = threading.Event()
     try:
         log.info("router up: listening on %s%s", ", ".join(listen) or "nothing",

@@ -23,6 +23,7 @@ from pathlib import Path
 from typing import Any, NoReturn
 
 from protocol.bus import Bus
+from protocol.transport.zenoh_diagnose import explain_open_failure
 from protocol.transport.zenoh_transport import make_config
 from protocol.mavlink import Codec
 from protocol.scenario import Scenario, ScenarioError, from_msgpack, load
@@ -123,8 +124,8 @@ def open_bus(args: argparse.Namespace, sysid: int, key: bytes | None) -> Bus:
     args.mode = json.loads(cfg.get_json("mode"))  # the effective mode (the file's when no --mode)
     try:
         return Bus.open(codec, cfg)
-    except Exception as e:
-        die(f"cannot open the Zenoh session ({', '.join(args.connect) or 'no --connect'}): {e}")
+    except Exception as e:  # one line naming the endpoint and the likely cause (TLS, credentials, ...)
+        die(f"cannot open the Zenoh session: {explain_open_failure(cfg, e)}")
 
 
 def install_link_faults(bus: Bus, sc: Scenario, sysid: int, log: logging.Logger) -> Any:

@@ -1,5 +1,6 @@
 """python -m deploy.secure init: its files, and its configs on real Zenoh sessions over 127.0.0.1:
-TLS routers with mutual TLS, usrpwd and the ACL; what passes and what Zenoh refuses."""
+TLS routers with mutual TLS, usrpwd and the ACL; what passes, what Zenoh refuses, and one-line
+errors when a session cannot open."""
 
 from __future__ import annotations
 
@@ -23,6 +24,7 @@ from protocol.mavlink import Codec
 from protocol.messages import Tick, TruePoses, UnicycleCommand
 from protocol.scenario import load, to_toml
 from protocol.signing import load_key
+from protocol.transport.zenoh_diagnose import explain_open_failure
 from protocol.transport.zenoh_transport import free_tcp_endpoint, make_config, open_session
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -188,6 +190,54 @@ def test_tls_usrpwd_acl_a_frame_passes_and_foreign_keys_are_refused(swarm_dir, r
     finally:
         for b in (world, robot, rec):
             b.close()
+
+
+def test_plain_tcp_wrong_password_and_untrusted_ca_cannot_join(swarm_dir, routers, tmp_path) -> None:
+    ep = json.loads(make_config(config_file=swarm_dir / "hosts" / "A" / "world.json5").get_json("connect/endpoints"))[0]
+    plain = make_config(mode="client", connect=[ep.replace("tls/", "tcp/")], connect_timeout_ms=800)
+    with pytest.raises(Exception) as e:
+        open_session(plain)
+    assert "speaks TLS" in explain_open_failure(plain, e.value)
+
+    tree = json.loads(json.dumps(secure.load_config(swarm_dir / "hosts" / "A" / "world.json5")))
+    tree["transport"]["auth"]["usrpwd"]["password"] = "wrong"
+    (tmp_path / "wrong.json5").write_text(json.dumps(tree))
+    cfg = make_config(config_file=tmp_path / "wrong.json5", connect_timeout_ms=800)
+    with pytest.raises(Exception) as e:
+        open_session(cfg)
+    msg = explain_open_failure(cfg, e.value)
+    assert msg.startswith(ep) and "wrong credentials for user 'world'" in msg, msg
+
+    other = tmp_path / "other"
+    assert _init(other, "--hosts", f"A=127.0.0.1:{_port()}").returncode == 0  # another swarm's CA
+    tree = secure.load_config(swarm_dir / "hosts" / "A" / "world.json5")
+    tree["transport"]["link"]["tls"]["root_ca_certificate"] = str(other / "hosts" / "A" / "ca.crt")
+    (tmp_path / "ca.json5").write_text(json.dumps(tree))
+    cfg = make_config(config_file=tmp_path / "ca.json5", connect_timeout_ms=800)
+    with pytest.raises(Exception) as e:
+        open_session(cfg)
+    assert "untrusted certificate" in explain_open_failure(cfg, e.value)
+    tree = secure.load_config(swarm_dir / "hosts" / "A" / "world.json5")
+    tree["transport"]["link"]["tls"].update(connect_certificate=str(other / "hosts" / "A" / "host.crt"),
+                                            connect_private_key=str(other / "hosts" / "A" / "host.key"))
+    (tmp_path / "cert.json5").write_text(json.dumps(tree))
+    cfg = make_config(config_file=tmp_path / "cert.json5", connect_timeout_ms=800)
+    with pytest.raises(Exception) as e:
+        open_session(cfg)
+    assert "refuses this side's certificate" in explain_open_failure(cfg, e.value)
+
+
+def test_a_process_with_a_wrong_password_says_so_in_one_line(swarm_dir, routers, tmp_path) -> None:
+    tree = secure.load_config(swarm_dir / "hosts" / "B" / "robot-2.json5")
+    tree["transport"]["auth"]["usrpwd"]["password"] = "wrong"
+    tree["connect"]["timeout_ms"] = 1000  # the file's key wins over the 10 s default
+    (tmp_path / "r2.json5").write_text(json.dumps(tree))
+    r = subprocess.run([sys.executable, "-m", "agents.follower", "--id", "2", "--scenario", "paper_2lm",
+                        "--zenoh-config", str(tmp_path / "r2.json5"), "--key-file", str(swarm_dir / "swarm.key")],
+                       capture_output=True, text=True, cwd=ROOT, timeout=60)
+    lines = [ln for ln in r.stderr.splitlines() if ln.startswith("error:")]
+    assert r.returncode == 2 and len(lines) == 1 and "Traceback" not in r.stderr, r.stderr
+    assert "wrong credentials for user 'robot-2'" in lines[0] and "tls/127.0.0.1:" in lines[0], lines[0]
 
 
 def test_a_lockstep_run_through_two_tls_routers_is_unchanged(tmp_path) -> None:
