@@ -175,7 +175,8 @@ def _runs(value: Any, host: str) -> tuple[str, ...]:
 
 def load_inventory(path: str | os.PathLike[str]) -> tuple[dict[str, Any], list[Host]]:
     """The minimal inventory: top-level ``swarm``/``scenario`` (optional) and ``[[hosts]]`` tables
-    with ``name``, ``address``, optional ``port`` and ``runs``. Returns (top-level keys, hosts)."""
+    with ``name``, ``address``, optional ``port`` and ``runs`` (deploy/inventory.example.toml).
+    Returns (``swarm``/``scenario`` if given, hosts)."""
     p = Path(path)
     if not p.is_file():
         raise SecureError(f"inventory file not found: {p}")
@@ -183,9 +184,7 @@ def load_inventory(path: str | os.PathLike[str]) -> tuple[dict[str, Any], list[H
         doc = tomllib.loads(p.read_text())
     except tomllib.TOMLDecodeError as e:
         raise SecureError(f"inventory {p} is not valid TOML: {e}") from None
-    unknown = set(doc) - {"swarm", "scenario", "hosts"}
-    if unknown:
-        raise SecureError(f"inventory {p}: unknown key(s) {', '.join(sorted(unknown))} (swarm, scenario, hosts)")
+    # other top-level tables (the launcher's) are not this command's business; hosts are checked
     if not isinstance(doc.get("hosts"), list) or not doc["hosts"]:
         raise SecureError(f"inventory {p}: no [[hosts]] tables")
     specs, runs = [], {}
@@ -199,7 +198,7 @@ def load_inventory(path: str | os.PathLike[str]) -> tuple[dict[str, Any], list[H
         specs.append((name, _check_address(str(h["address"]), name), port))
         runs[name] = _runs(h["runs"], name) if "runs" in h else ()
     hosts = [Host(h.name, h.address, h.port, runs[h.name]) for h in _default_ports(specs)]
-    return {k: v for k, v in doc.items() if k != "hosts"}, hosts
+    return {k: doc[k] for k in ("swarm", "scenario") if k in doc}, hosts
 
 
 def make_plan(swarm: str, robots: tuple[int, ...], hosts: list[Host], days: int = 365) -> Plan:

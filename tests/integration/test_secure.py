@@ -97,6 +97,9 @@ def test_hosts_and_inventory_are_checked(tmp_path) -> None:
     assert plan.hosts[0].runs == ("world", "recorder", "robot-1", "robot-2") and plan.hosts[1].port == 7500
     assert set(plan.users) == {"world", "recorder", "launcher", "robot-1", "robot-2", "robot-3", "robot-4",
                                "router-A", "router-B"}
+    ex = secure.make_plan(S, (1, 2, 3, 4), secure.load_inventory(ROOT / "deploy" / "inventory.example.toml")[1])
+    assert [h.runs for h in ex.hosts] == [("world", "recorder", "launcher"), ("robot-1", "robot-2"),
+                                          ("robot-3", "robot-4")]
     inv.write_text('[[hosts]]\nname = "A"\naddress = "10.99.0.1"\nruns = ["robot:9"]\n')
     with pytest.raises(secure.SecureError, match="robot-9 not in the swarm"):
         secure.make_plan(S, (1, 2), secure.load_inventory(inv)[1])
