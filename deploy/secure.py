@@ -56,7 +56,6 @@ __all__ = ["Host", "Plan", "parse_hosts", "load_inventory", "make_plan", "acl_co
 
 DEFAULT_PORT = 7447
 ROLES = ("world", "recorder", "launcher")
-SYSIDS = {"world": keys.WORLD_ID, "recorder": keys.RECORDER_ID, "launcher": keys.LAUNCHER_ID}
 _NAME_RE = re.compile(r"^[A-Za-z0-9](?:[A-Za-z0-9-]{0,61}[A-Za-z0-9])?$")
 _ROBOT_TOPICS = (keys.TOPIC_CMD, keys.TOPIC_ESTIMATE, keys.TOPIC_STATUS, keys.TOPIC_HEARTBEAT)
 
