@@ -146,6 +146,8 @@ class RelativeObservation:
     # what the world applied to this follower from step-1 to step (its odometry): APPLIED_*
     applied: int = 0
     applied_step: int = 0  # with APPLIED_COMMAND: the step of the command applied
+    leader_applied: int = 0  # the same for the observed leader (its odometry, as it would broadcast it)
+    leader_applied_step: int = 0
 
 
 @dataclass(frozen=True, slots=True)

@@ -438,9 +438,10 @@ class WorldNode:
                                                           sens.bearing_std_rad ** 2, b.valid))
         for fid, r in obs.relative.items():
             a = self.applied[fid]
+            la = self.applied.get(r.leader_id, (0, 0))
             self.pub_relobs[fid].put(RelativeObservation(k, fid, r.leader_id, r.phi_rad, r.alpha_rad,
                                                          sens.phi_std_rad ** 2, sens.alpha_std_rad ** 2, r.valid,
-                                                         a[0], a[1]))
+                                                         a[0], a[1], la[0], la[1]))
         self._tick_ns[k] = time.time_ns()
         self._tick_ns.pop(k - 64, None)
         if self.pub_tick.wanted():

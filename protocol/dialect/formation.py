@@ -6709,22 +6709,22 @@ class MAVLink_relative_observation_message(MAVLink_message):
 
     id = MAVLINK_MSG_ID_RELATIVE_OBSERVATION
     msgname = "RELATIVE_OBSERVATION"
-    fieldnames = ["step", "target_system", "leader_id", "phi_rad", "alpha_rad", "variance_phi_rad2", "variance_alpha_rad2", "valid", "applied", "applied_step"]
-    ordered_fieldnames = ["phi_rad", "alpha_rad", "step", "variance_phi_rad2", "variance_alpha_rad2", "target_system", "leader_id", "valid", "applied", "applied_step"]
-    fieldtypes = ["uint32_t", "uint8_t", "uint8_t", "double", "double", "float", "float", "uint8_t", "uint8_t", "uint32_t"]
+    fieldnames = ["step", "target_system", "leader_id", "phi_rad", "alpha_rad", "variance_phi_rad2", "variance_alpha_rad2", "valid", "applied", "applied_step", "leader_applied", "leader_applied_step"]
+    ordered_fieldnames = ["phi_rad", "alpha_rad", "step", "variance_phi_rad2", "variance_alpha_rad2", "target_system", "leader_id", "valid", "applied", "applied_step", "leader_applied", "leader_applied_step"]
+    fieldtypes = ["uint32_t", "uint8_t", "uint8_t", "double", "double", "float", "float", "uint8_t", "uint8_t", "uint32_t", "uint8_t", "uint32_t"]
     fielddisplays_by_name: Dict[str, str] = {}
     fieldenums_by_name: Dict[str, str] = {}
     fieldunits_by_name: Dict[str, str] = {"phi_rad": "rad", "alpha_rad": "rad"}
-    native_format = bytearray(b"<ddIffBBBBI")
-    orders = [2, 5, 6, 0, 1, 3, 4, 7, 8, 9]
-    lengths = [1, 1, 1, 1, 1, 1, 1, 1, 1, 1]
-    array_lengths = [0, 0, 0, 0, 0, 0, 0, 0, 0, 0]
+    native_format = bytearray(b"<ddIffBBBBIBI")
+    orders = [2, 5, 6, 0, 1, 3, 4, 7, 8, 9, 10, 11]
+    lengths = [1, 1, 1, 1, 1, 1, 1, 1, 1, 1, 1, 1]
+    array_lengths = [0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0]
     crc_extra = 82
-    unpacker = struct.Struct("<ddIffBBBBI")
+    unpacker = struct.Struct("<ddIffBBBBIBI")
     instance_field = None
     instance_offset = -1
 
-    def __init__(self, step: int, target_system: int, leader_id: int, phi_rad: float, alpha_rad: float, variance_phi_rad2: float, variance_alpha_rad2: float, valid: int, applied: int = 0, applied_step: int = 0):
+    def __init__(self, step: int, target_system: int, leader_id: int, phi_rad: float, alpha_rad: float, variance_phi_rad2: float, variance_alpha_rad2: float, valid: int, applied: int = 0, applied_step: int = 0, leader_applied: int = 0, leader_applied_step: int = 0):
         MAVLink_message.__init__(self, MAVLink_relative_observation_message.id, MAVLink_relative_observation_message.msgname)
         self._fieldnames = MAVLink_relative_observation_message.fieldnames
         self._instance_field = MAVLink_relative_observation_message.instance_field
@@ -6739,9 +6739,11 @@ class MAVLink_relative_observation_message(MAVLink_message):
         self.valid = valid
         self.applied = applied
         self.applied_step = applied_step
+        self.leader_applied = leader_applied
+        self.leader_applied_step = leader_applied_step
 
     def pack(self, mav: "MAVLink", force_mavlink1: bool = False) -> bytes:
-        return self._pack(mav, self.crc_extra, self.unpacker.pack(self.phi_rad, self.alpha_rad, self.step, self.variance_phi_rad2, self.variance_alpha_rad2, self.target_system, self.leader_id, self.valid, self.applied, self.applied_step), force_mavlink1=force_mavlink1)
+        return self._pack(mav, self.crc_extra, self.unpacker.pack(self.phi_rad, self.alpha_rad, self.step, self.variance_phi_rad2, self.variance_alpha_rad2, self.target_system, self.leader_id, self.valid, self.applied, self.applied_step, self.leader_applied, self.leader_applied_step), force_mavlink1=force_mavlink1)
 
 
 # Define name on the class for backwards compatibility (it is now msgname).
@@ -17903,7 +17905,7 @@ class MAVLink(object):
         """
         self.send(self.landmark_bearing_encode(step, target_system, landmark_id, bearing_rad, variance_rad2, valid), force_mavlink1=force_mavlink1)
 
-    def relative_observation_encode(self, step: int, target_system: int, leader_id: int, phi_rad: float, alpha_rad: float, variance_phi_rad2: float, variance_alpha_rad2: float, valid: int, applied: int = 0, applied_step: int = 0) -> MAVLink_relative_observation_message:
+    def relative_observation_encode(self, step: int, target_system: int, leader_id: int, phi_rad: float, alpha_rad: float, variance_phi_rad2: float, variance_alpha_rad2: float, valid: int, applied: int = 0, applied_step: int = 0, leader_applied: int = 0, leader_applied_step: int = 0) -> MAVLink_relative_observation_message:
         """
         What a follower's sensor sees of its leader: bearing phi and relative
         orientation alpha (Han et al. 2017).
@@ -17918,11 +17920,13 @@ class MAVLink(object):
         valid                     : 1 if the leader is in field of view and range, 0 otherwise. (type:uint8_t)
         applied                   : What the world applied to the follower from step k-1 to k (its odometry): 0 not said (an older world), 1 nothing (stopped), 2 its command of step applied_step. (type:uint8_t)
         applied_step              : With applied = 2: the step of the follower's command the world applied from step k-1 to k (k-1, or older when it held one). (type:uint32_t)
+        leader_applied            : The same for the observed leader (what its wheels did, as its broadcast odometry would say): 0 not said, 1 nothing (stopped), 2 its command of step leader_applied_step. (type:uint8_t)
+        leader_applied_step        : With leader_applied = 2: the step of the leader's command the world applied from step k-1 to k. (type:uint32_t)
 
         """
-        return MAVLink_relative_observation_message(step, target_system, leader_id, phi_rad, alpha_rad, variance_phi_rad2, variance_alpha_rad2, valid, applied, applied_step)
+        return MAVLink_relative_observation_message(step, target_system, leader_id, phi_rad, alpha_rad, variance_phi_rad2, variance_alpha_rad2, valid, applied, applied_step, leader_applied, leader_applied_step)
 
-    def relative_observation_send(self, step: int, target_system: int, leader_id: int, phi_rad: float, alpha_rad: float, variance_phi_rad2: float, variance_alpha_rad2: float, valid: int, applied: int = 0, applied_step: int = 0, force_mavlink1: bool = False) -> None:
+    def relative_observation_send(self, step: int, target_system: int, leader_id: int, phi_rad: float, alpha_rad: float, variance_phi_rad2: float, variance_alpha_rad2: float, valid: int, applied: int = 0, applied_step: int = 0, leader_applied: int = 0, leader_applied_step: int = 0, force_mavlink1: bool = False) -> None:
         """
         What a follower's sensor sees of its leader: bearing phi and relative
         orientation alpha (Han et al. 2017).
@@ -17937,9 +17941,11 @@ class MAVLink(object):
         valid                     : 1 if the leader is in field of view and range, 0 otherwise. (type:uint8_t)
         applied                   : What the world applied to the follower from step k-1 to k (its odometry): 0 not said (an older world), 1 nothing (stopped), 2 its command of step applied_step. (type:uint8_t)
         applied_step              : With applied = 2: the step of the follower's command the world applied from step k-1 to k (k-1, or older when it held one). (type:uint32_t)
+        leader_applied            : The same for the observed leader (what its wheels did, as its broadcast odometry would say): 0 not said, 1 nothing (stopped), 2 its command of step leader_applied_step. (type:uint8_t)
+        leader_applied_step        : With leader_applied = 2: the step of the leader's command the world applied from step k-1 to k. (type:uint32_t)
 
         """
-        self.send(self.relative_observation_encode(step, target_system, leader_id, phi_rad, alpha_rad, variance_phi_rad2, variance_alpha_rad2, valid, applied, applied_step), force_mavlink1=force_mavlink1)
+        self.send(self.relative_observation_encode(step, target_system, leader_id, phi_rad, alpha_rad, variance_phi_rad2, variance_alpha_rad2, valid, applied, applied_step, leader_applied, leader_applied_step), force_mavlink1=force_mavlink1)
 
     def unicycle_command_encode(self, step: int, target_system: int, v_mps: float, w_radps: float) -> MAVLink_unicycle_command_message:
         """

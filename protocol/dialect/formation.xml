@@ -90,6 +90,8 @@
       <extensions/>
       <field type="uint8_t" name="applied">What the world applied to the follower from step k-1 to k (its odometry): 0 not said (an older world), 1 nothing (stopped), 2 its command of step applied_step.</field>
       <field type="uint32_t" name="applied_step">With applied = 2: the step of the follower's command the world applied from step k-1 to k (k-1, or older when it held one).</field>
+      <field type="uint8_t" name="leader_applied">The same for the observed leader (what its wheels did, as its broadcast odometry would say): 0 not said, 1 nothing (stopped), 2 its command of step leader_applied_step.</field>
+      <field type="uint32_t" name="leader_applied_step">With leader_applied = 2: the step of the leader's command the world applied from step k-1 to k.</field>
     </message>
     <message id="59003" name="UNICYCLE_COMMAND">
       <description>Unicycle velocity command of a robot for a step; read by the world (to move it) and by its followers.</description>
