@@ -85,12 +85,21 @@ class FollowerNode(RobotNode):
         self.saved = self._load_state()
         self._saved_lead_cmd = (0.0, 0.0)
         self._operator_held = False
+        self._orphan_snap = None  # (step, s, P) before the leader-loss hold (see step)
+        self.lead_applied: dict[int, tuple[int, int, int]] = {}  # obs step -> (leader, applied, its step), unusual ones
 
     def _take(self) -> None:
         rid, lid = self.id, self.leader_id
         for rx in self.obs_in.drain():
             if rx.msg.target_system == rid and self.fresh(rx.msg.step):
-                self.obs[rx.msg.step] = rx.msg
+                m = rx.msg
+                self.obs[m.step] = m
+                # the leader's odometry, kept only where it is not "its command of the step before"
+                # (so nothing on the usual step): what a gap's prediction must use for it
+                if m.leader_applied and not (m.leader_applied == APPLIED_COMMAND and m.leader_applied_step == m.step - 1):
+                    self.lead_applied[m.step] = (m.leader_id, m.leader_applied, m.leader_applied_step)
+                    if len(self.lead_applied) > 8192:
+                        self.lead_applied.pop(next(iter(self.lead_applied)))
                 if rx.msg.leader_id != lid and rx.msg.step >= self.newest_obs_step:
                     self._retarget(rx.msg.leader_id, rx.msg.step)
                     lid = self.leader_id
@@ -265,6 +274,40 @@ class FollowerNode(RobotNode):
                 self.lead_misses = 0
         return n
 
+    def _gap_inputs(self, gap_from: int, k: int, restarted: bool):
+        """``gap_leader_cmds`` for a prediction from ``gap_from`` to ``k``: the leader's commands
+        as heard, the missing ones fetched from its history; (0, 0) where it sent none (stopped by
+        the world, or cut off with us). None (its last command for every step): a restart that
+        got no history."""
+        heard = sum(1 for j in self.lead if gap_from <= j < k - 1)
+        fetched = self._fetch_gap(gap_from, k)
+        if restarted and self.newest_lead_step < k - 1:
+            # the leader's newest command stands in for k - 1 (the saved one without a history),
+            # and the commands sent before we subscribed are not waited for
+            held = self.newest_lead_cmd if fetched else self._saved_lead_cmd
+            self.newest_lead_step, self.newest_lead_cmd = k - 1, held
+            self.no_wait_until = k + 2
+        lead, la, lid = dict(self.lead), dict(self.lead_applied), self.leader_id
+        self.log.warning("no input for %d steps (%d -> %d): predicting across the gap with the leader's commands "
+                         "(%d heard, %d from its history, %d missing)", k - gap_from, gap_from, k, heard, fetched,
+                         max(0, k - 1 - gap_from - heard - fetched))
+        if restarted and not fetched:
+            return None  # the old guess: the leader drove on at its last command
+
+        def u1(j: int) -> tuple[float, float]:
+            # what the world did with the leader from j to j + 1 (our observation of j + 1 says
+            # when it was not its command of j: stopped, or an older one held)
+            a = la.get(j + 1)
+            if a is not None and a[0] == lid:
+                if a[1] == APPLIED_NOTHING:
+                    return (0.0, 0.0)
+                c = lead.get(a[2])
+                if c is not None:
+                    return c
+            return lead.get(j, (0.0, 0.0))
+
+        return u1
+
     def _own_applied(self, k: int, previous: int, gap_from: int | None):
         """``own_cmds`` for the core: what the world applied to us from j to j + 1, by the
         observation of step j + 1 (its odometry). None (the core's last command stands in) on the
@@ -321,31 +364,25 @@ class FollowerNode(RobotNode):
             gap_from = previous
             self.core.hold()
             self._recover(k)
-        gap_u1 = None
-        if gap_from is not None:
-            heard = sum(1 for j in self.lead if gap_from <= j < k - 1)
-            fetched = self._fetch_gap(gap_from, k)
-            if restarted and self.newest_lead_step < k - 1:
-                # the leader's newest command stands in for k - 1 (the saved one without a history),
-                # and the commands sent before we subscribed are not waited for
-                held = self.newest_lead_cmd if fetched else self._saved_lead_cmd
-                self.newest_lead_step, self.newest_lead_cmd = k - 1, held
-                self.no_wait_until = k + 2
-            lead = dict(self.lead)
-            # without the history a restart keeps the old guess: the leader drove on at its last command
-            default = (0.0, 0.0) if fetched or not restarted else None
-            gap_u1 = (lambda j: lead.get(j, default)) if default is not None else None
-            self.log.warning("no input for %d steps (%d -> %d): predicting across the gap with the leader's commands "
-                             "(%d heard, %d from its history, %d missing)", k - gap_from, gap_from, k, heard, fetched,
-                             max(0, k - 1 - gap_from - heard - fetched))
+        gap_u1 = self._gap_inputs(gap_from, k, restarted) if gap_from is not None else None
         lost = self.leader_lost(k)
         if not lost and self.lockstep and k >= self.no_wait_until and k > 0 and (k - 1) not in self.lead:
             self._await_leader(k)
             lost = self.leader_lost(k)
         if lost and not self.orphan:
             self.log.warning("failsafe: %s at step %d: HOLD", lost, k)
+            # while held, the leader's motion is not known (it may only be late): keep the estimate of
+            # the last step before, to predict the held span again once its commands are known
+            ukf = self.core.ukf
+            self._orphan_snap = (previous, ukf.x.copy(), ukf.P.copy()) if ukf is not None and previous >= 0 else None
         elif not lost and self.orphan:
             self.log.warning("failsafe cleared: leader %d's commands again at step %d: resuming", self.leader_id, k)
+            snap, self._orphan_snap = self._orphan_snap, None
+            if snap is not None and gap_from is None and snap[0] < k - 1:
+                # predict the held span again with the leader's commands as now heard (or from its
+                # history) and our own (0, 0): the prediction made while held took it as stopped
+                self.core.resume(*snap)
+                gap_u1 = self._gap_inputs(snap[0], k, False)
             self._recover(k)
         self.orphan = lost is not None
         if self.orphan:
