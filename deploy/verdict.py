@@ -204,10 +204,13 @@ def recovery_times(t_s: FloatArray, err: FloatArray, spans: Sequence[tuple[float
     return out
 
 
-def outage_ends(series: Series, outages: Mapping[int, Sequence[tuple[float, float]]]) -> dict[int, list[tuple[float, float]]]:
+def outage_ends(series: Series, outages: Mapping[int, Sequence[tuple[float, float]]],
+                steady: int = 1) -> dict[int, list[tuple[float, float]]]:
     """Per robot, each outage (start_s, end_s) of the plan as (start_s, back_s): back_s is the time
-    of the robot's first command at or after end_s (a restarted process takes a while to join,
-    and in lockstep the world does not wait for it); inf if it never comes back."""
+    of the robot's first command at or after end_s that starts ``steady`` consecutive steps with
+    a command (or runs to the end): a restarted process takes a while to join, in lockstep the
+    world does not wait for it, and a robot back from a hang answers stale steps until it has
+    caught up with the world; inf if it never comes back."""
     t = series.t_s
     col = {rid: i for i, rid in enumerate(series.ids)}
     out: dict[int, list[tuple[float, float]]] = {}
@@ -215,8 +218,13 @@ def outage_ends(series: Series, outages: Mapping[int, Sequence[tuple[float, floa
         if rid not in col:
             continue
         have = ~np.isnan(series.commands[:, col[rid], 0])
+        # run[i]: consecutive steps with a command from i on
+        run = np.zeros(len(have) + 1, int)
+        for i in range(len(have) - 1, -1, -1):
+            run[i] = run[i + 1] + 1 if have[i] else 0
         for start, end in spans:
-            idx = np.nonzero(have & (t >= end - 1e-9))[0]
+            ok = have & (t >= end - 1e-9) & ((run[:-1] >= steady) | (run[:-1] == len(have) - np.arange(len(have))))
+            idx = np.nonzero(ok)[0]
             out.setdefault(rid, []).append((float(start), float(t[idx[0]]) if idx.size else math.inf))
     return out
 
@@ -346,7 +354,8 @@ def evaluate(series: Series, scenario: Scenario, planned_losses: Iterable[int] =
         fault_spans = spans
     t = series.t_s
     col = {rid: i for i, rid in enumerate(series.ids)}
-    back = outage_ends(series, outages or {})
+    lost_after = max(1, math.ceil(scenario.failsafe.command_timeout_s / scenario.clock.dt_s - 1e-9))
+    back = outage_ends(series, outages or {}, steady=lost_after)
     spans = _merge(list(fault_spans) + [sp for v in back.values() for sp in v])
     orphans = _descendants(scenario, planned)
     followers = [r for r in scenario.followers
@@ -368,7 +377,6 @@ def evaluate(series: Series, scenario: Scenario, planned_losses: Iterable[int] =
     checks.append(_separation(series, rho_min))
     v_min = ex.v_min_mps if ex.v_min_mps is not None else min(0.0, scenario.control.v_min_mps)
     checks.append(_backwards(series, v_min))
-    lost_after = max(1, math.ceil(scenario.failsafe.command_timeout_s / scenario.clock.dt_s - 1e-9))
     checks.append(_lost(series, planned, back, lost_after))
     if spans:
         rec = _recovery(t, rho_err, spans, ex.recover_s, ex.recover_tol_m)

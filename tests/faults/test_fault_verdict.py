@@ -136,3 +136,14 @@ def test_a_killed_world_ends_the_run_without_a_recovery_to_judge():
     ev2 = ev + [dict(ev[0], phase="end", sim_time_s=4.0)]
     sc2 = sc.replace(faults=(S.FaultSpec(4.0, "stop", "world", 1.0),))
     assert faults_from_events([dict(e, action="stop") for e in ev2], sc2).fault_spans == ((4.0, 4.0),)
+
+
+def test_a_robot_is_back_when_it_commands_steadily_again():
+    """Back from a hang, a robot may answer one stale step and then skip some while it catches up
+    with a world that did not wait for it: it is back at the first command that starts `steady`
+    consecutive ones."""
+    gap = ((T >= 3.0) & (T < 4.5)) | ((T > 4.55) & (T < 5.0))  # one command at 4.5 s, then steady from 5.0
+    s = _series(np.zeros(len(T)), gap)
+    assert outage_ends(s, {3: [(3.0, 3.5)]}) == {3: [(3.0, 4.5)]}
+    assert outage_ends(s, {3: [(3.0, 3.5)]}, steady=3) == {3: [(3.0, 5.0)]}
+    assert outage_ends(s, {3: [(3.0, 3.5)]}, steady=10**6) == {3: [(3.0, 5.0)]}  # a run to the end counts
