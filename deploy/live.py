@@ -122,7 +122,7 @@ def _run(args: argparse.Namespace, foxglove: Any) -> int:
             sc = load(args.scenario)
         except ScenarioError as e:
             die(str(e))
-    builder = SceneBuilder(sc, scene_every=args.scene_every)
+    builder = SceneBuilder(sc, scene_every=args.scene_every, lag_steps=10)
     try:
         live = LiveServer(foxglove, args.host, args.port, builder)
     except Exception as e:  # the SDK raises its own error for a port in use or a bad address

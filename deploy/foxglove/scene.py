@@ -27,8 +27,12 @@ messages, so N = 5 (20 Hz at dt = 0.01 s) moves the robots smoothly at a fifth o
 
 Timing: step j is emitted when the world's tick j + ``lag_steps`` arrives (truth and estimates
 of step j come after tick j: the world sends truth after the robots' sensing, a robot its
-estimate after its command), stamped with tick j's receive time, so the scene sits on the log's
-timeline where step j happened. What a step lacks (a lost frame, a robot that is down) is held
+estimate after its command, batched: not express), stamped with tick j's receive time, so the
+scene sits on the log's timeline where step j happened. The recorder's default, 50 steps (0.5 s
+of simulation), leaves a loaded machine time to deliver them (the recorder takes ticks and
+estimates from different subscriptions, at a lower priority): at 2, 42 % of the estimates of a
+lockstep run on a loaded machine came after their step was emitted and were held from the step
+before, at 10, 8 %. The live server uses 10 (what a viewer sees lags less). What a step lacks (a lost frame, a robot that is down) is held
 from the newest step before it.
 
 Geometry (docs/conventions.md): a follower f with leader l measures phi = bearing of l in f's
@@ -245,7 +249,7 @@ class SceneBuilder:
     it is).
     """
 
-    def __init__(self, scenario: Any = None, *, lag_steps: int = 2, scene_every: int = 1,
+    def __init__(self, scenario: Any = None, *, lag_steps: int = 50, scene_every: int = 1,
                  n_sigma: float = 2.0, arrow_m: float = 0.25) -> None:
         if lag_steps < 1:
             raise ValueError(f"lag_steps must be >= 1, got {lag_steps}")

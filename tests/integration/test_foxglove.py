@@ -97,7 +97,7 @@ def test_bus_mcap_has_the_scene_and_it_is_the_runs_truth_and_estimates(tmp_path)
         for j, fid in enumerate(run.follower_ids):
             rho_des = next(r.rho_des_m for r in sc.robots if r.id == fid)
             assert e["rho_err_m"][f"robot{fid}"] == pytest.approx(run.follower_true[k, j, 0] - rho_des, abs=1e-12)
-    # an estimate that reached the recorder after the tick two steps on is held from the step
+    # an estimate that reached the recorder after the tick lag_steps (50) on is held from the step
     # before (deploy/foxglove/scene.py); in a lockstep run on 127.0.0.1 that is rare
     assert est_match >= 0.98 * est_total, (est_match, est_total)
 
