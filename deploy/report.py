@@ -45,6 +45,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from deploy.logread import LogData, LogError, bus_health, fault_events, load_log, run_from_log, sent_ns  # noqa: E402
+from deploy.foxglove.draw import draw as draw_scene  # noqa: E402
 from deploy.sim import RunResult  # noqa: E402
 from deploy.verdict import Check, Series, Verdict, evaluate, faults_from_events  # noqa: E402
 from protocol import keys  # noqa: E402
@@ -348,6 +349,13 @@ def make_report(mcap_path: str | Path, out_dir: str | Path,
         except Exception as e:  # the per-fault figures must not cost the rest of the report
             log.warning("per-fault metrics failed: %s", e)
             metrics["faults_error"] = str(e)
+    # the Foxglove scene drawn from above (deploy/foxglove/draw.py): its 3D panel's view
+    try:
+        figs.append(str(draw_scene(mcap_path, out / "scene.png")))
+    except ValueError:
+        pass  # no scene in this log (recorded with --no-scene, or before it existed)
+    except Exception as e:  # a figure must not cost the rest of the report
+        log.warning("scene figure failed: %s", e)
     metrics["verdict"] = _verdict(run, bus, metrics.get("run_error"), events).to_dict()
     md = logd.metadata
     metrics["log"] = {
