@@ -351,7 +351,7 @@ def make_report(mcap_path: str | Path, out_dir: str | Path,
             metrics["faults_error"] = str(e)
     # the Foxglove scene drawn from above (deploy/foxglove/draw.py): its 3D panel's view
     try:
-        figs.append(str(draw_scene(mcap_path, out / "scene.png")))
+        figs.append(str(draw_scene(mcap_path, out / "scene.png", dt_s=run.scenario.clock.dt_s if run else 0.01)))
     except ValueError:
         pass  # no scene in this log (recorded with --no-scene, or before it existed)
     except Exception as e:  # a figure must not cost the rest of the report

@@ -1,6 +1,6 @@
 """The Foxglove scene of a log drawn from above, as Foxglove's 3D panel would show it.
 
-    python -m deploy.foxglove.draw RUN/bus.mcap --out scene.png [--at 3,9,14]
+    python -m deploy.foxglove.draw RUN/bus.mcap --out scene.png [--at 3,9,14]   (simulation seconds)
 
 Reads the ``scene/tf`` (foxglove.FrameTransforms) and ``scene/entities`` (foxglove.SceneUpdate)
 channels the recorder wrote (deploy/foxglove/scene.py) and draws, at each requested time, every
@@ -20,7 +20,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from deploy.foxglove.scene import ENTITIES_TOPIC, TF_TOPIC
+from deploy.foxglove.scene import ENTITIES_TOPIC, ERRORS_TOPIC, TF_TOPIC
 
 __all__ = ["load_scene", "draw", "main"]
 
@@ -29,16 +29,20 @@ def _yaw(q: dict[str, float]) -> float:
     return 2.0 * math.atan2(q.get("z", 0.0), q.get("w", 1.0))
 
 
-def load_scene(path: str | Path) -> tuple[list[tuple[int, dict]], list[tuple[int, dict]]]:
-    """(log_time_ns, message) of every scene/tf and scene/entities message of the log, in order."""
+def load_scene(path: str | Path) -> tuple[list[tuple[int, dict]], list[tuple[int, dict]], list[tuple[int, int]]]:
+    """(log_time_ns, message) of every scene/tf and scene/entities message of the log, in order, and
+    (log_time_ns, step) of every scene/formation message (the steps the scene was emitted at)."""
     from mcap.reader import make_reader
 
-    tf, ents = [], []
+    tf, ents, steps = [], [], []
     with open(path, "rb") as f:
-        for _schema, channel, message in make_reader(f).iter_messages(topics=[TF_TOPIC, ENTITIES_TOPIC]):
+        for _schema, channel, message in make_reader(f).iter_messages(topics=[TF_TOPIC, ENTITIES_TOPIC, ERRORS_TOPIC]):
             doc = json.loads(message.data)
-            (tf if channel.topic == TF_TOPIC else ents).append((message.log_time, doc))
-    return tf, ents
+            if channel.topic == ERRORS_TOPIC:
+                steps.append((message.log_time, int(doc.get("step", -1))))
+            else:
+                (tf if channel.topic == TF_TOPIC else ents).append((message.log_time, doc))
+    return tf, ents, steps
 
 
 def _frames_at(tf: list[tuple[int, dict]], t_ns: int) -> dict[str, tuple[float, float, float]]:
@@ -103,23 +107,25 @@ def _draw_update(ax: Any, update: dict, frames: dict[str, tuple[float, float, fl
                         color=_rgba(tx["color"])[:3], zorder=6)
 
 
-def draw(path: str | Path, out: str | Path, at_s: list[float] | None = None) -> Path:
-    """Write ``out`` (PNG): one panel per time of ``at_s`` (default: a quarter, half and the end)."""
+def draw(path: str | Path, out: str | Path, at_s: list[float] | None = None, dt_s: float = 0.01) -> Path:
+    """Write ``out`` (PNG): one panel per simulation time of ``at_s`` (default: a quarter, half and
+    the end of the scene), at steps of ``dt_s``."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    tf, ents = load_scene(path)
-    if not ents or not tf:
+    tf, ents, steps = load_scene(path)
+    if not ents or not tf or not steps:
         raise ValueError(f"{path}: no {ENTITIES_TOPIC} / {TF_TOPIC} messages (recorded with --no-scene, or "
                          "before the scene existed)")
-    t0, t1 = ents[0][0], ents[-1][0]
+    last = max(s for _, s in steps)
     if not at_s:
-        at_s = [round((t1 - t0) / 1e9 * f, 2) for f in (0.25, 0.5, 1.0)]
+        at_s = [round(last * dt_s * f, 2) for f in (0.25, 0.5, 1.0)]
     fig, axes = plt.subplots(1, len(at_s), figsize=(5.2 * len(at_s), 5.2), squeeze=False)
     for ax, t in zip(axes[0], at_s):
-        t_ns = t0 + int(t * 1e9)
+        # the log time of the first emitted step at or after t (the scene is stamped with its tick)
+        t_ns = next((ns for ns, s in steps if s * dt_s >= t - 1e-9), steps[-1][0])
         upd = next((d for ts, d in reversed(ents) if ts <= t_ns), ents[0][1])
         frames = _frames_at(tf, t_ns)
         # the true paths so far, thin
@@ -136,7 +142,7 @@ def draw(path: str | Path, out: str | Path, at_s: list[float] | None = None) -> 
         _draw_update(ax, upd, frames)
         ax.set_aspect("equal")
         ax.grid(alpha=0.3)
-        ax.set_title(f"t = {t:.1f} s (log time since the first scene)")
+        ax.set_title(f"t = {t:.1f} s")
         ax.set_xlabel("x (m)")
         ax.set_ylabel("y (m)")
         ax.autoscale_view()
@@ -154,7 +160,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("log", help="a bus.mcap with the scene channels")
     p.add_argument("--out", default="scene.png", help="the PNG to write (default scene.png)")
     p.add_argument("--at", default="", metavar="S,S,...",
-                   help="seconds after the first scene message, one panel each (default: a quarter, half, end)")
+                   help="simulation seconds, one panel each (default: a quarter, half and the end)")
     a = p.parse_args(argv)
     if not Path(a.log).is_file():
         print(f"error: no such log: {a.log}", file=sys.stderr)
@@ -165,7 +171,13 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: --at must be seconds separated by commas (got {a.at!r})", file=sys.stderr)
         return 2
     try:
-        out = draw(a.log, a.out, at)
+        from deploy.logread import load_log
+
+        dt = load_log(a.log).scenario().clock.dt_s
+    except Exception:  # a log without a readable scenario: the project's default step
+        dt = 0.01
+    try:
+        out = draw(a.log, a.out, at, dt)
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
