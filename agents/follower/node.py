@@ -77,6 +77,9 @@ class FollowerNode(RobotNode):
         self.lead_timeout_steps = max(1, math.ceil(fs.leader_timeout_s / dt - 1e-9))
         self.long_gap_steps = max(2, math.ceil(fs.world_timeout_s / dt - 1e-9))
         self.lost_after_misses = fs.lost_after_misses
+        # steps the world goes on applying our last command when we fall silent (see _own_applied)
+        self.hold_steps = (fs.lost_after_misses - 1 if self.lockstep
+                           else max(1, math.ceil(fs.command_timeout_s / dt - 1e-9)))
         self.lead_misses = 0
         self.orphan = False
         self.newest_obs_step = -1
@@ -317,10 +320,17 @@ class FollowerNode(RobotNode):
                 o is None or o.applied == APPLIED_UNKNOWN or (o.applied == APPLIED_COMMAND and o.applied_step == k - 1)):
             return None
         obs, sent = dict(self.obs), self.sent
+        # where no observation says (its ring overflowed in a long hang): the world's rule. It holds
+        # our last command until it is command_timeout_s old (realtime) or for the deadlines before
+        # it declares us lost (lockstep), then stops us
+        last = sent.get(previous) if previous >= 0 and gap_from == previous else None
+        held_until = previous + (self.hold_steps if last is not None else 0)
 
         def own(j: int) -> tuple[float, float] | None:
             oj = obs.get(j + 1)
             if oj is None or oj.applied == APPLIED_UNKNOWN:
+                if last is not None and gap_from is not None:
+                    return last if j <= held_until else (0.0, 0.0)
                 return None
             if oj.applied == APPLIED_NOTHING:
                 return (0.0, 0.0)

@@ -261,7 +261,7 @@ def test_fetch_frames_verifies_a_command_history(pair) -> None:
     b.serve_bytes(keys.cmd_history(S, 3), lambda: b"".join(frames + [forged, other]))
     b.fetch_bytes(keys.cmd_history(S, 3), timeout_s=2.0, retry_until_s=5.0)  # the queryable is up
     for _ in range(2):
-        got = a.fetch_frames(keys.cmd_history(S, 3), 2.0, types=(m.UnicycleCommand,))
+        got = a.fetch_frames(keys.cmd_history(S, 3), 2.0, types=(m.UnicycleCommand,), retry_until_s=5.0)
         assert [r.msg.step for r in got] == list(range(50))
         assert all(r.header.sysid == 3 and r.header.signed for r in got)
     rej = a.counters()["links"][keys.cmd_history(S, 3)]["rejected_by_reason"]
