@@ -168,6 +168,7 @@ class FollowerNode(RobotNode):
         self.log.warning("failsafe (heal): following %s at robot %d's set point (rho %.2f m, phi %.2f rad)",
                          keys.role_name(new_leader), place.id, place.rho_des_m, place.phi_des_rad)
         self.leader_id = new_leader
+        self._orphan_snap = None  # an estimate relative to the old leader
         via = None if up is None else tuple(self._hop(r) for r in up)
         self.core.retarget(place.rho_des_m, place.phi_des_rad, via)
         ib = self._lead_inboxes.get(new_leader)
@@ -384,10 +385,13 @@ class FollowerNode(RobotNode):
             # while held, the leader's motion is not known (it may only be late): keep the estimate of
             # the last step before, to predict the held span again once its commands are known
             ukf = self.core.ukf
-            self._orphan_snap = (previous, ukf.x.copy(), ukf.P.copy()) if ukf is not None and previous >= 0 else None
+            self._orphan_snap = ((previous, ukf.x.copy(), ukf.P.copy()), self.leader_id) \
+                if ukf is not None and previous >= 0 else None
         elif not lost and self.orphan:
             self.log.warning("failsafe cleared: leader %d's commands again at step %d: resuming", self.leader_id, k)
             snap, self._orphan_snap = self._orphan_snap, None
+            # (not across a heal: the kept estimate is relative to the leader it had then)
+            snap = snap[0] if snap is not None and snap[1] == self.leader_id and self.core.ukf is not None else None
             if snap is not None and gap_from is None and snap[0] < k - 1:
                 # predict the held span again with the leader's commands as now heard (or from its
                 # history) and our own (0, 0): the prediction made while held took it as stopped
