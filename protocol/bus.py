@@ -102,6 +102,15 @@ class Bus:
             self._last_log[k] = now
             log.debug("rejected frame on %s: %s", key, text)
 
+    def _reject(self, stats: _LinkStats, key: str, data: bytes, e: DecodeError, where: str) -> None:
+        """Count a rejected frame on ``key`` by reason and sender, and log it (rate-limited)."""
+        sender = data[5] if len(data) > 5 else -1
+        with stats.lock:
+            stats.rejected[e.reason] = stats.rejected.get(e.reason, 0) + 1
+            per = stats.by_sender.setdefault(sender, {})
+            per[e.reason] = per.get(e.reason, 0) + 1
+        self._log_reject(key, sender, e.reason, f"{e} ({where}, {len(data)} bytes)")
+
     # ----------------------------------------------------------------- typed pub/sub
     def publisher(self, key: str, *, block: bool = True, express: bool = True, priority: int | None = None,
                   only_if_heard: bool = False) -> Publisher:
@@ -174,12 +183,7 @@ class Bus:
                 if types is not None and not isinstance(out.msg, types):
                     raise DecodeError("wrong_type", f"{type(out.msg).__name__} not in {[t.__name__ for t in types]}")
             except DecodeError as e:
-                sender = data[5] if len(data) > 5 else -1
-                with stats.lock:
-                    stats.rejected[e.reason] = stats.rejected.get(e.reason, 0) + 1
-                    per = stats.by_sender.setdefault(sender, {})
-                    per[e.reason] = per.get(e.reason, 0) + 1
-                self._log_reject(key, sender, e.reason, f"{e} (key {k}, {len(data)} bytes)")
+                self._reject(stats, key, data, e, f"key {k}")
                 return None
             with stats.lock:
                 stats.rx += 1
@@ -299,10 +303,7 @@ class Bus:
                 if types is not None and not isinstance(d.msg, types):
                     raise DecodeError("wrong_type", f"{type(d.msg).__name__} not in {[t.__name__ for t in types]}")
             except DecodeError as e:
-                sender = frame[5] if len(frame) > 5 else -1
-                with stats.lock:
-                    stats.rejected[e.reason] = stats.rejected.get(e.reason, 0) + 1
-                self._log_reject(key, sender, e.reason, f"{e} (history {key}, {len(frame)} bytes)")
+                self._reject(stats, key, frame, e, f"history {key}")
                 continue
             out.append(_tnew(Received, (key, d.header, d.msg, now)))
         with stats.lock:
