@@ -23,13 +23,13 @@ import argparse
 import json
 import logging
 import sys
-import threading
 import time
 from typing import Any
 
 from deploy.foxglove.scene import TOPICS, SceneBuilder, schema
 from protocol import keys
-from protocol.cli import StopRequested, add_common_args, die, install_stop_handlers, open_bus, signing_key
+from protocol.cli import (ScenarioInBackground, StopRequested, add_common_args, die, install_stop_handlers,
+                          open_bus, signing_key)
 from protocol.messages import (
     LandmarkBearing,
     PoseEstimate,
@@ -131,21 +131,7 @@ def _run(args: argparse.Namespace, foxglove: Any) -> int:
         # the launcher's own sysid: a read-only process that never sends a frame
         with open_bus(args, keys.LAUNCHER_ID, key) as bus:
             inbox = bus.inbox(keys.everything(args.swarm), maxlen=65536, expected_sender="auto", types=SCENE_TYPES)
-            fetched: list[bytes] = []
-            stop_fetch = threading.Event()
-            if sc is None:
-                def fetch() -> None:
-                    while not stop_fetch.is_set():
-                        try:
-                            fetched.append(bus.fetch_bytes(keys.scenario(args.swarm), timeout_s=1.0))
-                            return
-                        except TimeoutError:
-                            stop_fetch.wait(0.2)
-                        except Exception as e:  # session closing
-                            log.debug("scenario fetch: %s", e)
-                            return
-
-                threading.Thread(target=fetch, name="scenario fetch", daemon=True).start()
+            fetch = ScenarioInBackground(bus, keys.scenario(args.swarm)) if sc is None else None
             print(f"serving swarm {args.swarm} to Foxglove on ws://{args.host}:{live.port}", file=sys.stderr, flush=True)
             t0 = time.monotonic()
             try:
@@ -155,18 +141,19 @@ def _run(args: argparse.Namespace, foxglove: Any) -> int:
                         live.feed(first.msg, first.header.sysid, first.recv_ns)
                         for rx in inbox.drain():
                             live.feed(rx.msg, rx.header.sysid, rx.recv_ns)
-                    if sc is None and fetched:
+                    payload = fetch.take() if sc is None and fetch is not None else None
+                    if payload is not None:
                         try:
-                            sc = from_msgpack(fetched[0])
+                            sc = from_msgpack(payload)
                             builder.set_scenario(sc)
                             log.info("scenario %s: %d landmarks", sc.name, len(sc.landmarks))
                         except ScenarioError as e:
                             log.warning("scenario served on the bus is invalid: %s", e)
-                            fetched.clear()
             except StopRequested as e:
                 log.info("stopped by %s", e)
             finally:
-                stop_fetch.set()
+                if fetch is not None:
+                    fetch.stop()
                 log.info("sent %d scene messages", live.sent)
     finally:
         live.stop()

@@ -28,7 +28,6 @@ import platform
 import signal
 import socket
 import sys
-import threading
 import time
 from importlib import metadata as _im
 from pathlib import Path
@@ -41,6 +40,7 @@ from deploy.foxglove.scene import schema as scene_schema
 from protocol import keys
 from protocol.bus import RAW_RING_FRAMES, Bus
 from protocol.cli import (
+    ScenarioInBackground,
     StopRequested,
     add_common_args,
     die,
@@ -352,21 +352,7 @@ def _run(args: argparse.Namespace) -> int:
             scene = None if args.no_scene else SceneBuilder(local_sc, scene_every=args.scene_every)
             rec = Recorder(bus, writer, swarm, json_view=not args.no_json, batch_s=args.batch_period, scene=scene)
             world_status = bus.subscribe(keys.status(swarm, keys.WORLD_ID), maxlen=16)
-            fetched: list[bytes] = []
-            stop_fetch = threading.Event()
-            if local_sc is None:
-                def fetch() -> None:
-                    while not stop_fetch.is_set():
-                        try:
-                            fetched.append(bus.fetch_bytes(keys.scenario(swarm), timeout_s=1.0))
-                            return
-                        except TimeoutError:
-                            stop_fetch.wait(0.2)
-                        except Exception as e:  # session closing
-                            log.debug("scenario fetch: %s", e)
-                            return
-
-                threading.Thread(target=fetch, name="scenario fetch", daemon=True).start()
+            fetch = ScenarioInBackground(bus, keys.scenario(swarm)) if local_sc is None else None
             pub_status = bus.publisher(keys.status(swarm, keys.RECORDER_ID), block=False)
             hb = bus.start_heartbeat(keys.heartbeat(swarm, keys.RECORDER_ID), lambda: Heartbeat.ground(onboard=True))
             bus.alive(keys.alive(swarm, keys.RECORDER_ID))  # only now: every subscription is up
@@ -380,10 +366,11 @@ def _run(args: argparse.Namespace) -> int:
                 while not _STOP.is_set():
                     rec.pump(0.05)
                     now = time.monotonic()
-                    if not have_scenario and fetched:
+                    payload = fetch.take() if not have_scenario and fetch is not None else None
+                    if payload is not None:
                         have_scenario = True
                         try:
-                            sc = from_msgpack(fetched[0])
+                            sc = from_msgpack(payload)
                             writer.add_metadata("scenario", scenario_metadata(sc, f"queryable:{keys.scenario(swarm)}"))
                             if scene is not None:
                                 scene.set_scenario(sc)
@@ -409,7 +396,8 @@ def _run(args: argparse.Namespace) -> int:
             except StopRequested as e:
                 log.info("stopped by %s: finishing %s", e, out)
             finally:
-                stop_fetch.set()
+                if fetch is not None:
+                    fetch.stop()
                 rec.drain_all()
                 st = rec.stats()
                 st["end_time_ns"] = time.time_ns()

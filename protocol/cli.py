@@ -178,6 +178,37 @@ def fetch_scenario(bus: Bus, key: str, wait_s: float) -> Scenario:
         die(f"scenario fetched from {key} is invalid: {e}", code=3)
 
 
+class ScenarioInBackground:
+    """Fetch the scenario a world serves on ``key`` on a thread, retrying until it answers, for a
+    process that must not wait for it (the recorder, the live server start before the world).
+    ``take()`` returns the payload once, when it has come; ``stop()`` ends the retries."""
+
+    def __init__(self, bus: Bus, key: str) -> None:
+        import threading
+
+        self._bus, self._key = bus, key
+        self._got: list[bytes] = []
+        self._stop = threading.Event()
+        threading.Thread(target=self._run, name="scenario fetch", daemon=True).start()
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            try:
+                self._got.append(self._bus.fetch_bytes(self._key, timeout_s=1.0))
+                return
+            except TimeoutError:
+                self._stop.wait(0.2)
+            except Exception as e:  # session closing
+                logging.getLogger(__name__).debug("scenario fetch: %s", e)
+                return
+
+    def take(self) -> bytes | None:
+        return self._got.pop() if self._got else None
+
+    def stop(self) -> None:
+        self._stop.set()
+
+
 def install_stop_handlers(exit_with_parent: bool = False) -> None:
     """SIGTERM and SIGINT raise StopRequested in the main thread (clean close, no orphan sessions).
 
