@@ -128,18 +128,19 @@ def open_bus(args: argparse.Namespace, sysid: int, key: bytes | None) -> Bus:
         die(f"cannot open the Zenoh session: {explain_open_failure(cfg, e)}")
 
 
-def install_link_faults(bus: Bus, sc: Scenario, sysid: int, log: logging.Logger) -> Any:
+def install_link_faults(bus: Bus, sc: Scenario, sysid: int, log: logging.Logger, extrapolate: bool = True) -> Any:
     """Wrap ``bus``'s transport in the scenario's link faults that concern this process
     (protocol/transport/faulty.py; each process applies them to what it receives), before any
     subscription is declared. Returns the :class:`SimClock` the node must feed with its steps'
-    times, or None when no rule concerns this process (then nothing is wrapped)."""
+    times, or None when no rule concerns this process (then nothing is wrapped). ``extrapolate``:
+    see :class:`SimClock` (False for the world, which owns the clock)."""
     rules = [f.link_fault() for f in sc.faults if f.is_link]
     if not rules:
         return None
     from protocol.transport.faulty import with_link_faults
     from protocol.transport.link_faults import SimClock
 
-    clock = SimClock()
+    clock = SimClock(extrapolate=extrapolate)
     told: set[tuple[int, str]] = set()
 
     def on_event(rule: Any, what: str, key: str) -> None:  # on transport threads

@@ -544,7 +544,7 @@ def main(argv: list[str] | None = None) -> int:
             window = default_recorder_window(sc) if args.recorder_window is None else args.recorder_window
             if window < 0:
                 die(f"--recorder-window must be >= 0 steps, got {window}")
-            clock = install_link_faults(bus, sc, keys.WORLD_ID, log)
+            clock = install_link_faults(bus, sc, keys.WORLD_ID, log, extrapolate=False)
             node = WorldNode(sc, bus, args.wait_for, args.start_timeout, settle, window)
             node.fault_clock = clock
             rc = node.run()

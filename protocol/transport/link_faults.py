@@ -173,12 +173,15 @@ class SimClock:
     A node calls ``see`` with the time of each step it takes (``step * dt``). Between steps the
     clock runs on at the pace the steps came at lately (real time until two steps have been
     seen): a process that a fault cuts off from the world's steps still sees its fault windows
-    end. It never runs backwards.
+    end. It never runs backwards. ``extrapolate=False`` (the world, which owns the clock and is
+    never cut off from its own steps): exactly the newest step's time; a stall of the world
+    (a loaded machine, a lockstep wait) must not start or end a window early.
     """
 
-    __slots__ = ("_t", "_wall", "_rate", "_last", "_now")
+    __slots__ = ("_t", "_wall", "_rate", "_last", "_now", "_extrapolate")
 
-    def __init__(self, t0: float = 0.0, wall: Callable[[], float] = time.monotonic) -> None:
+    def __init__(self, t0: float = 0.0, wall: Callable[[], float] = time.monotonic, extrapolate: bool = True) -> None:
+        self._extrapolate = bool(extrapolate)
         self._t = float(t0)
         self._now = wall
         self._wall: float | None = None  # when _t was seen
@@ -195,7 +198,8 @@ class SimClock:
         self._t, self._wall = float(t), now
 
     def __call__(self) -> float:
-        t = self._t if self._wall is None else self._t + self._rate * max(0.0, self._now() - self._wall - 0.05)
+        t = self._t if self._wall is None or not self._extrapolate else \
+            self._t + self._rate * max(0.0, self._now() - self._wall - 0.05)
         if t > self._last:
             self._last = t
         return self._last

@@ -509,3 +509,19 @@ def test_sim_clock_follows_steps_and_runs_on_without_them() -> None:
     t = c()
     c.see(0.6)  # a late step older than what the clock said: never back
     assert c() >= t
+
+
+def test_the_worlds_sim_clock_does_not_run_on() -> None:
+    """The world owns the clock: a stall of the world (a lockstep wait on a loaded machine) must
+    not start its fault windows early, so its clock is exactly its newest step's time."""
+    from protocol.transport.link_faults import SimClock
+
+    wall = [100.0]
+    c = SimClock(wall=lambda: wall[0], extrapolate=False)
+    for k in range(1, 50):
+        wall[0] += 0.002
+        c.see(k * 0.01)
+    wall[0] += 1.0
+    assert c() == pytest.approx(0.49)
+    c.see(0.5)
+    assert c() == pytest.approx(0.5)
