@@ -161,6 +161,12 @@ class UKFParams:
     q: tuple[float, float, float] = (1e-4, 3.0e-2, 3.0e-2)
     r: tuple[float, float] = (3.0e-2, 3.0e-2)
     p0: tuple[float, float, float] = (1.13, 1.13, 1.13)
+    # The spread (m/s, rad/s) of a leader command the follower did not hear (a gap its history
+    # could not fill, a restart without it), as an offset that lasts the whole gap plus one more
+    # per unknown_input_hold_s of it: it grows the covariance so the estimate says how little it
+    # knows (RelativeUKF.predict_gap; docs/follower.md has the measurements).
+    unknown_input_sd: tuple[float, float] = (0.25, 0.5)
+    unknown_input_hold_s: float = 0.5
     alpha: float = 0.1
     beta: float = 2.0
     kappa: float = 0.0

@@ -132,6 +132,8 @@ def validate(s: Scenario) -> Scenario:
     nonneg("ukf.q", u.q)
     positive("ukf.r", u.r)
     positive("ukf.p0", u.p0)
+    nonneg("ukf.unknown_input_sd", u.unknown_input_sd)
+    need(u.unknown_input_hold_s >= 0, "ukf.unknown_input_hold_s", u.unknown_input_hold_s, ">= 0 (0: one offset per gap)")
     need(0 < u.alpha <= 1, "ukf.alpha", u.alpha, "(0, 1]")
     need(u.beta >= 0, "ukf.beta", u.beta, ">= 0")
     need(u.kappa > -3, "ukf.kappa", u.kappa, "> -3 (n + kappa > 0 for the 3-state Merwe points)")

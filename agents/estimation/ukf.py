@@ -351,6 +351,64 @@ class RelativeUKF:
         self._sf = self._points(x, L)
         self._x_arr = self._P_arr = self._sf_arr = None
 
+    def predict_gap(self, inputs, dt_s: float, u1_sd: tuple[float, float], hold_steps: int = 0) -> int:
+        """Predict across a gap, one :meth:`predict` per entry of ``inputs`` = [(u1, u2, known)];
+        returns how many steps had an unknown leader input (``known`` False: u1 is a guess).
+
+        A guessed u1 is wrong by an offset the filter cannot see, and white process noise is the
+        wrong model for it: the leader kept to commands it did not hear, so the offset persists.
+        It is modelled as one offset over all the unknown steps plus, if ``hold_steps`` > 0, one
+        more per run of ``hold_steps`` of them (the leader's command may have changed in the gap;
+        at most 8 runs, longer for a long gap), each with sd ``u1_sd`` = (v, w) in (m/s, rad/s),
+        independent. Each offset's effect is added to P: the mean is propagated from the start of
+        the gap with the offset at +sd and at -sd on its steps, c = (s+ - s-)/2 (angles wrapped),
+        P += c c^T. The mean is the guess's. ``u1_sd`` (0, 0), or every step known: exactly the
+        plain predictions."""
+        steps = [(_pair(u1, "u1"), _pair(u2, "u2"), bool(k)) for u1, u2, k in inputs]
+        sv, sw = float(u1_sd[0]), float(u1_sd[1])
+        if not (sv >= 0.0 and sw >= 0.0 and _isfinite(sv) and _isfinite(sw)):
+            raise ValueError(f"u1_sd must be two finite values >= 0, got {u1_sd}")
+        unknown = [i for i, (_, _, k) in enumerate(steps) if not k]
+        x0 = self._xt
+        for u1, u2, _ in steps:
+            self.predict(u1, u2, dt_s)
+        if not unknown or (sv == 0.0 and sw == 0.0):
+            return len(unknown)
+        # offset i's steps: group[i] (a set of step indices); runs of hold_steps, at most 8
+        groups = [set(unknown)]
+        if hold_steps > 0:
+            run = max(int(hold_steps), math.ceil(len(unknown) / 8))
+            groups += [set(unknown[i:i + run]) for i in range(0, len(unknown), run)]
+        offsets = [(d, sign) for d in ((sv, 0.0), (0.0, sw)) if d != (0.0, 0.0) for sign in (1.0, -1.0)]
+        # one propagated state per (group, offset); at each step the states sharing an input are
+        # propagated in one call
+        states = [x0] * (len(groups) * len(offsets))
+        fx = self._fx
+        for i, ((v1, w1), u2, _) in enumerate(steps):
+            plain = [n for n in range(len(states)) if i not in groups[n // len(offsets)]]
+            if plain:
+                for n, sn in zip(plain, fx([states[n] for n in plain], (v1, w1), u2, dt_s)):
+                    states[n] = sn
+            if len(plain) < len(states):
+                for o, ((dv, dw), sign) in enumerate(offsets):
+                    idx = [n for n in range(o, len(states), len(offsets)) if i in groups[n // len(offsets)]]
+                    if idx:
+                        u = (v1 + sign * dv, w1 + sign * dw)
+                        for n, sn in zip(idx, fx([states[n] for n in idx], u, u2, dt_s)):
+                            states[n] = sn
+        P = list(self._Pt)
+        for n in range(0, len(states), 2):  # offsets come in (+sd, -sd) pairs
+            (ra, pa, aa), (rb, pb, ab) = states[n], states[n + 1]
+            c = (0.5 * (ra - rb), 0.5 * wrap_f(pa - pb), 0.5 * wrap_f(aa - ab))
+            for r in range(_N):
+                for q in range(_N):
+                    P[r * _N + q] += c[r] * c[q]
+        L, Pt = self._factor(tuple(P))
+        self._Pt = Pt
+        self._sf = self._points(self._xt, L)
+        self._x_arr = self._P_arr = self._sf_arr = None
+        return len(unknown)
+
     def update(self, z: FloatArray) -> None:
         """Correct with a measurement z = (phi, alpha) (rad), shape (2,)."""
         if type(z) is np.ndarray and z.shape == (2,) and z.dtype == np.float64:

@@ -8,7 +8,8 @@ Used unchanged by the in-process run (deploy/sim.py) and by the follower process
              measurement; if it is not valid, phi_des and 0 stand in; rho_guess is the scenario's
              rho0_guess, or retarget()'s)
     later:   UKF predict from the previous step to k with u1 = leader_cmd, u2 = own command of
-             the previous step, over dt (a gap of n steps is n predictions with the same inputs)
+             the previous step, over dt (a gap of n steps is n predictions with the same inputs,
+             or the ones the shell knows; a guessed leader input grows P: ukf.unknown_input_sd)
     if valid: UKF update with (phi, alpha)
     command(k) = controller(s^, P, U1 = leader_cmd, rho_des, phi_des), or (0, 0) when told to hold
 
@@ -70,6 +71,7 @@ class FollowerCore:
         self.phi_des_rad = spec.phi_des_rad  # the set point's bearing (another after retarget())
         self.rho_sigmas = scenario.failsafe.rho_sigmas
         self.recovering = False  # closing a gap with failsafe.recover_k1 (see recover())
+        self.unknown_steps = 0  # of the last gap: leader inputs guessed (grew P, see step())
 
     def retarget(self, rho_des_m: float, phi_des_rad: float,
                  via: tuple[tuple[float, ...], ...] | None = None) -> None:
@@ -123,7 +125,9 @@ class FollowerCore:
         the leader's command of step-1; returns this step's command and estimate.
         ``gap_leader_cmds``: across a gap of several steps, ``gap_leader_cmds(j)`` is the leader's
         command of step j for the predictions from j to j + 1 (default: ``leader_cmd`` for all; the
-        last prediction always uses ``leader_cmd``). ``own_cmds(j)``: this robot's input from j to
+        last prediction always uses ``leader_cmd``); None where it is not known: ``leader_cmd``
+        stands in and the covariance grows by ``ukf.unknown_input_sd`` (RelativeUKF.predict_gap;
+        :attr:`unknown_steps` counts them). ``own_cmds(j)``: this robot's input from j to
         j + 1 as the world applied it (its odometry; None: not known, the last command stands in).
         ``hold``: the
         command is (0, 0) whatever the controller says (a failsafe), and the filter knows it."""
@@ -145,15 +149,17 @@ class FollowerCore:
             gap = step - self._last_step
             if gap < 1:
                 raise ValueError(f"steps must increase: got {step} after {self._last_step}")
-            if own_cmds is None:
-                for j in range(self._last_step, step - 1):
-                    self.ukf.predict(u1 if gap_leader_cmds is None else gap_leader_cmds(j), self._last_cmd, self.dt_s)
-                self.ukf.predict(u1, self._last_cmd, self.dt_s)
+            if gap == 1 and own_cmds is None:
+                self.ukf.predict(u1, self._last_cmd, self.dt_s)  # the hot path
             else:
+                inputs = []
                 for j in range(self._last_step, step):
-                    u2 = own_cmds(j)
+                    u2 = None if own_cmds is None else own_cmds(j)
                     u1j = u1 if gap_leader_cmds is None or j == step - 1 else gap_leader_cmds(j)
-                    self.ukf.predict(u1j, self._last_cmd if u2 is None else u2, self.dt_s)
+                    inputs.append((u1 if u1j is None else u1j, self._last_cmd if u2 is None else u2, u1j is not None))
+                u = self.scenario.ukf
+                self.unknown_steps = self.ukf.predict_gap(inputs, self.dt_s, u.unknown_input_sd,
+                                                          round(u.unknown_input_hold_s / self.dt_s))
         if meas_ok:
             self.ukf.update((float(phi_rad), float(alpha_rad)))
         s = self.ukf.x_tuple  # floats: no array round trip on the hot path

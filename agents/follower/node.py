@@ -90,6 +90,7 @@ class FollowerNode(RobotNode):
         self._operator_held = False
         self._orphan_snap = None  # (step, s, P) before the leader-loss hold (see step)
         self.lead_applied: dict[int, tuple[int, int, int]] = {}  # obs step -> (leader, applied, its step), unusual ones
+        self.history_answered = False  # did the last _fetch_gap get an answer from the leader
 
     def _take(self) -> None:
         rid, lid = self.id, self.leader_id
@@ -251,6 +252,7 @@ class FollowerNode(RobotNode):
         """Ask the leader for its commands of steps [start, k - 1) (its cmd_history queryable) and
         add the ones we missed; returns how many. 0 when the leader is gone or does not answer."""
         lid = self.leader_id
+        self.history_answered = False
         if lid in self.gone:
             return 0
         try:
@@ -265,6 +267,7 @@ class FollowerNode(RobotNode):
             self.log.warning("leader %d's command history did not answer within %.1f s: predicting the gap "
                              "without it", lid, self.HISTORY_RETRY_S)
             return 0
+        self.history_answered = True
         n = 0
         for rx in got:
             c = rx.msg
@@ -280,9 +283,9 @@ class FollowerNode(RobotNode):
 
     def _gap_inputs(self, gap_from: int, k: int, restarted: bool):
         """``gap_leader_cmds`` for a prediction from ``gap_from`` to ``k``: the leader's commands
-        as heard, the missing ones fetched from its history; (0, 0) where it sent none (stopped by
-        the world, or cut off with us). None (its last command for every step): a restart that
-        got no history."""
+        as heard, the missing ones fetched from its history; (0, 0) where its history says it sent
+        none (stopped by the world, or cut off with us); None (unknown: its last command stands
+        in and the filter's covariance grows) where it did not answer."""
         heard = sum(1 for j in self.lead if gap_from <= j < k - 1)
         fetched = self._fetch_gap(gap_from, k)
         if restarted and self.newest_lead_step < k - 1:
@@ -292,13 +295,17 @@ class FollowerNode(RobotNode):
             self.newest_lead_step, self.newest_lead_cmd = k - 1, held
             self.no_wait_until = k + 2
         lead, la, lid = dict(self.lead), dict(self.lead_applied), self.leader_id
+        answered = self.history_answered
         self.log.warning("no input for %d steps (%d -> %d): predicting across the gap with the leader's commands "
-                         "(%d heard, %d from its history, %d missing)", k - gap_from, gap_from, k, heard, fetched,
-                         max(0, k - 1 - gap_from - heard - fetched))
+                         "(%d heard, %d from its history, %d %s)", k - gap_from, gap_from, k, heard, fetched,
+                         max(0, k - 1 - gap_from - heard - fetched),
+                         "not sent" if answered else "unknown: the estimate's covariance grows for them")
         if restarted and not fetched:
-            return None  # the old guess: the leader drove on at its last command
+            # the leader drove on at some command we do not know: its last one stands in, and the
+            # filter's covariance grows for it (FollowerCore.step, ukf.unknown_input_sd)
+            return lambda j: None
 
-        def u1(j: int) -> tuple[float, float]:
+        def u1(j: int) -> tuple[float, float] | None:
             # what the world did with the leader from j to j + 1 (our observation of j + 1 says
             # when it was not its command of j: stopped, or an older one held)
             a = la.get(j + 1)
@@ -308,7 +315,12 @@ class FollowerNode(RobotNode):
                 c = lead.get(a[2])
                 if c is not None:
                     return c
-            return lead.get(j, (0.0, 0.0))
+            c = lead.get(j)
+            if c is not None:
+                return c
+            # not heard: its history says it sent nothing (stopped by the world), or it did not
+            # answer and the command is unknown
+            return (0.0, 0.0) if answered else None
 
         return u1
 

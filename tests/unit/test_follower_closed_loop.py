@@ -10,7 +10,7 @@ commands of step k). Run as a script for the figures quoted in docs/follower.md:
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import pytest
@@ -383,3 +383,45 @@ if __name__ == "__main__":
             print(f"== {name} ({label})")
             for f, d in figures(s, lp).items():
                 print(f, " ".join(f"{k}={v:.4f}" for k, v in d.items()))
+
+
+def _gap_rho_z(sc: Scenario, g0: int, n: int) -> np.ndarray:
+    """Follower 2 hears nothing on steps [g0, g0 + n) (the world stops it) while its leader turns;
+    then it predicts across the gap with its leader's inputs unknown. Returns |rho^ - rho| / sd
+    for the 3 s after the gap."""
+    world = WorldCore(sc)
+    lead, fids = sc.leader_robot.id, chain_order(sc)
+    f2 = fids[0]
+    cores = {f: FollowerCore(sc, f) for f in fids}
+    prev = {rid: (0.0, 0.0) for rid in world.ids}
+    z = []
+    for k in range(g0 + n + 300):
+        obs = world.observe()
+        cmds = {lead: sc.leader_input(k * sc.clock.dt_s)}
+        for f in fids:
+            rel = obs.relative[f]
+            if f == f2 and g0 <= k < g0 + n:
+                cmds[f] = (0.0, 0.0)
+                continue
+            kw = {}
+            if f == f2 and k == g0 + n:
+                kw = dict(gap_leader_cmds=lambda j: None, own_cmds=lambda j: (0.0, 0.0) if j >= g0 else None)
+            fo = cores[f].step(k, rel.phi_rad, rel.alpha_rad, rel.valid, prev[rel.leader_id], **kw)
+            cmds[f] = fo.command
+            if f == f2 and k >= g0 + n:
+                assert k > g0 + n or cores[f].unknown_steps == n
+                true_rho = relative_observation(world.pose(f), world.pose(rel.leader_id))[0]
+                z.append(abs(fo.s[0] - true_rho) / math.sqrt(fo.P[0, 0]))
+        world.advance(cmds)
+        prev = cmds
+    return np.array(z)
+
+
+def test_a_gap_with_unknown_leader_inputs_reports_its_uncertainty():
+    """3 s unheard while the leader starts to turn (9 s): the estimate stays within 3 sd of the true
+    range; without the grown covariance (unknown_input_sd 0) it claims 0.04 m and is 0.2 m off."""
+    sc = load("paper_2lm")
+    z = _gap_rho_z(sc, 800, 300)
+    assert z.max() < 3.0
+    blind = replace(sc, ukf=replace(sc.ukf, unknown_input_sd=(0.0, 0.0)))
+    assert _gap_rho_z(blind, 800, 300).max() > 4.0

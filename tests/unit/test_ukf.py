@@ -130,3 +130,46 @@ def test_indefinite_covariance_is_repaired():
     f._P = np.full((3, 3), np.nan)
     f.predict((0.4, 0.0), (0.4, 0.0), 0.01)
     assert np.isfinite(f.P).all() and np.isfinite(f.x).all()
+
+
+def _gap_inputs(n, known):
+    # leader driving a gentle arc, own robot stopped (the world holds a robot cut off from it)
+    return [((0.4, 0.3), (0.0, 0.0), known(j)) for j in range(n)]
+
+
+def test_predict_gap_with_every_input_known_is_the_plain_predictions():
+    p = UKFParams()
+    a = RelativeUKF(p, np.array([0.5, 0.7, 0.1]), np.diag(p.p0) * 0.01)
+    b = RelativeUKF(p, np.array([0.5, 0.7, 0.1]), np.diag(p.p0) * 0.01)
+    assert a.predict_gap(_gap_inputs(50, lambda j: True), 0.01, (0.25, 0.5)) == 0
+    for u1, u2, _ in _gap_inputs(50, lambda j: True):
+        b.predict(u1, u2, 0.01)
+    assert a.x_tuple == b.x_tuple and a.P_tuple == b.P_tuple
+
+
+def test_predict_gap_grows_p_like_a_constant_unknown_offset():
+    """The added covariance matches a Monte Carlo of constant input offsets ~ N(0, sd^2) (the
+    range's variance within 0.9-1.4x: never much below, the linearisation is a little wide), far
+    above what white noise of the same size would add."""
+    p = UKFParams(q=(0.0, 0.0, 0.0))
+    s0, n, dt, sd = np.array([0.5, 0.7, 0.1]), 200, 0.01, (0.25, 0.5)
+    f = RelativeUKF(p, s0, np.diag([1e-8, 1e-8, 1e-8]))
+    assert f.predict_gap(_gap_inputs(n, lambda j: j < 50), dt, sd) == n - 50
+    rng = np.random.default_rng(7)
+    ends = []
+    for dv, dw in rng.normal(0.0, sd, size=(1000, 2)):
+        s = tuple(s0)
+        for j in range(n):
+            u1 = (0.4 + dv, 0.3 + dw) if j >= 50 else (0.4, 0.3)
+            s = rm.step_exact_scalar(*s, u1, (0.0, 0.0), dt)
+        ends.append(s[0])
+    var_mc = float(np.var(ends))
+    assert 0.9 * var_mc < f.P[0, 0] < 1.4 * var_mc
+    white = (n - 50) * (sd[0] * dt) ** 2  # the same offsets drawn anew each step
+    assert f.P[0, 0] > 20 * white
+
+
+def test_predict_gap_rejects_a_bad_spread():
+    f = RelativeUKF(UKFParams(), np.array([0.5, 0.7, 0.1]), np.diag(UKFParams().p0))
+    with pytest.raises(ValueError, match="u1_sd"):
+        f.predict_gap(_gap_inputs(3, lambda j: False), 0.01, (float("nan"), 0.5))
