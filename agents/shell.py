@@ -141,9 +141,11 @@ class RobotNode:
     SENT_KEEP = 64  # steps of own commands remembered (the world may apply one it held)
     HISTORY_S = 30.0  # seconds of commands kept for cmd_history queries (archived frames pass for 60 s)
 
-    def send_cmd(self, k: int, v: float, w: float) -> None:
-        """Publish this robot's command of step ``k`` and keep its frame for the history."""
-        frame = self.pub_cmd.put(UnicycleCommand(k, self.id, v, w))
+    def send_cmd(self, k: int, v: float, w: float, applied: tuple[int, int] = (0, 0)) -> None:
+        """Publish this robot's command of step ``k`` and keep its frame for the history.
+        ``applied`` = (APPLIED_*, step): its odometry from k-1 to k, as its observation of k said
+        (for its followers; (0, 0): not known)."""
+        frame = self.pub_cmd.put(UnicycleCommand(k, self.id, v, w, applied[0], applied[1]))
         self.sent[k] = (v, w)
         self.sent.pop(k - self.SENT_KEEP, None)
         if frame is not None:

@@ -159,6 +159,11 @@ class UnicycleCommand:
     target_system: int
     v_mps: float
     w_radps: float
+    # the sender's odometry for its followers: what the world applied to it from step-1 to step,
+    # as its observation of step said (APPLIED_*; a follower cut off from the world meanwhile
+    # learns from it which of its leader's commands moved it)
+    applied: int = 0
+    applied_step: int = 0  # with APPLIED_COMMAND: the step of the command applied
 
 
 @dataclass(frozen=True, slots=True)

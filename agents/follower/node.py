@@ -91,6 +91,7 @@ class FollowerNode(RobotNode):
         self._orphan_snap = None  # (step, s, P) before the leader-loss hold (see step)
         self.lead_applied: dict[int, tuple[int, int, int]] = {}  # obs step -> (leader, applied, its step), unusual ones
         self.history_answered = False  # did the last _fetch_gap get an answer from the leader
+        self.lead_odo: dict[int, tuple[int, int]] = {}  # leader's step -> its odometry (applied, step), unusual ones
 
     def _take(self) -> None:
         rid, lid = self.id, self.leader_id
@@ -112,9 +113,20 @@ class FollowerNode(RobotNode):
             c = rx.msg
             if c.target_system == lid and math.isfinite(c.v_mps) and math.isfinite(c.w_radps):
                 self.lead[c.step] = (c.v_mps, c.w_radps)
+                self._note_lead_odometry(c)
                 if c.step > self.newest_lead_step:
                     self.newest_lead_step, self.newest_lead_cmd = c.step, (c.v_mps, c.w_radps)
                     self.lead_misses = 0
+
+    def _note_lead_odometry(self, c: UnicycleCommand) -> None:
+        """Keep the leader's own odometry (what the world applied to it from c.step - 1 to c.step,
+        as its observation said) where it is not "its command of the step before": a follower
+        cut off from the world learns from it which of the commands it heard did not move its
+        leader (the world had stopped it: a partition that ended earlier for the leader)."""
+        if c.applied and not (c.applied == APPLIED_COMMAND and c.applied_step == c.step - 1):
+            self.lead_odo[c.step] = (c.applied, c.applied_step)
+            if len(self.lead_odo) > 8192:
+                self.lead_odo.pop(next(iter(self.lead_odo)))
 
     def next_step(self, timeout: float) -> int | None:
         """The oldest step whose observation has arrived (waiting up to `timeout`), or None."""
@@ -179,6 +191,7 @@ class FollowerNode(RobotNode):
         ib.drain()
         self.lead_in = ib
         self.lead.clear()
+        self.lead_odo.clear()
         # the new leader's command is not known yet: (0, 0) stands in until it arrives
         self.newest_lead_step, self.newest_lead_cmd = k - 1, (0.0, 0.0)
         self.lead_misses = 0
@@ -276,6 +289,7 @@ class FollowerNode(RobotNode):
                 continue
             n += c.step not in self.lead
             self.lead[c.step] = (c.v_mps, c.w_radps)
+            self._note_lead_odometry(c)
             if c.step > self.newest_lead_step:
                 self.newest_lead_step, self.newest_lead_cmd = c.step, (c.v_mps, c.w_radps)
                 self.lead_misses = 0
@@ -294,7 +308,7 @@ class FollowerNode(RobotNode):
             held = self.newest_lead_cmd if fetched else self._saved_lead_cmd
             self.newest_lead_step, self.newest_lead_cmd = k - 1, held
             self.no_wait_until = k + 2
-        lead, la, lid = dict(self.lead), dict(self.lead_applied), self.leader_id
+        lead, la, lo, lid = dict(self.lead), dict(self.lead_applied), dict(self.lead_odo), self.leader_id
         answered = self.history_answered
         self.log.warning("no input for %d steps (%d -> %d): predicting across the gap with the leader's commands "
                          "(%d heard, %d from its history, %d %s)", k - gap_from, gap_from, k, heard, fetched,
@@ -313,6 +327,13 @@ class FollowerNode(RobotNode):
                 if a[1] == APPLIED_NOTHING:
                     return (0.0, 0.0)
                 c = lead.get(a[2])
+                if c is not None:
+                    return c
+            b = lo.get(j + 1)  # else the leader's own odometry, in its command of j + 1
+            if b is not None:
+                if b[0] == APPLIED_NOTHING:
+                    return (0.0, 0.0)
+                c = lead.get(b[1])
                 if c is not None:
                     return c
             c = lead.get(j)
@@ -416,6 +437,14 @@ class FollowerNode(RobotNode):
         # the leader's command of k - 1 (held: the newest; lost: stopped, as the world stops it)
         u1 = (0.0, 0.0) if k == 0 or self.orphan else self.lead.get(k - 1, self.newest_lead_cmd)
         o = self.obs.get(k)
+        la = self.lead_applied.get(k)
+        if la is not None and la[0] == self.leader_id and not self.orphan and k > 0:
+            # this step's observation says the world did not apply the leader's command of k - 1
+            # (it had stopped the leader, or held an older command): predict with what it did
+            if la[1] == APPLIED_NOTHING:
+                u1 = (0.0, 0.0)
+            elif la[1] == APPLIED_COMMAND and la[2] in self.lead:
+                u1 = self.lead[la[2]]
         recovering = self.core.recovering
         own = self._own_applied(k, previous, gap_from)
         hold = self.orphan or self.operator_hold  # the operator's hold: (0, 0), the leader's u1 as heard
@@ -435,7 +464,7 @@ class FollowerNode(RobotNode):
         if recovering and not self.core.recovering:
             self.log.info("recovered: range estimate within %.2f m of the set point at step %d", self.sc.failsafe.recover_within_m, k)
         v, w = out.command
-        self.send_cmd(k, float(v), float(w))
+        self.send_cmd(k, float(v), float(w), (o.applied, o.applied_step) if o is not None else (0, 0))
         if self.state_file is not None and k % self.SAVE_EVERY == 0:
             self._save_state(k, out)
         if self.pub_est.wanted():  # else not even the message is built

@@ -6759,22 +6759,22 @@ class MAVLink_unicycle_command_message(MAVLink_message):
 
     id = MAVLINK_MSG_ID_UNICYCLE_COMMAND
     msgname = "UNICYCLE_COMMAND"
-    fieldnames = ["step", "target_system", "v_mps", "w_radps"]
-    ordered_fieldnames = ["v_mps", "w_radps", "step", "target_system"]
-    fieldtypes = ["uint32_t", "uint8_t", "double", "double"]
+    fieldnames = ["step", "target_system", "v_mps", "w_radps", "applied", "applied_step"]
+    ordered_fieldnames = ["v_mps", "w_radps", "step", "target_system", "applied", "applied_step"]
+    fieldtypes = ["uint32_t", "uint8_t", "double", "double", "uint8_t", "uint32_t"]
     fielddisplays_by_name: Dict[str, str] = {}
     fieldenums_by_name: Dict[str, str] = {}
     fieldunits_by_name: Dict[str, str] = {"v_mps": "m/s", "w_radps": "rad/s"}
-    native_format = bytearray(b"<ddIB")
-    orders = [2, 3, 0, 1]
-    lengths = [1, 1, 1, 1]
-    array_lengths = [0, 0, 0, 0]
+    native_format = bytearray(b"<ddIBBI")
+    orders = [2, 3, 0, 1, 4, 5]
+    lengths = [1, 1, 1, 1, 1, 1]
+    array_lengths = [0, 0, 0, 0, 0, 0]
     crc_extra = 154
-    unpacker = struct.Struct("<ddIB")
+    unpacker = struct.Struct("<ddIBBI")
     instance_field = None
     instance_offset = -1
 
-    def __init__(self, step: int, target_system: int, v_mps: float, w_radps: float):
+    def __init__(self, step: int, target_system: int, v_mps: float, w_radps: float, applied: int = 0, applied_step: int = 0):
         MAVLink_message.__init__(self, MAVLink_unicycle_command_message.id, MAVLink_unicycle_command_message.msgname)
         self._fieldnames = MAVLink_unicycle_command_message.fieldnames
         self._instance_field = MAVLink_unicycle_command_message.instance_field
@@ -6783,9 +6783,11 @@ class MAVLink_unicycle_command_message(MAVLink_message):
         self.target_system = target_system
         self.v_mps = v_mps
         self.w_radps = w_radps
+        self.applied = applied
+        self.applied_step = applied_step
 
     def pack(self, mav: "MAVLink", force_mavlink1: bool = False) -> bytes:
-        return self._pack(mav, self.crc_extra, self.unpacker.pack(self.v_mps, self.w_radps, self.step, self.target_system), force_mavlink1=force_mavlink1)
+        return self._pack(mav, self.crc_extra, self.unpacker.pack(self.v_mps, self.w_radps, self.step, self.target_system, self.applied, self.applied_step), force_mavlink1=force_mavlink1)
 
 
 # Define name on the class for backwards compatibility (it is now msgname).
@@ -17947,7 +17949,7 @@ class MAVLink(object):
         """
         self.send(self.relative_observation_encode(step, target_system, leader_id, phi_rad, alpha_rad, variance_phi_rad2, variance_alpha_rad2, valid, applied, applied_step, leader_applied, leader_applied_step), force_mavlink1=force_mavlink1)
 
-    def unicycle_command_encode(self, step: int, target_system: int, v_mps: float, w_radps: float) -> MAVLink_unicycle_command_message:
+    def unicycle_command_encode(self, step: int, target_system: int, v_mps: float, w_radps: float, applied: int = 0, applied_step: int = 0) -> MAVLink_unicycle_command_message:
         """
         Unicycle velocity command of a robot for a step; read by the world (to
         move it) and by its followers.
@@ -17956,11 +17958,13 @@ class MAVLink(object):
         target_system             : System id of the commanded robot (usually the sender). (type:uint8_t)
         v_mps                     : Forward speed, m/s. [m/s] (type:double)
         w_radps                   : Turn rate, rad/s. [rad/s] (type:double)
+        applied                   : The sender's odometry, for its followers: what the world applied to it from step k-1 to k, as its observation of step k said: 0 not said, 1 nothing (stopped), 2 its command of step applied_step. (type:uint8_t)
+        applied_step              : With applied = 2: the step of the sender's command the world applied from step k-1 to k. (type:uint32_t)
 
         """
-        return MAVLink_unicycle_command_message(step, target_system, v_mps, w_radps)
+        return MAVLink_unicycle_command_message(step, target_system, v_mps, w_radps, applied, applied_step)
 
-    def unicycle_command_send(self, step: int, target_system: int, v_mps: float, w_radps: float, force_mavlink1: bool = False) -> None:
+    def unicycle_command_send(self, step: int, target_system: int, v_mps: float, w_radps: float, applied: int = 0, applied_step: int = 0, force_mavlink1: bool = False) -> None:
         """
         Unicycle velocity command of a robot for a step; read by the world (to
         move it) and by its followers.
@@ -17969,9 +17973,11 @@ class MAVLink(object):
         target_system             : System id of the commanded robot (usually the sender). (type:uint8_t)
         v_mps                     : Forward speed, m/s. [m/s] (type:double)
         w_radps                   : Turn rate, rad/s. [rad/s] (type:double)
+        applied                   : The sender's odometry, for its followers: what the world applied to it from step k-1 to k, as its observation of step k said: 0 not said, 1 nothing (stopped), 2 its command of step applied_step. (type:uint8_t)
+        applied_step              : With applied = 2: the step of the sender's command the world applied from step k-1 to k. (type:uint32_t)
 
         """
-        self.send(self.unicycle_command_encode(step, target_system, v_mps, w_radps), force_mavlink1=force_mavlink1)
+        self.send(self.unicycle_command_encode(step, target_system, v_mps, w_radps, applied, applied_step), force_mavlink1=force_mavlink1)
 
     def pose_estimate_encode(self, step: int, x_m: float, y_m: float, theta_rad: float, covariance: Sequence[float], n_eff: float, observability_sv: float) -> MAVLink_pose_estimate_message:
         """

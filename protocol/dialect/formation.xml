@@ -99,6 +99,9 @@
       <field type="uint8_t" name="target_system">System id of the commanded robot (usually the sender).</field>
       <field type="double" name="v_mps" units="m/s">Forward speed, m/s.</field>
       <field type="double" name="w_radps" units="rad/s">Turn rate, rad/s.</field>
+      <extensions/>
+      <field type="uint8_t" name="applied">The sender's odometry, for its followers: what the world applied to it from step k-1 to k, as its observation of step k said: 0 not said, 1 nothing (stopped), 2 its command of step applied_step.</field>
+      <field type="uint32_t" name="applied_step">With applied = 2: the step of the sender's command the world applied from step k-1 to k.</field>
     </message>
     <message id="59004" name="POSE_ESTIMATE">
       <description>A robot's estimate of its own pose (leader particle filter), world frame.</description>
