@@ -220,6 +220,9 @@ class FailsafeSpec:
     # control.k1 (the paper's 0.85 1/s needs 4-6 s for a 1.2 m gap); v stays within control.v_max_mps.
     recover_k1: float = 2.5  # >= control.k1, 1/s
     recover_within_m: float = 0.02  # > 0
+    # ... and has stayed there for recover_dwell_s: a follower whose own leader is still catching
+    # up is within tolerance at first, then falls behind as its leader speeds up.
+    recover_dwell_s: float = 0.5  # >= 0
 
 
 @dataclass(frozen=True, slots=True)

@@ -155,6 +155,7 @@ def validate(s: Scenario) -> Scenario:
     need(fs.rho_sigmas >= 0, "failsafe.rho_sigmas", fs.rho_sigmas, ">= 0")
     need(fs.recover_k1 >= s.control.k1, "failsafe.recover_k1", fs.recover_k1, f">= control.k1 ({s.control.k1})")
     need(fs.recover_within_m > 0, "failsafe.recover_within_m", fs.recover_within_m, "> 0 m")
+    need(fs.recover_dwell_s >= 0, "failsafe.recover_dwell_s", fs.recover_dwell_s, ">= 0 s")
 
     # ---- expect (the verdict's limits)
     ex = s.expect

@@ -14,7 +14,9 @@ Used unchanged by the in-process run (deploy/sim.py) and by the follower process
     command(k) = controller(s^, P, U1 = leader_cmd, rho_des, phi_des), or (0, 0) when told to hold
 
 Recovery (the failsafes' way back): after recover() (and retarget()) the controller's range gain
-is failsafe.recover_k1 instead of control.k1 until |rho^ - rho_des| < failsafe.recover_within_m.
+is failsafe.recover_k1 instead of control.k1 until |rho^ - rho_des| < failsafe.recover_within_m has
+held for failsafe.recover_dwell_s (a follower whose leader is catching up too is within tolerance
+at first, then falls behind as its leader speeds up).
 
 The leader's command of step k is not known at step k; the one of k-1 stands in (the profile is
 piecewise constant, so this is exact except on the step where the leader's input changes).
@@ -71,6 +73,8 @@ class FollowerCore:
         self.phi_des_rad = spec.phi_des_rad  # the set point's bearing (another after retarget())
         self.rho_sigmas = scenario.failsafe.rho_sigmas
         self.recovering = False  # closing a gap with failsafe.recover_k1 (see recover())
+        self._within_steps = 0  # consecutive steps within recover_within_m while recovering
+        self._dwell_steps = max(1, round(scenario.failsafe.recover_dwell_s / self.dt_s))
         self.unknown_steps = 0  # of the last gap: leader inputs guessed (grew P, see step())
 
     def retarget(self, rho_des_m: float, phi_des_rad: float,
@@ -99,9 +103,11 @@ class FollowerCore:
 
     def recover(self) -> None:
         """Close the gap a loss left with range gain failsafe.recover_k1 until the range estimate
-        is within failsafe.recover_within_m of the set point (then control.k1 again)."""
+        has been within failsafe.recover_within_m of the set point for failsafe.recover_dwell_s
+        (then control.k1 again)."""
         self.controller.k1 = self.scenario.failsafe.recover_k1
         self.recovering = True
+        self._within_steps = 0
 
     def resume(self, step: int, s: FloatArray, P: FloatArray) -> None:
         """Continue from a saved estimate (s (3,), P (3, 3)) of ``step`` (a restarted process's warm
@@ -164,9 +170,14 @@ class FollowerCore:
             self.ukf.update((float(phi_rad), float(alpha_rad)))
         s = self.ukf.x_tuple  # floats: no array round trip on the hot path
         P = self.ukf.P_tuple
-        if self.recovering and abs(s[0] - self.controller.rho_des) < self.scenario.failsafe.recover_within_m:
-            self.controller.k1 = self.scenario.control.k1
-            self.recovering = False
+        if self.recovering:
+            if abs(s[0] - self.controller.rho_des) < self.scenario.failsafe.recover_within_m:
+                self._within_steps += 1
+                if self._within_steps >= self._dwell_steps:
+                    self.controller.k1 = self.scenario.control.k1
+                    self.recovering = False
+            else:
+                self._within_steps = 0
         cmd = (0.0, 0.0) if hold else self.controller.command(s, u1, self._rho_sd(P))
         self._last_cmd = cmd
         self._last_step = step

@@ -462,7 +462,8 @@ class FollowerNode(RobotNode):
         for old in [j for j in self.lead if j < k - 1]:
             del self.lead[old]
         if recovering and not self.core.recovering:
-            self.log.info("recovered: range estimate within %.2f m of the set point at step %d", self.sc.failsafe.recover_within_m, k)
+            self.log.info("recovered: range estimate within %.2f m of the set point for %.2f s at step %d",
+                          self.sc.failsafe.recover_within_m, self.sc.failsafe.recover_dwell_s, k)
         v, w = out.command
         self.send_cmd(k, float(v), float(w), (o.applied, o.applied_step) if o is not None else (0, 0))
         if self.state_file is not None and k % self.SAVE_EVERY == 0:

@@ -297,10 +297,16 @@ def test_recover_raises_the_range_gain_until_within_tolerance():
     slow = FormationController(sc.control, spec.rho_des_m, spec.phi_des_rad).terms(s, (0.0, 0.0))
     fast = core.controller.terms(s, (0.0, 0.0))
     assert fast.c[0] == pytest.approx(slow.c[0] * fs.recover_k1 / sc.control.k1)
-    # a measurement that puts the estimate at the set point ends it: control.k1 again
+    # an estimate at the set point ends it once it has stayed there recover_dwell_s: control.k1 again
     core.resume(0, np.array([spec.rho_des_m, spec.phi_des_rad, 0.0]), np.diag([1e-4, 1e-4, 1e-4]))
     core.recover()
-    core.step(1, spec.phi_des_rad, 0.0, True, (0.0, 0.0))
+    dwell = round(fs.recover_dwell_s / sc.clock.dt_s)
+    assert dwell > 1
+    for k in range(1, dwell):
+        core.step(k, spec.phi_des_rad, 0.0, True, (0.0, 0.0))
+        core.hold()  # stopped, and so is its leader: the estimate stays at the set point
+    assert core.recovering and core.controller.k1 == fs.recover_k1
+    core.step(dwell, spec.phi_des_rad, 0.0, True, (0.0, 0.0))
     assert not core.recovering and core.controller.k1 == sc.control.k1
 
 
