@@ -37,7 +37,7 @@ log = logging.getLogger(__name__)
 
 _tnew = tuple.__new__  # builds NamedTuples without a Python-level __new__ frame
 
-WARN_REASONS = frozenset({"bad_signature", "unsigned", "wrong_sender"})
+WARN_REASONS = frozenset({"bad_signature", "unsigned", "wrong_sender", "stale_timestamp"})
 """Rejects that name a misconfigured or forging sender: logged as WARNINGs (see Bus._log_reject)."""
 
 RAW_RING_FRAMES = 1 << 17

@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import math
 import os
 import signal
 import sys
@@ -65,6 +66,9 @@ def add_bus_args(p: argparse.ArgumentParser) -> None:
     g.add_argument("--key-file", metavar="FILE", help="the swarm's 32-byte MAVLink 2 signing key")
     g.add_argument("--no-signing", action="store_true",
                    help="send and accept unsigned frames (debugging only; logged as a warning)")
+    g.add_argument("--signing-clock-offset", type=float, default=0.0, metavar="S",
+                   help="shift this process's signing timestamps by S seconds, as if its host's clock were "
+                        "off (tests of the clock tolerance: receivers refuse a sender more than 60 s behind)")
 
 
 def add_common_args(p: argparse.ArgumentParser) -> None:
@@ -106,7 +110,10 @@ def signing_key(args: argparse.Namespace, scenario: Scenario | None = None) -> b
 
 
 def open_bus(args: argparse.Namespace, sysid: int, key: bytes | None) -> Bus:
-    codec = Codec(sysid, 1, key)
+    offset = getattr(args, "signing_clock_offset", 0.0)
+    if not math.isfinite(offset):
+        die(f"--signing-clock-offset must be a finite number of seconds, got {offset}")
+    codec = Codec(sysid, 1, key, clock_offset_s=offset)
     if args.zenoh_config and not Path(args.zenoh_config).is_file():
         die(f"Zenoh config file not found: {args.zenoh_config}")
     try:

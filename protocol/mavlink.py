@@ -23,6 +23,7 @@ from __future__ import annotations
 import hashlib
 import hmac
 import logging
+import math
 import struct
 from typing import Any, Callable, NamedTuple
 
@@ -32,7 +33,7 @@ from protocol import messages as m
 from protocol.errors import DecodeError, EncodeError, SigningError
 from protocol.mavlink_layout import LAYOUTS, LAYOUTS_BY_ID, MESSAGE_NAMES  # noqa: F401  (re-exported)
 from protocol.seq import SeqTracker
-from protocol.signing import ReplayGuard, SenderClock, check_key, now_10us
+from protocol.signing import STALE_LIMIT_10US, ReplayGuard, SenderClock, check_key, now_10us
 
 log = logging.getLogger(__name__)
 
@@ -96,6 +97,8 @@ class Codec:
         replay_window: how many recent timestamps per stream are remembered, so frames
             reordered by up to this many are still accepted once (see protocol.signing).
         clock: time source in MAVLink signing units (10 us since 2015), for tests.
+        clock_offset_s: shift this codec's outgoing signing timestamps (seconds), as a host
+            whose clock is off would (tests of the clock tolerance; protocol.signing).
 
     Not thread-safe: one Codec per thread (the Bus keeps the encode and decode sides
     under locks of their own).
@@ -111,6 +114,7 @@ class Codec:
         accept_unsigned: bool = False,
         replay_window: int = 32,
         clock: Callable[[], int] = now_10us,
+        clock_offset_s: float = 0.0,
     ) -> None:
         if not (isinstance(sysid, int) and 1 <= sysid <= 255):
             raise ValueError(f"sysid must be 1..255 (got {sysid!r})")
@@ -131,8 +135,11 @@ class Codec:
                 sysid,
             )
         self._seqs: dict[str | None, int] = {}
-        self._clock = SenderClock()
+        if not math.isfinite(clock_offset_s):
+            raise ValueError(f"clock_offset_s must be finite (got {clock_offset_s!r})")
+        self._clock = SenderClock(round(clock_offset_s * 100_000))
         self._guard = ReplayGuard(replay_window, clock)
+        self._now = clock
         self.seq = SeqTracker()
         self.tx_frames = 0
         self.rx_frames = 0
@@ -253,6 +260,11 @@ class Codec:
                 # only an authenticated frame may touch the anti-replay state
                 why = self._guard.check((channel, link_id, sysid, compid), ts)  # type: ignore[arg-type]
                 if why is not None:
+                    if why == "stale_timestamp":
+                        behind = (self._now() - ts) / 100_000
+                        raise SigningError(why, f"{lay.name} from {sysid}/{compid} is signed {behind:.1f} s behind this "
+                                                f"host's clock (the limit is {STALE_LIMIT_10US / 100_000:.0f} s): that "
+                                                "host's clock is off; synchronise the hosts' clocks (NTP, chrony)")
                     raise SigningError(why, f"{lay.name} from {sysid}/{compid} link {link_id} timestamp {ts}")
         elif not self.accept_unsigned:
             raise SigningError("unsigned", f"unsigned {lay.name} from {sysid}/{compid}")

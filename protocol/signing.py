@@ -19,6 +19,12 @@ state at all):
   stream, or, to tolerate reordering, if it is one of the last ``window`` (32) it has
   not seen yet and no more than 60 s old; anything else is a replay.
 
+Clocks: the timestamps are each sender's wall clock, so they tie the hosts' clocks together. A
+sender whose host clock is more than 60 s (``STALE_LIMIT_10US``) behind a receiver's is refused
+by it, every frame (``stale_timestamp``; the codec's message says how far behind, so the log names
+the cause); any amount ahead is accepted. docs/security.md has the measured tolerance.
+``SenderClock(offset_10us)`` shifts a sender's clock, as a host whose clock is off would.
+
 This module is pure (stdlib only). The codec in :mod:`protocol.mavlink` uses it.
 """
 
@@ -110,15 +116,17 @@ def load_or_create_key(path: str | os.PathLike[str]) -> bytes:
 
 
 class SenderClock:
-    """Outgoing timestamps: strictly increasing, never behind the wall clock."""
+    """Outgoing timestamps: strictly increasing, never behind the wall clock (plus
+    ``offset_10us``: a test's stand-in for a host whose clock is off)."""
 
-    __slots__ = ("_last",)
+    __slots__ = ("_last", "_offset")
 
-    def __init__(self) -> None:
+    def __init__(self, offset_10us: int = 0) -> None:
         self._last = 0
+        self._offset = int(offset_10us)
 
     def next(self) -> int:
-        t = now_10us()
+        t = now_10us() + self._offset
         if t <= self._last:
             t = self._last + 1
         self._last = t & TIMESTAMP_MAX

@@ -298,8 +298,8 @@ class WorldNode:
             if unverified == missing and all(now - first_unverified[u] > UNVERIFIED_GRACE_S for u in unverified):
                 # everyone else is here; these have a token but none of their frames verifies
                 log.warning("starting without %s: alive (token) for %.0f s but no correctly signed frame from it "
-                            "(a wrong key, or --no-signing? its rejected frames are logged by sender); it is "
-                            "admitted if a signed frame comes", keys.role_names(unverified), UNVERIFIED_GRACE_S)
+                            "(a wrong key, --no-signing, or its host's clock over 60 s behind? its rejected frames are "
+                            "logged by sender); it is admitted if a signed frame comes", keys.role_names(unverified), UNVERIFIED_GRACE_S)
                 return
             if now > deadline:
                 die(f"start timeout: {keys.role_names(missing)} never came alive within {self.start_timeout_s:.0f} s",

@@ -118,6 +118,23 @@ def test_wrong_key_and_wrong_sender_counted_never_raised(pair, caplog) -> None:
     assert 1 <= len(lines) <= 10
 
 
+def test_a_sender_whose_clock_is_behind_is_named_in_one_warning(pair, caplog) -> None:
+    """A process signing 90 s behind the receiver's clock (its host's clock off) is refused, and
+    the receiver's log says so at WARNING, naming the offset and the cure, not silent rejects."""
+    a, b, join = pair
+    sub = a.subscribe(keys.all_of_topic(S, "cmd"))
+    good = b.publisher(keys.cmd(S, 3))
+    _settle(lambda: good.put(m.UnicycleCommand(0, 3, 0.0, 0.0)), sub)
+    with join(Codec(4, 1, KEY, clock_offset_s=-90.0)) as late, caplog.at_level(logging.WARNING, "protocol.bus"):
+        pub = late.publisher(keys.cmd(S, 4))
+        assert _until(lambda: (pub.put(m.UnicycleCommand(1, 4, 0.1, 0.0)),
+                               a.counters()["links"][keys.all_of_topic(S, "cmd")]["rejected_by_reason"]
+                               .get("stale_timestamp", 0) >= 3)[1])
+        assert all(r.msg.target_system == 3 for r in sub.drain())
+    lines = [r.getMessage() for r in caplog.records if r.levelno == logging.WARNING and "behind" in r.getMessage()]
+    assert lines and "signed 90" in lines[0] and "clock" in lines[0]
+
+
 def test_channel_drops_oldest_and_counts() -> None:
     ch: Channel[int] = Channel(3)
     for i in range(10):

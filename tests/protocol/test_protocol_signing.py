@@ -66,3 +66,34 @@ def test_replay_guard_rules() -> None:
     # does not make a new stream at "now" stale
     assert g.check((None, 0, 4, 1), t[0] + 100 * STALE_LIMIT_10US) is None
     assert g.check((None, 0, 5, 1), t[0]) is None
+
+
+def test_clock_tolerance_a_sender_up_to_60_s_behind_is_accepted_beyond_refused_naming_the_cause():
+    """Signing timestamps tie the hosts' clocks: a receiver refuses a new stream signed more than
+    60 s behind its clock, and says how far behind; any amount ahead is accepted."""
+    from protocol.errors import SigningError
+    from protocol.mavlink import Codec
+    from protocol.messages import UnicycleCommand
+    from protocol.signing import generate_key
+
+    key = generate_key()
+    msg = UnicycleCommand(1, 3, 0.4, 0.0)
+    for offset, ok in ((-59.0, True), (-61.0, False), (-3600.0, False), (3600.0, True), (0.0, True)):
+        rx = Codec(1, 1, key)
+        frame = Codec(3, 1, key, clock_offset_s=offset).encode(msg, "k")
+        if ok:
+            assert rx.decode(frame, channel="k").msg == msg
+        else:
+            with pytest.raises(SigningError) as e:
+                rx.decode(frame, channel="k")
+            assert e.value.reason == "stale_timestamp"
+            behind = float(str(e.value).split("signed ")[1].split(" s behind")[0])
+            assert behind == pytest.approx(-offset, abs=0.5)
+            assert "clock" in str(e.value) and "60 s" in str(e.value)
+
+
+def test_clock_offset_must_be_finite():
+    from protocol.mavlink import Codec
+
+    with pytest.raises(ValueError, match="clock_offset_s"):
+        Codec(3, 1, None, clock_offset_s=float("nan"))
