@@ -119,6 +119,7 @@ class RobotNode:
         # only when someone listens (a recorder, a viewer): in a run without one an estimate costs
         # its encoding, signing and put for nothing
         self.pub_est = bus.publisher(keys.estimate(s, robot_id), express=False, only_if_heard=True)
+        self.est_every = sc.bus.estimate_every_steps  # estimates on every this-many-th step
         self.pub_status = bus.publisher(keys.status(s, robot_id))
         self.mode = FormationMode.WAITING
         self.realtime = sc.clock.mode == "realtime"

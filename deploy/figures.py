@@ -54,14 +54,17 @@ def plot_leader(runs_by_k: Mapping[str, Sequence[RunResult]], path: str | Path, 
         li = r0.ids.index(r0.scenario.leader_robot.id)
         if k == sorted(runs_by_k)[-1]:
             ax[0, 0].plot(r0.poses[:, li, 0], r0.poses[:, li, 1], "k-", lw=2, label="true")
-        ax[0, 0].plot(r0.leader_mean[:, 0], r0.leader_mean[:, 1], "--", color=c, label=f"PF, {_label(k)}")
+        m = np.isfinite(r0.leader_mean[:, 0])
+        ax[0, 0].plot(r0.leader_mean[m, 0], r0.leader_mean[m, 1], "--", color=c, label=f"PF, {_label(k)}")
         errs = [leader_errors(r) for r in runs]
         t = r0.t_s
         rmse = np.sqrt(np.mean([e["xy"] ** 2 for e in errs], axis=0))
-        ax[0, 1].plot(t, rmse, color=c, label=f"{_label(k)} ({len(runs)} runs)")
-        ax[1, 0].plot(t, errs[0]["theta"], color=c, lw=0.8, label=_label(k))
+        f = np.isfinite(rmse)  # the steps with an estimate (bus.estimate_every_steps)
+        ax[0, 1].plot(t[f], rmse[f], color=c, label=f"{_label(k)} ({len(runs)} runs)")
+        f0 = np.isfinite(errs[0]["theta"])
+        ax[1, 0].plot(t[f0], errs[0]["theta"][f0], color=c, lw=0.8, label=_label(k))
         if errs[0]["bearing"].size:
-            ax[1, 1].plot(t, errs[0]["bearing"][:, 0], color=c, lw=0.8, label=f"{_label(k)}, landmark 1")
+            ax[1, 1].plot(t[f0], errs[0]["bearing"][f0, 0], color=c, lw=0.8, label=f"{_label(k)}, landmark 1")
     # Landmarks of the case with the most (the others use a subset of them).
     all_lms = max((rs[0].scenario.landmarks for rs in runs_by_k.values() if rs), key=len, default=())
     for lm in all_lms:
@@ -92,10 +95,11 @@ def plot_formation(run: RunResult, path: str | Path, title: str = "") -> Path:
     for j, fid in enumerate(run.follower_ids):
         spec = sc.robot(fid)
         lab = f"R{fid} -> R{spec.leader_id}"
-        ax[0, 1].plot(t, wrap(run.follower_s[:, j, 1] - run.follower_true[:, j, 1]), lw=0.8, label=lab)
-        ax[0, 2].plot(t, wrap(run.follower_s[:, j, 2] - run.follower_true[:, j, 2]), lw=0.8, label=lab)
+        m = np.isfinite(run.follower_s[:, j, 0])  # the steps with an estimate (bus.estimate_every_steps)
+        ax[0, 1].plot(t[m], wrap(run.follower_s[m, j, 1] - run.follower_true[m, j, 1]), lw=0.8, label=lab)
+        ax[0, 2].plot(t[m], wrap(run.follower_s[m, j, 2] - run.follower_true[m, j, 2]), lw=0.8, label=lab)
         ax[1, 0].plot(t, run.follower_true[:, j, 0] - spec.rho_des_m, label=lab)
-        ax[1, 1].plot(t, run.follower_s[:, j, 0] - run.follower_true[:, j, 0], label=lab)
+        ax[1, 1].plot(t[m], run.follower_s[m, j, 0] - run.follower_true[m, j, 0], label=lab)
         ax[1, 2].plot(t, run.commands[:, run.ids.index(fid), 0], lw=0.8, label=lab)
     ax[1, 2].plot(t, run.commands[:, run.ids.index(sc.leader_robot.id), 0], "k--", lw=1, label="leader")
     ax[1, 0].axhspan(-0.05, 0.05, color="green", alpha=0.1, label="+-5 cm")

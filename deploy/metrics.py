@@ -55,7 +55,10 @@ def leader_errors(run: RunResult) -> dict[str, np.ndarray]:
 
 
 def _rms(a: np.ndarray) -> float:
+    """RMS over the finite values (a run with bus.estimate_every_steps > 1 has estimates on some
+    steps only); NaN when there are none."""
     a = np.asarray(a, dtype=float)
+    a = a[np.isfinite(a)]
     return float(np.sqrt(np.mean(a**2))) if a.size else float("nan")
 
 
@@ -81,8 +84,8 @@ def run_metrics(run: RunResult, t_conv_s: float = T_CONVERGED_S) -> dict[str, An
         "leader": {
             "rmse_xy_m": _rms(le["xy"]),
             "rmse_theta_rad": _rms(le["theta"]),
-            "max_xy_m": float(np.max(le["xy"])) if le["xy"].size else float("nan"),
-            "final_xy_m": float(le["xy"][-1]) if le["xy"].size else float("nan"),
+            "max_xy_m": float(np.nanmax(le["xy"])) if np.isfinite(le["xy"]).any() else float("nan"),
+            "final_xy_m": float(le["xy"][np.isfinite(le["xy"])][-1]) if np.isfinite(le["xy"]).any() else float("nan"),
             "rmse_bearing_rad": _rms(le["bearing"]),
         },
     }

@@ -88,7 +88,8 @@ def fig_paths(run: RunResult, out: Path) -> str:
         p = run.poses[:, i]
         ax.plot(p[:, 0], p[:, 1], lw=1.8 if rid == sc.leader_robot.id else 1.2, label=f"R{rid} true")
         ax.plot(p[0, 0], p[0, 1], "o", color=ax.lines[-1].get_color(), ms=4)
-    ax.plot(run.leader_mean[:, 0], run.leader_mean[:, 1], "k--", lw=1, label=f"R{sc.leader_robot.id} PF estimate")
+    m = np.isfinite(run.leader_mean[:, 0])
+    ax.plot(run.leader_mean[m, 0], run.leader_mean[m, 1], "k--", lw=1, label=f"R{sc.leader_robot.id} PF estimate")
     for lm in sc.landmarks:
         ax.plot(lm.x_m, lm.y_m, "k^", ms=9)
         ax.annotate(f"L{lm.id}", (lm.x_m, lm.y_m), textcoords="offset points", xytext=(5, 5))
@@ -106,8 +107,9 @@ def fig_leader_errors(run: RunResult, out: Path) -> str:
     sd = np.sqrt(np.maximum(np.stack([run.leader_cov[:, i, i] for i in range(3)], axis=1), 0.0))
     fig, ax = plt.subplots(3, 1, figsize=(9, 8), sharex=True)
     for i, (name, unit) in enumerate((("x", "m"), ("y", "m"), ("theta", "rad"))):
-        ax[i].plot(run.t_s, e[:, i], lw=1, label=f"{name} error")
-        ax[i].fill_between(run.t_s, -3 * sd[:, i], 3 * sd[:, i], alpha=0.2, label="+-3 sigma (PF)")
+        ax[i].plot(*_fin(run.t_s, e[:, i]), lw=1, label=f"{name} error")
+        tf, sf = _fin(run.t_s, sd[:, i])
+        ax[i].fill_between(tf, -3 * sf, 3 * sf, alpha=0.2, label="+-3 sigma (PF)")
         ax[i].set(ylabel=f"{name} ({unit})")
         ax[i].grid(alpha=0.3)
         ax[i].legend(fontsize=8, loc="upper right")
@@ -131,13 +133,20 @@ def fig_formation_errors(run: RunResult, out: Path) -> str:
     return _save(fig, out / "formation_errors.png")
 
 
+def _fin(t: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(t, y) where y is finite: a line through the steps that have an estimate (all of them, or
+    every bus.estimate_every_steps-th), not dots between gaps."""
+    m = np.isfinite(y)
+    return t[m], y[m]
+
+
 def fig_estimation_errors(run: RunResult, out: Path) -> str:
     fig, ax = plt.subplots(3, 1, figsize=(9, 8), sharex=True)
     err = run.follower_s - run.follower_true
     err[:, :, 1:] = wrap(err[:, :, 1:])
     for j, fid in enumerate(run.follower_ids):
         for i in range(3):
-            ax[i].plot(run.t_s, err[:, j, i], lw=1, label=f"R{fid}")
+            ax[i].plot(*_fin(run.t_s, err[:, j, i]), lw=1, label=f"R{fid}")
     for i, name in enumerate(("rho (m)", "phi (rad)", "alpha (rad)")):
         ax[i].set(ylabel=f"{name} error")
         ax[i].grid(alpha=0.3)
@@ -149,9 +158,9 @@ def fig_estimation_errors(run: RunResult, out: Path) -> str:
 
 def fig_observability(run: RunResult, out: Path) -> str:
     fig, ax = plt.subplots(2, 1, figsize=(9, 5), sharex=True)
-    ax[0].plot(run.t_s, run.leader_obs_sv, lw=1)
+    ax[0].plot(*_fin(run.t_s, run.leader_obs_sv), lw=1)
     ax[0].set(title="Leader observability index (POSE_ESTIMATE.observability_sv)", ylabel="smallest sv")
-    ax[1].plot(run.t_s, run.leader_n_eff, lw=1, color="tab:green")
+    ax[1].plot(*_fin(run.t_s, run.leader_n_eff), lw=1, color="tab:green")
     ax[1].set(xlabel="t (s)", ylabel="PF effective sample size")
     for a in ax:
         a.grid(alpha=0.3)

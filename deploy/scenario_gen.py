@@ -127,6 +127,9 @@ def build_parser() -> argparse.ArgumentParser:
     m.add_argument("--seed", type=int, default=None, help="the scenario's seed (default: the base's); also seeds the jitter")
     m.add_argument("--duration", type=float, default=None, metavar="S", help="the run's duration (default: the base's)")
     m.add_argument("--name", default=None, help="the scenario's name (default <kind>_<n>)")
+    m.add_argument("--estimate-every", type=int, default=None, metavar="K",
+                   help="bus.estimate_every_steps: robots publish their estimates on every K-th step only "
+                        "(fewer deliveries at scale; default: the base's, 1)")
     m.add_argument("--out", metavar="FILE", help="write here instead of stdout")
     sub.add_parser("list", help="the shipped scenarios and the formations this can make")
     return p
@@ -146,6 +149,8 @@ def main(argv: list[str] | None = None) -> int:
             base = replace(base, seed=args.seed)
         if args.duration is not None:
             base = base.with_overrides(duration_s=args.duration)
+        if args.estimate_every is not None:
+            base = replace(base, bus=replace(base.bus, estimate_every_steps=args.estimate_every))
         rng = np.random.default_rng(np.random.SeedSequence(base.seed, spawn_key=(0x5CE,)))
         sc = make(base, args.kind, args.n, rho_m=args.rho, angle_rad=args.angle, jitter_m=args.jitter, rng=rng,
                   name=args.name)

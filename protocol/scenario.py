@@ -190,6 +190,11 @@ class BusSpec:
     swarm: str = "formation"
     signing: bool = True
     key_file: str | None = None
+    # Robots publish their estimate (POSE_ESTIMATE, RELATIVE_STATE_ESTIMATE) on every this-many-th
+    # step: only the recorder (and a healing orphan, which reads the newest) needs them, and at
+    # scale they are a quarter of the bus's deliveries (docs/scale.md). The log and the report
+    # then have estimates on those steps only.
+    estimate_every_steps: int = 1  # >= 1
 
 
 @dataclass(frozen=True, slots=True)

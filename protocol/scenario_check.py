@@ -174,6 +174,8 @@ def validate(s: Scenario) -> Scenario:
     # ---- bus
     if not s.bus.swarm or any(c in s.bus.swarm for c in "/*$?#"):
         raise bad(f"bus.swarm must be a non-empty key chunk without / * $ ? #, got {s.bus.swarm!r}")
+    need(type(s.bus.estimate_every_steps) is int and s.bus.estimate_every_steps >= 1, "bus.estimate_every_steps",
+         s.bus.estimate_every_steps, "an integer >= 1")
     if s.bus.key_file is not None:
         need(bool(s.bus.key_file), "bus.key_file", s.bus.key_file, "a non-empty path or absent")
     return s

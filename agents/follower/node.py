@@ -468,7 +468,7 @@ class FollowerNode(RobotNode):
         self.send_cmd(k, float(v), float(w), (o.applied, o.applied_step) if o is not None else (0, 0))
         if self.state_file is not None and k % self.SAVE_EVERY == 0:
             self._save_state(k, out)
-        if self.pub_est.wanted():  # else not even the message is built
+        if k % self.est_every == 0 and self.pub_est.wanted():  # else not even the message is built
             x = out.s.tolist()
             self.pub_est.put(RelativeStateEstimate(k, self.leader_id, x[0], x[1], x[2], upper6(out.P)))
 

@@ -117,7 +117,7 @@ class LeaderNode(RobotNode):
         elif planned is None:
             v, w = out.command
             self.send_cmd(k, float(v), float(w))
-        if self.pub_est.wanted():  # else not even the message is built
+        if k % self.est_every == 0 and self.pub_est.wanted():  # else not even the message is built
             m = out.mean.tolist()
             self.pub_est.put(PoseEstimate(k, m[0], m[1], m[2], upper6(out.cov),
                                           float(out.n_eff), float(max(out.obs_sv, 0.0))))

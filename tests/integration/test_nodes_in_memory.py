@@ -27,18 +27,21 @@ KEY = bytes(range(32))
 
 def _run_on_hub(sc, kill: tuple[int, int] | None = None, hang: tuple[int, int, int] | None = None,
                 operator: list[tuple[int, int, bool]] | None = None,
-                mission: tuple[int, list[tuple[float, float]]] | None = None):
+                mission: tuple[int, list[tuple[float, float]]] | None = None,
+                est_steps: dict[int, list[int]] | None = None):
     """Run ``sc`` on one hub; ``kill = (robot_id, step)``: that robot dies as by SIGKILL (its node
     stops, its session closes and its token vanishes) once the world's truth reaches ``step``;
     ``hang = (robot_id, step, until)``: that robot's node blocks in its step ``step`` until the
     world's tick reaches step ``until``, as a SIGSTOPped process (its frames wait in its rings).
     ``operator``: (step, target_system, hold) requests sent as the GCS bridge would, at those ticks;
-    ``mission``: (step, waypoints) for robot 1, sent as the bridge would at that tick."""
+    ``mission``: (step, waypoints) for robot 1, sent as the bridge would at that tick;
+    ``est_steps``: filled with each robot's estimate steps as published."""
     hub = MemoryHub()
     tap = Bus(Codec(keys.LAUNCHER_ID, 9, KEY), hub.session())
     s = sc.bus.swarm
     truth = tap.subscribe(keys.all_truth(s), maxlen=1_000_000, types=(TruePoses,))
     cmds = tap.subscribe(keys.all_of_topic(s, keys.TOPIC_CMD), maxlen=1_000_000, types=(UnicycleCommand,))
+    ests = tap.subscribe(keys.all_of_topic(s, keys.TOPIC_ESTIMATE), maxlen=1_000_000) if est_steps is not None else None
     world_bus = Bus(Codec(keys.WORLD_ID, 1, KEY), hub.session())
     world = WorldNode(sc, world_bus, wait_for=[], start_timeout_s=30.0)
     results: dict[str, int | BaseException] = {}
@@ -122,6 +125,9 @@ def _run_on_hub(sc, kill: tuple[int, int] | None = None, hang: tuple[int, int, i
     for rx in cmds.drain():
         c = rx.msg
         commands[c.step, ids.index(c.target_system)] = (c.v_mps, c.w_radps)
+    if ests is not None:
+        for rx in ests.drain():
+            est_steps.setdefault(rx.header.sysid, []).append(rx.msg.step)
     for b in buses:
         b.close()
     return results, alive, poses, commands, world, nodes
@@ -139,6 +145,22 @@ def test_nodes_on_the_memory_hub_match_in_process_bit_for_bit(name: str) -> None
     assert np.array_equal(poses, ref.poses), f"max difference {np.abs(poses - ref.poses).max()}"
     assert np.array_equal(commands, ref.commands), f"max difference {np.nanmax(np.abs(commands - ref.commands))}"
     assert world.missed == 0
+
+
+def test_estimates_every_k_steps_leave_the_run_unchanged() -> None:
+    """bus.estimate_every_steps = 10: every robot publishes its estimate on steps 0, 10, 20, ...
+    only, and the run (truth and commands) is still the in-process one bit for bit."""
+    sc = load("paper_2lm")
+    sc = sc.replace(clock=dataclasses.replace(sc.clock, duration_s=1.0, mode="lockstep"),
+                    bus=dataclasses.replace(sc.bus, estimate_every_steps=10))
+    est: dict[int, list[int]] = {}
+    results, alive, poses, commands, _, _ = _run_on_hub(sc, est_steps=est)
+    assert not alive and all(v == 0 for v in results.values()), results
+    ref = run_in_process(sc)
+    assert np.array_equal(poses, ref.poses) and np.array_equal(commands, ref.commands)
+    assert sorted(est) == [r.id for r in sc.robots]
+    for rid, steps in est.items():
+        assert sorted(steps) == list(range(0, sc.n_steps, 10)), (rid, sorted(steps)[:12])
 
 
 def _rho(poses: np.ndarray, ids: tuple[int, ...], a: int, b: int) -> np.ndarray:
