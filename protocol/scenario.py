@@ -100,6 +100,11 @@ class LeaderSpec:
     waypoint_speed_mps: float = 0.4
     waypoint_radius_m: float = 0.2
     waypoint_gain: float = 1.5
+    # Waypoints: above this position sd (sqrt(P_xx + P_yy) of the leader's estimate) the leader
+    # scales v and w by slow_sigma / sd, down to min_speed_ratio: same path, slower, while it is
+    # unsure where it is (agents/leader/core.py waypoint_command).
+    waypoint_slow_sigma_m: float = 0.3
+    waypoint_min_speed_ratio: float = 0.25
 
 
 @dataclass(frozen=True, slots=True)

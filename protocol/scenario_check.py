@@ -84,6 +84,9 @@ def validate(s: Scenario) -> Scenario:
     need(ld.waypoint_speed_mps > 0, "leader.waypoint_speed_mps", ld.waypoint_speed_mps, "> 0")
     need(ld.waypoint_radius_m > 0, "leader.waypoint_radius_m", ld.waypoint_radius_m, "> 0")
     need(ld.waypoint_gain > 0, "leader.waypoint_gain", ld.waypoint_gain, "> 0")
+    need(ld.waypoint_slow_sigma_m > 0, "leader.waypoint_slow_sigma_m", ld.waypoint_slow_sigma_m, "> 0")
+    need(0 < ld.waypoint_min_speed_ratio <= 1, "leader.waypoint_min_speed_ratio", ld.waypoint_min_speed_ratio,
+         "(0, 1]")
     # ---- robots and the formation graph
     need(len(s.robots) > 0, "robots", [], "at least one robot, exactly one of them the leader")
     ids = [r.id for r in s.robots]

@@ -5,7 +5,8 @@ At step k (time t_k = k dt):
 1. if k > 0: the filter predicts with the leader's OWN previous command u_{k-1} over dt;
 2. update with the step-k bearings (landmark_id, bearing_rad, valid);
 3. command u_k: profile mode, ``scenario.leader_input(k dt)``; waypoints mode, heading
-   P-control on the PF estimate toward the current waypoint (see ``waypoint_command``);
+   P-control on the PF estimate toward the current waypoint, slowed while the estimate's
+   position sd is above ``leader.waypoint_slow_sigma_m`` (see ``waypoint_command``);
 4. online observability index: smallest singular value of the windowed observability matrix over
    the last ``obs_window`` estimated poses and commands (agents/observability.py).
 
@@ -51,13 +52,21 @@ def waypoint_command(
     radius_m: float,
     gain: float,
     w_max_radps: float,
+    sigma_xy_m: float = 0.0,
+    slow_sigma_m: float = math.inf,
+    min_speed_ratio: float = 0.25,
 ) -> tuple[tuple[float, float], int]:
-    """Heading P-control toward waypoints[index] from the estimated pose (3,).
+    """Heading P-control toward waypoints[index] from the estimated pose (3,), slowed while the
+    estimate is uncertain.
 
     Advances the index while the estimate is within radius_m of the current waypoint. Returns
     ((v, w), new_index); after the last waypoint (index == len) the command is (0, 0).
-    v = speed max(0, cos e) (forward only, slows while turning), w = clip(gain e, +-w_max),
-    e = wrap(atan2(dy, dx) - theta_hat).
+    v = s speed max(0, cos e) (forward only, slows while turning), w = s clip(gain e, +-w_max),
+    e = wrap(atan2(dy, dx) - theta_hat). The factor s = clip(slow_sigma_m / sigma_xy_m,
+    min_speed_ratio, 1) (s = 1 while sigma_xy_m <= slow_sigma_m, always by default) scales
+    v and w together: the leader keeps the path its estimate asks for (same curvature w / v) and
+    drives it slower the less it knows where it is, so that a wrong estimate steers it less far
+    before the bearings correct it. sigma_xy_m is the position sd sqrt(P_xx + P_yy).
     """
     x, y, th = float(estimate[0]), float(estimate[1]), float(estimate[2])
     while index < len(waypoints) and math.hypot(waypoints[index][0] - x, waypoints[index][1] - y) < radius_m:
@@ -66,8 +75,11 @@ def waypoint_command(
         return (0.0, 0.0), index
     tx, ty = waypoints[index]
     e = wrap(math.atan2(ty - y, tx - x) - th)
-    v = speed_mps * max(0.0, math.cos(e))
-    w = max(-w_max_radps, min(w_max_radps, gain * e))
+    s = 1.0
+    if sigma_xy_m > slow_sigma_m:
+        s = max(min_speed_ratio, slow_sigma_m / sigma_xy_m)
+    v = s * speed_mps * max(0.0, math.cos(e))
+    w = s * max(-w_max_radps, min(w_max_radps, gain * e))
     return (float(v), float(w)), index
 
 
@@ -192,6 +204,8 @@ class LeaderCore:
             cmd, self._wp_index = waypoint_command(
                 mean, self.waypoints, self._wp_index, lead.waypoint_speed_mps, lead.waypoint_radius_m,
                 lead.waypoint_gain, self.scenario.control.w_max_radps,
+                math.sqrt(max(0.0, float(cov[0, 0] + cov[1, 1]))), lead.waypoint_slow_sigma_m,
+                lead.waypoint_min_speed_ratio,
             )
         win = self._win
         slot = self._hist_n % win
