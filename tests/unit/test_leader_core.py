@@ -107,6 +107,36 @@ def test_waypoint_command_law():
     assert i == 1 and (v, w) == (0.0, 0.0)
 
 
+def test_waypoint_command_slows_on_the_same_path_while_uncertain():
+    """Above slow_sigma_m of position sd, v and w scale by slow_sigma / sd (down to the floor):
+    the curvature w / v is the one the estimate asks for; at or below it nothing changes."""
+    pose, wp = np.array([0.0, 0.0, 0.0]), [(1.0, 1.0)]
+    (v0, w0), _ = waypoint_command(pose, wp, 0, 0.4, 0.2, 1.5, 3.0)
+    (v1, w1), _ = waypoint_command(pose, wp, 0, 0.4, 0.2, 1.5, 3.0, sigma_xy_m=0.3, slow_sigma_m=0.3)
+    assert (v1, w1) == (v0, w0)
+    (v2, w2), _ = waypoint_command(pose, wp, 0, 0.4, 0.2, 1.5, 3.0, sigma_xy_m=0.6, slow_sigma_m=0.3)
+    assert v2 == pytest.approx(0.5 * v0) and w2 == pytest.approx(0.5 * w0) and w2 / v2 == pytest.approx(w0 / v0)
+    (v3, w3), _ = waypoint_command(pose, wp, 0, 0.4, 0.2, 1.5, 3.0, sigma_xy_m=30.0, slow_sigma_m=0.3,
+                                   min_speed_ratio=0.25)
+    assert v3 == pytest.approx(0.25 * v0) and w3 == pytest.approx(0.25 * w0)
+
+
+def test_a_waypoint_leader_with_a_wide_filter_drives_slower():
+    """LeaderCore feeds its own covariance to the law: with the paper's PF noise (0.05 per step)
+    the position sd is above 0.6 m after 2 s and the leader drives at most 0.3 / sd of its speed;
+    a slow_sigma above that sd lets it drive at full speed on the same filter."""
+    base = load("paper_2lm")
+    lead = LeaderSpec(mode="waypoints", waypoints=((8.0, 0.0),), waypoint_speed_mps=0.4,
+                      waypoint_slow_sigma_m=0.3, waypoint_min_speed_ratio=0.25)
+    _, outs, _ = _closed_loop(base.replace(leader=lead), 400)
+    sd = [math.sqrt(o.cov[0, 0] + o.cov[1, 1]) for o in outs[200:]]
+    assert min(sd) > 0.6  # the filter is wide
+    assert all(o.command[0] <= 0.4 * max(0.25, 0.3 / s) + 1e-12 for o, s in zip(outs[200:], sd))
+    assert np.mean([o.command[0] for o in outs[200:]]) < 0.2
+    _, fast, _ = _closed_loop(base.replace(leader=dataclasses.replace(lead, waypoint_slow_sigma_m=50.0)), 400)
+    assert np.mean([o.command[0] for o in fast[200:]]) > 0.3
+
+
 def test_errors():
     sc = load("paper_2lm")
     core = LeaderCore(sc, 1, sc.rng("agent", 1))
