@@ -182,6 +182,10 @@ class ControlParams:
     cos_phi_min: float = 0.1
     # Collision guard: below this estimated range the follower will not drive forward.
     rho_min_m: float = 0.15
+    # Yield: a follower whose leader is behind it (cos phi beyond -cos_phi_min on the wrong side of
+    # the singular band, e.g. it starts ahead) drives at this share of its leader's speed, aligned
+    # with its leader's heading and out of its path, until the leader has passed (docs/follower.md).
+    yield_speed_ratio: float = 0.5
 
 
 @dataclass(frozen=True, slots=True)

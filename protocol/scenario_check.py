@@ -146,6 +146,8 @@ def validate(s: Scenario) -> Scenario:
         raise bad("control.v_max_mps must be >= control.v_min_mps")
     need(ct.w_max_radps > 0, "control.w_max_radps", ct.w_max_radps, "> 0")
     need(ct.rho_min_m >= 0, "control.rho_min_m", ct.rho_min_m, ">= 0")
+    need(0 <= ct.yield_speed_ratio < 1, "control.yield_speed_ratio", ct.yield_speed_ratio,
+         "[0, 1): slower than the leader, so that it passes")
     # ---- failsafes
     fs = s.failsafe
     need(0 < fs.leader_timeout_s <= 0.5, "failsafe.leader_timeout_s", fs.leader_timeout_s, "(0, 0.5] s")

@@ -31,7 +31,17 @@ Guards (ControlParams):
   sgn = sign(cos phi_des): near cos phi = 0, and on the wrong side of it, v2 is computed as if the
   follower were at the edge of the band on the desired side (finite, and usually saturated to 0);
 * forward only: v2 clipped to [v_min, v_max]; |w2| <= w_max;
-* collision: if rho < rho_min and the leader is ahead (cos phi > 0), v2 <= 0 (clipped to v_min).
+* collision: if rho < rho_min and the leader is ahead (cos phi > 0), v2 <= 0 (clipped to v_min);
+* yield: if the leader is beyond the singular band on the wrong side (sgn cos phi < -cos_phi_min:
+  behind a follower that should be behind it, e.g. one that starts ahead), the law is not used.
+  There the guard above would divide by the far edge of the band, flipping the range channel's
+  sign: rho > rho_des sent the follower away at v_max and it looped for 8-14 s (measured,
+  docs/follower.md). Instead w2 = w1 + K_YIELD wrap(alpha + beta) (the leader's heading, turned
+  by beta) and, while the follower is in its leader's way (lateral offset -rho sin(phi - alpha)
+  in the leader's frame within 2 rho_min of its path), v2 = v1 and beta = +-YIELD_ANGLE towards
+  the side it is on (the set point's side when on the line): it clears the path without being
+  caught up; beside the path beta = 0 and v2 = yield_speed_ratio v1: slower than its leader,
+  which passes it. Once the leader is ahead again the law takes over.
 
 Units: m, rad, s, m/s, rad/s.
 """
@@ -50,7 +60,10 @@ from protocol.scenario import ControlParams
 
 FloatArray = NDArray[np.float64]
 
-__all__ = ["ControlTerms", "FormationController", "linearizing_input"]
+__all__ = ["ControlTerms", "FormationController", "linearizing_input", "K_YIELD", "YIELD_ANGLE"]
+
+K_YIELD = 2.0  # 1/s: how fast a yielding follower turns to its leader's heading (+ beta)
+YIELD_ANGLE = 0.8  # rad: how far from its leader's heading it turns to clear its leader's path
 
 
 @dataclass(frozen=True, slots=True)
@@ -64,6 +77,7 @@ class ControlTerms:
     singular: bool  # the singularity guard replaced cos(phi)
     saturated: bool  # v or w was clipped
     collision_hold: bool  # the collision guard stopped forward motion
+    yielding: bool = False  # the leader is behind: the yield rule, not the law, gave the command
 
 
 def linearizing_input(s: FloatArray, u1: tuple[float, float], c: tuple[float, float]) -> FloatArray:
@@ -122,6 +136,8 @@ class FormationController:
         cphi, sphi = math.cos(phi), math.sin(phi)
         cd, sd = math.cos(d), math.sin(d)
         sgn = self.side
+        if sgn * cphi < -p.cos_phi_min:
+            return self._yield(rho, phi, alpha, v1, float(u1[1]), c1, c2)
         singular = sgn * cphi < p.cos_phi_min
         cg = sgn * p.cos_phi_min if singular else cphi
         v_unsat = (v1 * cd - c1) / cg
@@ -136,6 +152,24 @@ class FormationController:
         sat = sat or (w != w_raw)
         return ControlTerms(v_mps=v, w_radps=w, c=(c1, c2), v_unsat_mps=v_unsat, singular=singular,
                             saturated=sat, collision_hold=hold)
+
+    def _yield(self, rho: float, phi: float, alpha: float, v1: float, w1: float, c1: float,
+               c2: float) -> ControlTerms:
+        """The leader is behind: drive slower than it, on its heading, out of its path (module docstring)."""
+        p = self.params
+        lateral = -rho * math.sin(phi - alpha)  # the follower's offset left of its leader's path
+        if abs(lateral) < 2.0 * p.rho_min_m:  # in its leader's way: keep its speed, turn out of the path
+            side = lateral if lateral != 0.0 else (-math.sin(self.phi_des) or -1.0)
+            beta = YIELD_ANGLE if side > 0 else -YIELD_ANGLE
+            v_raw = max(v1, 0.0)
+        else:  # beside the path: on its leader's heading, slower, so that the leader passes
+            beta = 0.0
+            v_raw = p.yield_speed_ratio * max(v1, 0.0)
+        v = min(max(v_raw, p.v_min_mps), p.v_max_mps)
+        w_raw = w1 + K_YIELD * wrap_f(alpha + beta)
+        w = min(max(w_raw, -p.w_max_radps), p.w_max_radps)
+        return ControlTerms(v_mps=v, w_radps=w, c=(c1, c2), v_unsat_mps=v_raw, singular=True,
+                            saturated=(v != v_raw) or (w != w_raw), collision_hold=False, yielding=True)
 
     def command(self, s: FloatArray, u1: tuple[float, float], rho_margin_m: float = 0.0) -> tuple[float, float]:
         """(v2, w2) in (m/s, rad/s) for estimate s (3,) and leader input u1 = (v1, w1)."""

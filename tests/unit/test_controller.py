@@ -8,7 +8,7 @@ import math
 import numpy as np
 import pytest
 
-from agents.control.feedback_linearization import FormationController, linearizing_input
+from agents.control.feedback_linearization import K_YIELD, YIELD_ANGLE, FormationController, linearizing_input
 from agents.estimation.relative_model import f_continuous
 from protocol.angles import wrap_f
 from protocol.scenario import ControlParams
@@ -100,10 +100,33 @@ def test_guard_keeps_desired_side_sign():
     p = ControlParams(v_min_mps=-10, v_max_mps=10, w_max_radps=100, cos_phi_min=0.2, rho_min_m=0.0)
     front = FormationController(p, 0.45, math.pi / 4)  # leader ahead: cos phi_des > 0
     back = FormationController(p, 0.45, 3 * math.pi / 4)  # leader behind
-    s = np.array([0.45, math.pi / 2 + 0.3, 0.0])  # cos phi < 0, outside the band
+    s = np.array([0.45, math.pi / 2 + 0.1, 0.0])  # cos phi < 0, inside the band
     tf, tb = front.terms(s, (0.4, 0.0)), back.terms(s, (0.4, 0.0))
-    assert tf.singular and not tb.singular
+    assert tf.singular and tb.singular and not tf.yielding
     assert np.sign(tf.v_unsat_mps) == np.sign(0.4 * math.cos(s[1] - s[2]) - tf.c[0])  # divided by +0.2
+    s2 = np.array([0.45, math.pi / 2 + 0.3, 0.0])  # cos phi = -0.30: past the band on front's wrong side
+    assert front.terms(s2, (0.4, 0.0)).yielding and not back.terms(s2, (0.4, 0.0)).singular
+
+
+def test_a_follower_whose_leader_is_behind_yields():
+    """Past the singular band on the wrong side the law would divide by the band's far edge and
+    send a follower with rho > rho_des away at v_max (it looped, docs/follower.md). It yields: in
+    its leader's path it keeps its leader's speed and turns out of the path; beside the path it
+    takes its leader's heading at yield_speed_ratio of its speed."""
+    p = ControlParams()
+    ctl = FormationController(p, 0.45, math.pi / 4)
+    s = np.array([0.5, math.pi - 0.05, 0.0])  # leader 0.5 m behind, 2.5 cm left of the path
+    t = ctl.terms(s, (0.4, 0.1))
+    assert t.yielding and t.v_mps == pytest.approx(0.4) and not t.collision_hold
+    assert t.w_radps == pytest.approx(0.1 + K_YIELD * (0.0 - YIELD_ANGLE))  # out to the right
+    s_left = np.array([0.5, -math.pi + 0.05, 0.0])  # the follower left of its leader's path
+    assert ctl.terms(s_left, (0.4, 0.1)).w_radps == pytest.approx(0.1 + K_YIELD * YIELD_ANGLE)
+    beside = np.array([0.6, math.pi - 0.8, 0.2])  # lateral -0.6 sin(pi - 1.0) = -0.50 m: beside
+    t = ctl.terms(beside, (0.4, -0.1))
+    assert t.yielding and t.v_mps == pytest.approx(p.yield_speed_ratio * 0.4)
+    assert t.w_radps == pytest.approx(-0.1 + K_YIELD * 0.2)  # to its leader's heading
+    assert ctl.terms(beside, (0.0, 0.0)).v_mps == 0.0  # a standing leader: wait
+    assert not ctl.terms(np.array([0.5, 0.3, 0.0]), (0.4, 0.0)).yielding  # leader ahead: the law
 
 
 def test_collision_guard_stops_forward_motion():

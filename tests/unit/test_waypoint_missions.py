@@ -66,3 +66,12 @@ def test_follower_region_runs_the_grid_and_refuses_the_singular_band():
     ok, singular = rows
     assert ok["passed"] and not ok["loops"] and ok["settle_s"] < 5.0
     assert "singular" in singular["error"] or "phi_des" in singular["error"]
+
+
+def test_a_follower_that_starts_ahead_of_its_leader_yields_instead_of_looping():
+    """Issue 14: 0.5 m ahead of its leader (in its path, and 0.3 m beside it) a follower used to
+    loop at v_max for 8-14 s or be run over (3 mm). It lets its leader pass and settles."""
+    rows = follower_region([0.45], [0.785], [(0.5, 0.0), (0.5, 0.3)], duration_s=8.0)
+    for r in rows:
+        assert not r["loops"] and r["vmax_s"] == 0.0 and r["min_sep_m"] >= 0.15, r
+        assert r["settle_s"] < 5.0 and r["passed"], r
