@@ -172,10 +172,13 @@ def follower_region(rho_values: Sequence[float], phi_values: Sequence[float],
 
 
 def _seeds(text: str) -> list[int]:
-    if "-" in text:
-        a, b = text.split("-", 1)
-        return list(range(int(a), int(b) + 1))
-    return [int(x) for x in text.split(",")]
+    try:
+        if "-" in text:
+            a, b = text.split("-", 1)
+            return list(range(int(a), int(b) + 1))
+        return [int(x) for x in text.split(",")]
+    except ValueError:
+        raise ValueError(f"--seeds takes A-B or A,B,C (non-negative integers), got {text!r}") from None
 
 
 def _cmd_judge(a: argparse.Namespace) -> int:
@@ -234,9 +237,13 @@ def _cmd_diagnose(a: argparse.Namespace) -> int:
 
 
 def _cmd_region(a: argparse.Namespace) -> int:
-    rhos = [float(x) for x in a.rho.split(",")]
-    phis = [float(x) for x in a.phi.split(",")]
-    starts = [tuple(float(v) for v in s.split(":")) for s in a.starts.split(",")]
+    try:
+        rhos = [float(x) for x in a.rho.split(",")]
+        phis = [float(x) for x in a.phi.split(",")]
+        starts = [(float(x), float(y)) for x, y in (s.split(":") for s in a.starts.split(","))]
+    except ValueError:
+        raise ValueError(f"--rho and --phi take comma-separated numbers, --starts comma-separated x:y pairs "
+                         f"(got --rho {a.rho!r} --phi {a.phi!r} --starts {a.starts!r})") from None
     rows = follower_region(rhos, phis, starts, a.path, a.duration)  # type: ignore[arg-type]
     for r in rows:
         if "error" in r:
@@ -252,25 +259,30 @@ def _cmd_region(a: argparse.Namespace) -> int:
 
 
 def _plot_region(rows, rhos, phis, starts, out: Path, path: str) -> None:
+    """One panel per start: a cell per (phi_des, rho_des), coloured by outcome, with its settle time."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    fig, axes = plt.subplots(1, len(starts), figsize=(3.2 * len(starts), 3.4), sharey=True, squeeze=False)
+    cmap = matplotlib.colors.ListedColormap(["#d62728", "#ff7f0e", "#2ca02c"])
+    fig, axes = plt.subplots(1, len(starts), figsize=(3.3 * len(starts), 3.6), sharey=True, squeeze=False)
     for ax, st in zip(axes[0], starts):
         grid = np.full((len(rhos), len(phis)), np.nan)
         for r in rows:
             if r["start"] != st or "error" in r:
                 continue
             i, j = rhos.index(r["rho_des"]), phis.index(r["phi_des"])
-            grid[i, j] = 2 if r["passed"] else (0 if r["loops"] else 1)
-        cmap = matplotlib.colors.ListedColormap(["#d62728", "#ff7f0e", "#2ca02c"])
-        ax.imshow(grid, origin="lower", cmap=cmap, vmin=0, vmax=2, aspect="auto",
-                  extent=(phis[0] - 0.5 * (phis[1] - phis[0]), phis[-1] + 0.5 * (phis[1] - phis[0]),
-                          rhos[0] - 0.5 * (rhos[1] - rhos[0]), rhos[-1] + 0.5 * (rhos[1] - rhos[0])))
-        ax.set(title=f"start ({st[0]:+.2f}, {st[1]:+.2f}) m", xlabel="phi_des (rad)")
+            late = math.isfinite(r["settle_s"]) and r["min_sep_m"] >= 0.15 and not r["loops"]
+            grid[i, j] = 2 if r["passed"] else (1 if late else 0)
+            ax.text(j, i, "loop" if r["loops"] else f"{r['settle_s']:.1f}", ha="center", va="center", fontsize=7)
+        ax.imshow(grid, origin="lower", cmap=cmap, vmin=0, vmax=2, aspect="auto")
+        ax.set_xticks(range(len(phis)), [f"{p:g}" for p in phis], fontsize=7)
+        ax.set_yticks(range(len(rhos)), [f"{r:g}" for r in rhos], fontsize=7)
+        ax.set(title=f"start ({st[0]:+.2f}, {st[1]:+.2f}) m in the leader's frame", xlabel="phi_des (rad)")
+        ax.title.set_fontsize(8)
     axes[0][0].set_ylabel("rho_des (m)")
-    fig.suptitle(f"one follower, leader on a {path}: green passes, orange fails, red loops; blank: refused "
-                 "(|cos phi_des| < cos_phi_min)", fontsize=8)
+    where = "a straight line" if path == "line" else "the waypoints_scurve mission"
+    fig.suptitle(f"one follower, leader on {where} at 0.4 m/s: settle time (s) within 5 cm; green: passes "
+                 "(settled by 5 s), orange: settles later, red: loops, never settles or closer than 0.15 m", fontsize=8)
     fig.tight_layout()
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=110)
