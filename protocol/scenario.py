@@ -100,6 +100,11 @@ class LeaderSpec:
     waypoint_speed_mps: float = 0.4
     waypoint_radius_m: float = 0.2
     waypoint_gain: float = 1.5
+    # Waypoints: above this position sd (sqrt(P_xx + P_yy) of the leader's estimate) the leader
+    # scales v and w by slow_sigma / sd, down to min_speed_ratio: same path, slower, while it is
+    # unsure where it is (agents/leader/core.py waypoint_command).
+    waypoint_slow_sigma_m: float = 0.3
+    waypoint_min_speed_ratio: float = 0.25
 
 
 @dataclass(frozen=True, slots=True)
@@ -183,6 +188,10 @@ class ControlParams:
     cos_phi_min: float = 0.1
     # Collision guard: below this estimated range the follower will not drive forward.
     rho_min_m: float = 0.15
+    # Yield: a follower whose leader is behind it (cos phi beyond -cos_phi_min on the wrong side of
+    # the singular band, e.g. it starts ahead) drives at this share of its leader's speed, aligned
+    # with its leader's heading and out of its path, until the leader has passed (docs/follower.md).
+    yield_speed_ratio: float = 0.5
 
 
 @dataclass(frozen=True, slots=True)

@@ -84,6 +84,9 @@ def validate(s: Scenario) -> Scenario:
     need(ld.waypoint_speed_mps > 0, "leader.waypoint_speed_mps", ld.waypoint_speed_mps, "> 0")
     need(ld.waypoint_radius_m > 0, "leader.waypoint_radius_m", ld.waypoint_radius_m, "> 0")
     need(ld.waypoint_gain > 0, "leader.waypoint_gain", ld.waypoint_gain, "> 0")
+    need(ld.waypoint_slow_sigma_m > 0, "leader.waypoint_slow_sigma_m", ld.waypoint_slow_sigma_m, "> 0")
+    need(0 < ld.waypoint_min_speed_ratio <= 1, "leader.waypoint_min_speed_ratio", ld.waypoint_min_speed_ratio,
+         "(0, 1]")
     # ---- robots and the formation graph
     need(len(s.robots) > 0, "robots", [], "at least one robot, exactly one of them the leader")
     ids = [r.id for r in s.robots]
@@ -145,6 +148,8 @@ def validate(s: Scenario) -> Scenario:
         raise bad("control.v_max_mps must be >= control.v_min_mps")
     need(ct.w_max_radps > 0, "control.w_max_radps", ct.w_max_radps, "> 0")
     need(ct.rho_min_m >= 0, "control.rho_min_m", ct.rho_min_m, ">= 0")
+    need(0 <= ct.yield_speed_ratio < 1, "control.yield_speed_ratio", ct.yield_speed_ratio,
+         "[0, 1): slower than the leader, so that it passes")
     # ---- failsafes
     fs = s.failsafe
     need(0 < fs.leader_timeout_s <= 0.5, "failsafe.leader_timeout_s", fs.leader_timeout_s, "(0, 0.5] s")
