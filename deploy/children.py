@@ -13,6 +13,28 @@ from pathlib import Path
 __all__ = ["Child", "check_output_dir", "wait_port"]
 
 
+def _nice(incr: int) -> None:
+    """os.nice in the child before it runs; a raise the launcher could not do (no privilege) is
+    skipped, the launcher decided that beforehand (can_raise_priority) and said so."""
+    try:
+        os.nice(incr)
+    except OSError:
+        pass
+
+
+def can_raise_priority(n: int) -> bool:
+    """Whether a child may run ``n`` (< 0) nice levels higher than this process: root, or
+    RLIMIT_NICE allows it."""
+    if n >= 0:
+        return True
+    if os.geteuid() == 0:
+        return True
+    import resource
+
+    soft, _ = resource.getrlimit(resource.RLIMIT_NICE)  # the ceiling is 20 - soft
+    return soft == resource.RLIM_INFINITY or 20 - soft <= os.getpriority(os.PRIO_PROCESS, 0) + n
+
+
 @dataclass
 class Child:
     name: str
@@ -40,7 +62,7 @@ class Child:
         self.returncode = None
         incr = self.nice
         self.proc = subprocess.Popen(argv or self.argv, stdout=self._fh, stderr=subprocess.STDOUT, cwd=cwd,
-                                     stdin=subprocess.DEVNULL, preexec_fn=(lambda: os.nice(incr)) if incr else None)
+                                     stdin=subprocess.DEVNULL, preexec_fn=(lambda: _nice(incr)) if incr else None)
 
     def poll(self) -> int | None:
         if self.proc is None:

@@ -56,7 +56,7 @@ from pathlib import Path
 from deploy import mcap_io
 from deploy.faultplan import FaultRunner, child_name, robot_child_name
 from deploy.launch_args import KeyPolicy, build_parser as _build_parser, key_policy
-from deploy.children import Child, check_output_dir, wait_port
+from deploy.children import Child, can_raise_priority, check_output_dir, wait_port
 from protocol import keys
 from protocol.bus import Bus
 from protocol.transport.zenoh_transport import free_tcp_endpoint, make_config
@@ -66,6 +66,9 @@ from protocol.scenario import Scenario, ScenarioError, load, load_fault_plan, to
 from protocol.signing import generate_key, load_key, save_key
 
 log = logging.getLogger("launch")
+
+WORLD_NICE_REALTIME = -10
+"""The world's default nice increment with the realtime clock (see Launcher._world_nice)."""
 
 __all__ = ["main", "Launcher"]
 
@@ -121,6 +124,21 @@ class Launcher:
              "--summary", str(self.out / "world_summary.json")]
         return a + self._bus_args(self.args.zenoh_mode)
 
+    def _world_nice(self) -> int:
+        """The world's nice increment: --world-nice, else -10 with the realtime clock (it is the
+        physics and the clock: a tick it misses because 20 robots woke first is a late tick for
+        every robot) when this user may raise priority, else 0."""
+        n = self.args.world_nice
+        if n is None:
+            n = WORLD_NICE_REALTIME if self.sc.clock.mode == "realtime" else 0
+            if n < 0 and not can_raise_priority(n):
+                log.info("the world runs at this process's priority (raising it needs root or RLIMIT_NICE)")
+                n = 0
+        elif n < 0 and not can_raise_priority(n):
+            log.warning("--world-nice %d: not permitted for this user (root or RLIMIT_NICE); the world runs at 0", n)
+            n = 0
+        return n
+
     def _recorder_nice(self) -> int:
         if self.args.recorder_nice is not None:
             return max(0, self.args.recorder_nice)
@@ -139,7 +157,8 @@ class Launcher:
             self.children.append(Child("live", [self.py, "-m", "deploy.live", "--port", str(self.args.live),
                                                 "--swarm", self.sc.bus.swarm, "--scenario", str(self.out / "scenario.toml")]
                                        + self._bus_args(mode), L / "live.log", essential=False))
-        self.children.append(Child("world", self._world_argv(), L / "world.log", sysid=keys.WORLD_ID))
+        self.children.append(Child("world", self._world_argv(), L / "world.log", sysid=keys.WORLD_ID,
+                                   nice=self._world_nice()))
         if getattr(self.args, "gcs", None):
             origin = ["--origin", self.args.gcs_origin] if self.args.gcs_origin else []
             argv = [self.py, "-m", "deploy.gcs", self.args.gcs, "--swarm", self.sc.bus.swarm] + origin

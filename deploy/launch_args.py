@@ -40,6 +40,11 @@ def build_parser(doc: str) -> argparse.ArgumentParser:
                         "500 steps behind, so the ring never overflows), 10 with the realtime clock (the "
                         "machine idles between ticks, so the recorder keeps up and the robots' tick-to-command "
                         "latency drops). Figures: docs/processes.md")
+    p.add_argument("--world-nice", type=int, default=None, metavar="N",
+                   help="run the world N nice levels from the launcher's (negative: a higher priority). "
+                        "Default: -10 with the realtime clock when permitted (root or RLIMIT_NICE), so that "
+                        "the world ticks on time when every core is busy: with 16 robots on this 2-core "
+                        "machine, late ticks 9-25 %% -> 3-10 %% (docs/scale.md); 0 in lockstep")
     p.add_argument("--faults", metavar="FILE",
                    help="a fault plan: a TOML file of [[faults]] (and optionally seed, which then replaces the "
                         "scenario's), appended to the scenario's own; docs/faults.md")
