@@ -23,10 +23,12 @@ from agents.estimation.leader_model import bearings_many
 from protocol.angles import wrap
 from agents.estimation.registry import make_leader_filter
 from agents.leader.core import LeaderCore
+from deploy.parallel import Runner
 from protocol.scenario import Pose2D, Scenario
 from world.core import WorldCore
 
-__all__ = ["with_landmarks", "run_seed_scenario", "leader_accuracy_mc", "table_runtime_and_errors"]
+__all__ = ["with_landmarks", "run_seed_scenario", "accuracy_run", "leader_accuracy_mc", "table_run",
+           "table_runtime_and_errors"]
 
 Progress = Callable[[int], None] | None
 
@@ -50,6 +52,41 @@ def run_seed_scenario(scenario: Scenario, run: int) -> tuple[Scenario, Scenario]
     return sc, sc.replace(robots=(start,))
 
 
+def accuracy_run(base: Scenario, i: int, n_particles: int = 500, filter_kind: str = "pf",
+                 pf_options: dict | None = None) -> tuple:
+    """Run ``i`` of :func:`leader_accuracy_mc` (a task of its own, for a parallel Runner): the arrays
+    true, est (T, 3), est_cov (T, 3, 3), n_eff, obs_sv (T,), commands (T, 2), valid (T, K) and the
+    time spent in ``core.step`` (s). Its seeds come from ``base.seed + i`` alone."""
+    t_n = base.n_steps
+    lid = base.leader_robot.id
+    n_landmarks = len(base.landmarks)
+    true = np.empty((t_n, 3))
+    est = np.empty((t_n, 3))
+    est_cov = np.empty((t_n, 3, 3))
+    n_eff = np.empty(t_n)
+    obs_sv = np.empty(t_n)
+    cmds = np.empty((t_n, 2))
+    valid = np.zeros((t_n, n_landmarks), dtype=bool)
+    ftime = 0.0
+    sc, sc_world = run_seed_scenario(base, i)
+    world = WorldCore(sc_world)
+    core = LeaderCore(sc, lid, sc.rng("agent", lid), filter_kind=filter_kind,  # type: ignore[arg-type]
+                      n_particles=n_particles, pf_options=pf_options)
+    for k in range(t_n):
+        obs = world.observe()
+        true[k] = world.pose(lid)
+        b = [(r.landmark_id, r.bearing_rad, r.valid) for r in obs.bearings[lid]]
+        valid[k] = [r.valid for r in obs.bearings[lid]]
+        t0 = time.perf_counter()
+        out = core.step(k, b)
+        ftime += time.perf_counter() - t0
+        est[k], est_cov[k] = out.mean, out.cov
+        n_eff[k], obs_sv[k] = out.n_eff, out.obs_sv
+        cmds[k] = out.command
+        world.advance({lid: out.command})
+    return true, est, est_cov, n_eff, obs_sv, cmds, valid, ftime
+
+
 def leader_accuracy_mc(
     scenario: Scenario,
     n_runs: int,
@@ -60,6 +97,7 @@ def leader_accuracy_mc(
     filter_kind: str = "pf",
     pf_options: dict | None = None,
     duration_s: float | None = None,
+    runner: Runner | None = None,
 ) -> dict:
     """Monte Carlo of the leader (LeaderCore in the loop, WorldCore as truth) against the PCRB.
 
@@ -73,6 +111,8 @@ def leader_accuracy_mc(
       (each sqrt of the mean over runs and steps of the squared error / bound variance),
       ratio_xy = rmse_xy_m / bound_rmse_xy_m, ratio_theta; filter_time_s (R,) time in core.step;
       n_runs, n_landmarks, n_particles, filter_kind, seeds (R,).
+
+    ``runner`` (deploy.parallel.Runner, default serial) runs the runs; the result does not depend on it.
     """
     if n_runs < 1:
         raise ValueError(f"n_runs must be >= 1, got {n_runs}")
@@ -80,34 +120,11 @@ def leader_accuracy_mc(
     if duration_s is not None:
         base = base.replace(clock=dataclasses.replace(base.clock, duration_s=duration_s))
     t_n = base.n_steps
-    lid = base.leader_robot.id
-    true = np.empty((n_runs, t_n, 3))
-    est = np.empty((n_runs, t_n, 3))
-    est_cov = np.empty((n_runs, t_n, 3, 3))
-    n_eff = np.empty((n_runs, t_n))
-    obs_sv = np.empty((n_runs, t_n))
-    cmds = np.empty((n_runs, t_n, 2))
-    valid = np.zeros((n_runs, t_n, n_landmarks), dtype=bool)
-    ftime = np.zeros(n_runs)
-    for i in range(n_runs):
-        sc, sc_world = run_seed_scenario(base, i)
-        world = WorldCore(sc_world)
-        core = LeaderCore(sc, lid, sc.rng("agent", lid), filter_kind=filter_kind,  # type: ignore[arg-type]
-                          n_particles=n_particles, pf_options=pf_options)
-        for k in range(t_n):
-            obs = world.observe()
-            true[i, k] = world.pose(lid)
-            b = [(r.landmark_id, r.bearing_rad, r.valid) for r in obs.bearings[lid]]
-            valid[i, k] = [r.valid for r in obs.bearings[lid]]
-            t0 = time.perf_counter()
-            out = core.step(k, b)
-            ftime[i] += time.perf_counter() - t0
-            est[i, k], est_cov[i, k] = out.mean, out.cov
-            n_eff[i, k], obs_sv[i, k] = out.n_eff, out.obs_sv
-            cmds[i, k] = out.command
-            world.advance({lid: out.command})
-        if progress is not None:
-            progress(1)
+    runs = (runner or Runner(1)).map(
+        accuracy_run, [(base, i, n_particles, filter_kind, pf_options) for i in range(n_runs)], progress)
+    true, est, est_cov, n_eff, obs_sv, cmds, valid = (
+        np.stack([r[j] for r in runs]) for j in range(7))
+    ftime = np.array([r[7] for r in runs])
     lm_xy = np.array([[l.x_m, l.y_m] for l in sorted(base.landmarks, key=lambda l: l.id)]).reshape(-1, 2)
     P0 = np.diag(np.asarray(base.pf.init_std) ** 2)
     q_true = np.asarray(base.world.process_std)
@@ -145,6 +162,47 @@ def leader_accuracy_mc(
     return out
 
 
+def table_run(base: Scenario, i: int, filters: tuple[str, ...] = ("pf", "eif", "ekf"),
+              pf_options: dict | None = None) -> dict:
+    """Run ``i`` of :func:`table_runtime_and_errors` for ``base`` (its landmarks already chosen), a
+    task of its own: {filter: {"runtime": s, "g"|"th"|"x"|"y": (max, min)}}. Seeds from base.seed + i."""
+    k = len(base.landmarks)
+    lm_xy = np.array([[l.x_m, l.y_m] for l in sorted(base.landmarks, key=lambda l: l.id)]).reshape(-1, 2)
+    lid = base.leader_robot.id
+    t_n = base.n_steps
+    sc, sc_world = run_seed_scenario(base, i)
+    world = WorldCore(sc_world)
+    truth = np.empty((t_n, 3))
+    zs = np.empty((t_n, k))
+    vs = np.empty((t_n, k), dtype=bool)
+    us = np.empty((t_n, 2))
+    for s in range(t_n):
+        obs = world.observe()
+        truth[s] = world.pose(lid)
+        zs[s] = [r.bearing_rad for r in obs.bearings[lid]]
+        vs[s] = [r.valid for r in obs.bearings[lid]]
+        us[s] = sc.leader_input(s * sc.clock.dt_s)
+        world.advance({lid: tuple(us[s])})
+    out: dict = {}
+    for f in filters:
+        flt = make_leader_filter(f, sc.pf, lm_xy, sc.rng("agent", lid), pf_options=pf_options)
+        est = np.empty((t_n, 3))
+        t0 = time.perf_counter()
+        for s in range(t_n):
+            if s > 0:
+                flt.predict(us[s - 1, 0], us[s - 1, 1], sc.clock.dt_s)
+            flt.update(zs[s], vs[s])
+            est[s] = flt.estimate()[0]
+        row: dict = {"runtime": time.perf_counter() - t0}
+        g = np.abs(wrap(bearings_many(est, lm_xy) - bearings_many(truth, lm_xy))).max(axis=1)
+        th = np.abs(wrap(est[:, 2] - truth[:, 2]))
+        ex, ey = np.abs(est[:, 0] - truth[:, 0]), np.abs(est[:, 1] - truth[:, 1])
+        for name, e in (("g", g), ("th", th), ("x", ex), ("y", ey)):
+            row[name] = (e.max(), e.min())
+        out[f] = row
+    return out
+
+
 def table_runtime_and_errors(
     scenario_table: Scenario,
     n_runs: int,
@@ -153,6 +211,7 @@ def table_runtime_and_errors(
     filters: tuple[str, ...] = ("pf", "eif", "ekf"),
     landmark_counts: tuple[int, ...] = (1, 2),
     pf_options: dict | None = None,
+    runner: Runner | None = None,
 ) -> dict:
     """Tables 1-2 (Tc = 0.2 s, 14 s, paper PF settings): runtime and max/min errors, PF vs EIF vs EKF.
 
@@ -167,43 +226,11 @@ def table_runtime_and_errors(
     per-run arrays under the same names with suffix "_runs"; also "paper": the paper's Tables 1-2.
     """
     results: dict = {}
-    for k in landmark_counts:
-        base = with_landmarks(scenario_table, k)
-        lm_xy = np.array([[l.x_m, l.y_m] for l in sorted(base.landmarks, key=lambda l: l.id)]).reshape(-1, 2)
-        lid = base.leader_robot.id
-        t_n = base.n_steps
-        acc = {f: {"runtime": [], "g": [], "th": [], "x": [], "y": []} for f in filters}
-        for i in range(n_runs):
-            sc, sc_world = run_seed_scenario(base, i)
-            world = WorldCore(sc_world)
-            truth = np.empty((t_n, 3))
-            zs = np.empty((t_n, k))
-            vs = np.empty((t_n, k), dtype=bool)
-            us = np.empty((t_n, 2))
-            for s in range(t_n):
-                obs = world.observe()
-                truth[s] = world.pose(lid)
-                zs[s] = [r.bearing_rad for r in obs.bearings[lid]]
-                vs[s] = [r.valid for r in obs.bearings[lid]]
-                us[s] = sc.leader_input(s * sc.clock.dt_s)
-                world.advance({lid: tuple(us[s])})
-            for f in filters:
-                flt = make_leader_filter(f, sc.pf, lm_xy, sc.rng("agent", lid), pf_options=pf_options)
-                est = np.empty((t_n, 3))
-                t0 = time.perf_counter()
-                for s in range(t_n):
-                    if s > 0:
-                        flt.predict(us[s - 1, 0], us[s - 1, 1], sc.clock.dt_s)
-                    flt.update(zs[s], vs[s])
-                    est[s] = flt.estimate()[0]
-                acc[f]["runtime"].append(time.perf_counter() - t0)
-                g = np.abs(wrap(bearings_many(est, lm_xy) - bearings_many(truth, lm_xy))).max(axis=1)
-                th = np.abs(wrap(est[:, 2] - truth[:, 2]))
-                ex, ey = np.abs(est[:, 0] - truth[:, 0]), np.abs(est[:, 1] - truth[:, 1])
-                for name, e in (("g", g), ("th", th), ("x", ex), ("y", ey)):
-                    acc[f][name].append((e.max(), e.min()))
-            if progress is not None:
-                progress(1)
+    items = [(with_landmarks(scenario_table, k), i, filters, pf_options) for k in landmark_counts for i in range(n_runs)]
+    runs = (runner or Runner(1)).map(table_run, items, progress)
+    for ki, k in enumerate(landmark_counts):
+        per_run = runs[ki * n_runs:(ki + 1) * n_runs]
+        acc = {f: {name: [r[f][name] for r in per_run] for name in ("runtime", "g", "th", "x", "y")} for f in filters}
         for f in filters:
             a = acc[f]
             row = {"runtime_s": float(np.mean(a["runtime"])), "runtime_s_runs": np.array(a["runtime"])}

@@ -1,4 +1,4 @@
-"""Reproduce the paper's figures and tables in one process (lockstep, seeded, Monte Carlo).
+"""Reproduce the paper's figures and tables: in-process lockstep runs, seeded, Monte Carlo, on every core.
 
     python -m deploy.reproduce --runs 20 --out out/reproduce
 
@@ -13,8 +13,11 @@ Writes to DIR:
   metrics.json  leader[K], bound[K], pf_over_bound_xy (+ 95 % bootstrap interval, and the EKF's on the
                 same runs), formation, tables, scenario parameters
 
-Run i of every Monte Carlo uses seed = scenario seed + i, so the whole output is reproducible. The
-accuracy runs (--accuracy-runs, default 150) are separate from --runs (paper figures and tables).
+Run i of every Monte Carlo uses seed = scenario seed + i, so the whole output is reproducible, and
+the same whether the runs go one after another (--jobs 1), to every local core (the default) or
+to a Dask cluster (--dask): only the measured runtimes differ. The accuracy runs (--accuracy-runs,
+default 150 per case) are separate from --runs (paper figures and tables): a quick look is
+--runs 3 --accuracy-runs 10.
 """
 
 from __future__ import annotations
@@ -32,6 +35,7 @@ import numpy as np
 from deploy.experiments_leader import leader_accuracy_mc, table_runtime_and_errors, with_landmarks
 from deploy.figures import plot_formation, plot_leader
 from deploy.metrics import run_metrics
+from deploy.parallel import EngineError, Runner, add_engine_args, runner_from_args
 from deploy.sim import run_in_process
 from protocol.scenario import Scenario, ScenarioError, load, to_dict
 
@@ -129,7 +133,11 @@ def _ratio_ci(r: dict, n_boot: int = 2000, seed: int = 0) -> tuple[float, float]
 
 def reproduce(n_runs: int, out: Path, n_particles: int = 500, progress=None,
               accuracy: Scenario | None = None, paper: dict[int, Scenario] | None = None,
-              table: Scenario | None = None, accuracy_runs: int | None = None) -> dict:
+              table: Scenario | None = None, accuracy_runs: int | None = None,
+              runner: Runner | None = None) -> dict:
+    """Every figure, table and metric into ``out``; ``runner`` (default serial) runs the independent
+    runs, on local cores or a cluster, without changing a number (each run's seed is its index)."""
+    runner = runner or Runner(1)
     out.mkdir(parents=True, exist_ok=True)
     accuracy = accuracy or load("accuracy_2lm")
     paper = paper or {k: load(f"paper_{k}lm") for k in (0, 1, 2)}
@@ -143,31 +151,28 @@ def reproduce(n_runs: int, out: Path, n_particles: int = 500, progress=None,
     bound: dict = {}
     acc = {}
     for k in (0, 1, 2):
-        r = leader_accuracy_mc(accuracy, n_acc, k, n_particles=n_particles, progress=tick)
+        r = leader_accuracy_mc(accuracy, n_acc, k, n_particles=n_particles, progress=tick, runner=runner)
         acc[str(k)] = r
         leader[str(k)] = {"rmse_xy_m": r["rmse_xy_m"], "rmse_theta_rad": r["rmse_theta_rad"],
                           "filter_time_s_per_run": float(np.mean(r["filter_time_s"]))}
         bound[str(k)] = {"rmse_xy_m": r["bound_rmse_xy_m"], "rmse_theta_rad": r["bound_rmse_theta_rad"],
                          "averaged_rmse_xy_m": r["avg_bound_rmse_xy_m"]}
     _plot_accuracy(acc, out / "accuracy.png")
-    ekf = leader_accuracy_mc(accuracy, n_acc, 2, filter_kind="ekf", progress=tick)
+    ekf = leader_accuracy_mc(accuracy, n_acc, 2, filter_kind="ekf", progress=tick, runner=runner)
 
-    # 2. Paper scenarios: Fig. 5 (0/1/2 landmarks) and Fig. 6 (formation, 2 landmarks).
-    runs_by_k: dict[str, list] = {}
-    for k, sc in paper.items():
-        runs_by_k[str(k)] = []
-        for i in range(n_runs):
-            runs_by_k[str(k)].append(run_in_process(sc.replace(seed=sc.seed + i)))
-            tick(1)
+    # 2. Paper scenarios: Fig. 5 (0/1/2 landmarks) and Fig. 6 (formation, 2 landmarks), and the
+    # accuracy scenario's runs for Fig. 5 proper: all of them one batch of independent runs.
+    cases = [("paper", str(k), sc) for k, sc in paper.items()]
+    cases += [("acc", str(k), with_landmarks(accuracy, k)) for k in (0, 1, 2)]
+    results = runner.map(run_in_process, [(sc.replace(seed=sc.seed + i),) for _, _, sc in cases for i in range(n_runs)],
+                         tick)
+    batch = {(kind, k): results[j * n_runs:(j + 1) * n_runs] for j, (kind, k, _) in enumerate(cases)}
+    runs_by_k: dict[str, list] = {k: batch[("paper", k)] for k in (str(k) for k in paper)}
     # Fig. 5 proper comes from the accuracy scenario (true process noise = what the PF assumes): the
     # paper's PF tuning (0.05 per step, 250x the paper scenario's true 0.0002) makes landmark
     # bearings pull a nearly perfect dead-reckoning estimate away, so there 0 landmarks "wins";
     # that figure is kept as fig5_paper_tuning.png (docs/results.md).
-    acc_runs: dict[str, list] = {}
-    for k in (0, 1, 2):
-        sc = with_landmarks(accuracy, k)
-        acc_runs[str(k)] = [run_in_process(sc.replace(seed=sc.seed + i)) for i in range(n_runs)]
-        tick(n_runs)
+    acc_runs: dict[str, list] = {str(k): batch[("acc", str(k))] for k in (0, 1, 2)}
     plot_leader(acc_runs, out / "fig5.png",
                 title=f"Fig. 5: leader, matched noise (accuracy scenario), {n_runs} runs per landmark count")
     plot_leader(runs_by_k, out / "fig5_paper_tuning.png",
@@ -178,7 +183,7 @@ def reproduce(n_runs: int, out: Path, n_particles: int = 500, progress=None,
     paper_leader = {str(k): _mean_metrics([run_metrics(r) for r in rs])["leader"] for k, rs in runs_by_k.items()}
 
     # 3. Tables 1-2 (Tc = 0.2 s, 14 s).
-    tab = table_runtime_and_errors(table, n_runs, progress=tick)
+    tab = table_runtime_and_errors(table, n_runs, progress=tick, runner=runner)
     (out / "tables.md").write_text(_table_md(tab))
 
     metrics = {
@@ -199,6 +204,7 @@ def reproduce(n_runs: int, out: Path, n_particles: int = 500, progress=None,
                    for (f, k), row in tab["results"].items()},
         "scenarios": {"accuracy": to_dict(accuracy), "paper_2lm": to_dict(paper[2]), "table": to_dict(table)},
         "versions": _versions(),
+        "engine": runner.describe(),
         "wall_s": time.perf_counter() - t0,
     }
     (out / "metrics.json").write_text(json.dumps(metrics, indent=1, default=float))
@@ -233,13 +239,16 @@ def _plot_accuracy(acc: dict, path: Path) -> None:
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m deploy.reproduce", description=__doc__.split("\n\n")[0],
                                 epilog=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--runs", type=int, default=20, help="Monte Carlo runs per case (default 20)")
+    p.add_argument("--runs", type=int, default=20,
+                   help="Monte Carlo runs per case of the paper figures and tables (default 20; the accuracy "
+                        "runs have their own --accuracy-runs)")
     p.add_argument("--out", default="out/reproduce", metavar="DIR", help="output directory (default out/reproduce)")
     p.add_argument("--particles", type=int, default=500, help="PF particles in the accuracy runs (default 500)")
     p.add_argument("--accuracy-runs", type=int, default=150, metavar="N",
                    help="Monte Carlo runs for the accuracy-vs-bound figures (default 150: per-run ratios are "
                         "heavy-tailed, 20 runs put the ratio anywhere in 0.9-1.3)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    add_engine_args(p)
     args = p.parse_args(argv)
     if args.runs < 1:
         print(f"error: --runs must be >= 1, got {args.runs}", file=sys.stderr)
@@ -256,13 +265,29 @@ def main(argv: list[str] | None = None) -> int:
     except ScenarioError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
+    try:
+        runner = runner_from_args(args)
+    except EngineError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
     out = Path(args.out)
     total = args.accuracy_runs * 4 + args.runs * (3 + 3 + 2)
     from tqdm import tqdm
 
-    with tqdm(total=total, unit="run", desc="reproduce", disable=args.quiet, file=sys.stderr) as bar:
-        m = reproduce(args.runs, out, args.particles, progress=bar.update, accuracy=scenarios["accuracy"],
-                      paper=scenarios["paper"], table=scenarios["table"], accuracy_runs=args.accuracy_runs)
+    if not args.quiet:
+        print(f"{args.accuracy_runs} accuracy runs per case (--accuracy-runs) x 4 cases, {args.runs} runs "
+              f"(--runs) x 8 cases; {runner.describe()}", file=sys.stderr)
+    try:
+        with runner, tqdm(total=total, unit="run", desc="reproduce", disable=args.quiet, file=sys.stderr) as bar:
+            m = reproduce(args.runs, out, args.particles, progress=bar.update, accuracy=scenarios["accuracy"],
+                          paper=scenarios["paper"], table=scenarios["table"], accuracy_runs=args.accuracy_runs,
+                          runner=runner)
+    except KeyboardInterrupt:
+        print("interrupted: workers stopped, nothing written for the unfinished stages", file=sys.stderr)
+        return 130
+    except EngineError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
     print(f"leader RMSE xy (m), accuracy scenario: 0 lm {m['leader']['0']['rmse_xy_m']:.3f}, "
           f"1 lm {m['leader']['1']['rmse_xy_m']:.3f}, 2 lm {m['leader']['2']['rmse_xy_m']:.4f}; "
           f"bound (2 lm) {m['bound']['2']['rmse_xy_m']:.4f}; PF/bound {m['pf_over_bound_xy']:.3f} "

@@ -43,3 +43,25 @@ def test_reproduce_cli_rejects_bad_runs():
     r = subprocess.run([sys.executable, "-m", "deploy.reproduce", "--runs", "0"], capture_output=True, text=True,
                        cwd=ROOT, timeout=60)
     assert r.returncode == 2 and "--runs must be >= 1" in r.stderr
+
+
+def _strip_timings(d):
+    """metrics.json without what a clock measures (runtimes, wall time) or names the engine."""
+    if isinstance(d, dict):
+        return {k: _strip_timings(v) for k, v in d.items()
+                if k not in ("wall_s", "filter_time_s_per_run", "runtime_s", "engine")}
+    return d
+
+
+def test_reproduce_in_parallel_gives_the_serial_numbers(tmp_path):
+    from deploy.parallel import Runner
+
+    kw = dict(accuracy=_short("accuracy_2lm", 0.5), paper={k: _short(f"paper_{k}lm", 1.0) for k in (0, 1, 2)},
+              table=_short("table_2lm", 2.0), accuracy_runs=3)
+    serial = reproduce(2, tmp_path / "serial", **kw)
+    with Runner(2) as runner:
+        parallel = reproduce(2, tmp_path / "parallel", runner=runner, **kw)
+    assert parallel["engine"] == "2 local processes" and serial["engine"] == "serial"
+    a, b = (json.loads((tmp_path / d / "metrics.json").read_text()) for d in ("serial", "parallel"))
+    assert _strip_timings(a) == _strip_timings(b)
+    assert a["accuracy_runs"] == 3 and a["leader"]["2"]["rmse_xy_m"] > 0
