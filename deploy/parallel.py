@@ -153,8 +153,18 @@ class Runner:
         except ImportError:
             raise EngineError("--dask needs dask.distributed: pip install -e '.[cluster]'") from None
         if self.dask == "local":
-            self._cluster = LocalCluster(n_workers=self.jobs, threads_per_worker=1, processes=True,
-                                         dashboard_address=None, silence_logs=logging.ERROR)
+            # The worker processes inherit an ignored SIGINT (as the pool's do): Ctrl-C reaches only
+            # this process, which closes the cluster, instead of a traceback from every worker.
+            try:
+                previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+            except ValueError:  # not the main thread: signals are not ours to change
+                previous = None
+            try:
+                self._cluster = LocalCluster(n_workers=self.jobs, threads_per_worker=1, processes=True,
+                                             dashboard_address=None, silence_logs=logging.ERROR)
+            finally:
+                if previous is not None:
+                    signal.signal(signal.SIGINT, previous)
             self._client = Client(self._cluster)
         else:
             try:
