@@ -65,3 +65,13 @@ def test_reproduce_in_parallel_gives_the_serial_numbers(tmp_path):
     a, b = (json.loads((tmp_path / d / "metrics.json").read_text()) for d in ("serial", "parallel"))
     assert _strip_timings(a) == _strip_timings(b)
     assert a["accuracy_runs"] == 3 and a["leader"]["2"]["rmse_xy_m"] > 0
+
+
+def test_reproduce_cli_accuracy_runs_reach_the_leader_experiments(tmp_path):
+    r = subprocess.run([sys.executable, "-m", "deploy.reproduce", "--runs", "1", "--accuracy-runs", "2", "--jobs", "2",
+                        "--out", str(tmp_path)], capture_output=True, text=True, cwd=ROOT, timeout=240)
+    assert r.returncode == 0, r.stderr
+    assert "2 accuracy runs per case (--accuracy-runs) x 4 cases, 1 runs (--runs) x 8 cases; 2 local processes" in r.stderr
+    m = json.loads((tmp_path / "metrics.json").read_text())
+    assert m["accuracy_runs"] == 2 and m["runs"] == 1 and m["engine"] == "2 local processes"
+    assert "reproduce: 100%" in r.stderr and "16/16" in r.stderr  # 2 x 4 accuracy + 1 x 8 runs
