@@ -23,13 +23,14 @@ import argparse
 import json
 import os
 import platform
-import resource
 import statistics
 import subprocess
 import sys
 import tempfile
 import time
 from pathlib import Path
+
+import psutil
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -54,13 +55,29 @@ def _numbers(what: str, out: Path) -> str:
 
 
 def _timed(cmd: list[str]) -> tuple[float, float]:
-    """(wall s, CPU s of the command and every process it started)."""
-    r0 = resource.getrusage(resource.RUSAGE_CHILDREN)
+    """(wall s, CPU s of the command and every process it started). The pool's workers are the fork
+    server's children, never waited for by the command, so getrusage misses them: the process tree
+    is sampled every 50 ms instead, and each process's last reading summed (a process's last
+    < 50 ms of CPU can be missed)."""
     t0 = time.perf_counter()
-    subprocess.run(cmd, cwd=ROOT, check=True, stdout=subprocess.DEVNULL)
+    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL)
+    root = psutil.Process(proc.pid)
+    seen: dict[int, float] = {}
+    while proc.poll() is None:
+        try:
+            for q in [root, *root.children(recursive=True)]:
+                try:
+                    c = q.cpu_times()
+                    seen[q.pid] = c.user + c.system
+                except psutil.Error:
+                    pass
+        except psutil.Error:
+            pass
+        time.sleep(0.05)
     wall = time.perf_counter() - t0
-    r1 = resource.getrusage(resource.RUSAGE_CHILDREN)
-    return wall, (r1.ru_utime - r0.ru_utime) + (r1.ru_stime - r0.ru_stime)
+    if proc.returncode != 0:
+        raise SystemExit(f"{' '.join(cmd)} exited {proc.returncode}")
+    return wall, sum(seen.values())
 
 
 def main() -> int:

@@ -55,8 +55,10 @@ def run_seed_scenario(scenario: Scenario, run: int) -> tuple[Scenario, Scenario]
 def accuracy_run(base: Scenario, i: int, n_particles: int = 500, filter_kind: str = "pf",
                  pf_options: dict | None = None) -> tuple:
     """Run ``i`` of :func:`leader_accuracy_mc` (a task of its own, for a parallel Runner): the arrays
-    true, est (T, 3), est_cov (T, 3, 3), n_eff, obs_sv (T,), commands (T, 2), valid (T, K) and the
-    time spent in ``core.step`` (s). Its seeds come from ``base.seed + i`` alone."""
+    true, est (T, 3), est_cov (T, 3, 3), n_eff, obs_sv (T,), commands (T, 2), valid (T, K), the time
+    spent in ``core.step`` (s) and the trajectory-conditional bound along this run (T, 3, 3: computed
+    here so that the workers share it; equal bit for bit to the batched one). Its seeds come from
+    ``base.seed + i`` alone."""
     t_n = base.n_steps
     lid = base.leader_robot.id
     n_landmarks = len(base.landmarks)
@@ -84,7 +86,11 @@ def accuracy_run(base: Scenario, i: int, n_particles: int = 500, filter_kind: st
         n_eff[k], obs_sv[k] = out.n_eff, out.obs_sv
         cmds[k] = out.command
         world.advance({lid: out.command})
-    return true, est, est_cov, n_eff, obs_sv, cmds, valid, ftime
+    lm_xy = np.array([[l.x_m, l.y_m] for l in sorted(base.landmarks, key=lambda l: l.id)]).reshape(-1, 2)
+    P0 = np.diag(np.asarray(base.pf.init_std) ** 2)
+    bound = pcrb_trajectory(true[None], cmds[None], base.clock.dt_s, lm_xy, np.asarray(base.world.process_std),
+                            base.sensors.bearing_std_rad, P0, valid[None])[0]
+    return true, est, est_cov, n_eff, obs_sv, cmds, valid, ftime, bound
 
 
 def leader_accuracy_mc(
@@ -125,11 +131,11 @@ def leader_accuracy_mc(
     true, est, est_cov, n_eff, obs_sv, cmds, valid = (
         np.stack([r[j] for r in runs]) for j in range(7))
     ftime = np.array([r[7] for r in runs])
+    bound = np.stack([r[8] for r in runs])
     lm_xy = np.array([[l.x_m, l.y_m] for l in sorted(base.landmarks, key=lambda l: l.id)]).reshape(-1, 2)
     P0 = np.diag(np.asarray(base.pf.init_std) ** 2)
     q_true = np.asarray(base.world.process_std)
     bstd = base.sensors.bearing_std_rad
-    bound = pcrb_trajectory(true, cmds, base.clock.dt_s, lm_xy, q_true, bstd, P0, valid)
     avg_bound = pcrb_averaged(true, cmds, base.clock.dt_s, lm_xy, q_true, bstd, P0, valid)
     e = est - true
     e[..., 2] = wrap(e[..., 2])
