@@ -10,7 +10,7 @@ the per-pair ratios serial / parallel, and the range of those ratios. The machin
 2-core box whose speed swings 1.5-2x within minutes: quote the median ratio of pairs.
 
 The sweep: paper_2lm (16 s, 4 robots) over sensors.bearing_std_rad x control.k1 (2 x 2 points),
---runs runs per point. The reproduction: --runs 3 --accuracy-runs 10 (64 runs of 4 kinds).
+--runs runs per point. The reproduction: --runs 5 --accuracy-runs 40 (200 runs of 4 kinds, 7 stages, the figures).
 CPU time (user + system of the command and its workers) says what the parallel side costs beyond
 the serial work: on a machine whose other tenants hold the cores, wall time cannot drop, and the
 load average printed says so. Both also check that the parallel run wrote the serial numbers (sweep.json's runs; metrics.json
@@ -33,14 +33,14 @@ from pathlib import Path
 import psutil
 
 ROOT = Path(__file__).resolve().parents[1]
+REPRODUCE_ARGS = ("--runs", "5", "--accuracy-runs", "40")  # 40 x 4 + 5 x 8 = 200 runs
 
 
 def _cmd(what: str, jobs: int, out: Path, runs: int) -> list[str]:
     if what == "sweep":
         return [sys.executable, "-m", "deploy.sweep", "--set", "sensors.bearing_std_rad=0.02,0.05",
                 "--set", "control.k1=0.5,0.85", "--runs", str(runs), "--jobs", str(jobs), "--out", str(out), "--quiet"]
-    return [sys.executable, "-m", "deploy.reproduce", "--runs", "3", "--accuracy-runs", "10", "--jobs", str(jobs),
-            "--out", str(out), "--quiet"]
+    return [sys.executable, "-m", "deploy.reproduce", *REPRODUCE_ARGS, "--jobs", str(jobs), "--out", str(out), "--quiet"]
 
 
 def _numbers(what: str, out: Path) -> str:
