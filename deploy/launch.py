@@ -228,14 +228,9 @@ class Launcher:
         (self.out / "scenario.json").write_text(json.dumps(to_dict(self.sc), indent=1))
         (self.out / "scenario.toml").write_text(to_toml(self.sc))
         t0 = time.monotonic()
-        router = self.child("router")
-        router.start(self.out)
-        if not wait_port(self.endpoint, 20.0):
-            self._report_death(router, "did not open its port")
+        if not self.start_children():
             self.stop_all()
             return 1
-        for c in self.children[1:]:
-            c.start(self.out)
         log.info("started %s; router at %s; output in %s", ", ".join(c.name for c in self.children),
                  self.endpoint, self.out)
         rc = self.supervise(t0)
@@ -254,6 +249,27 @@ class Launcher:
             log.error("died during the run, not by the fault plan: %s", ", ".join(self.unplanned))
             rc = rc or 1
         return rc
+
+    def start_children(self) -> bool:
+        """The router first (False if it never opens its port), then every other child."""
+        router = self.child("router")
+        router.start(self.out)
+        if not wait_port(self.endpoint, 20.0):
+            self._report_death(router, "did not open its port")
+            return False
+        for c in self.children:
+            if c is not router:
+                c.start(self.out)
+        return True
+
+    def launcher_config(self):
+        """The launcher's own Zenoh session (progress, the fault plan's events)."""
+        if self.sc.faults and self.args.zenoh_mode == "peer":
+            # With a plan, a peer that links to the world and the recorder directly: the plan goes
+            # on (clock, events into the log) when it kills the router. Without one, a client of
+            # the router, as measured in docs/processes.md.
+            return make_config(mode="peer", connect=[self.endpoint], listen=["tcp/127.0.0.1:0"])
+        return make_config(mode="client", connect=[self.endpoint])
 
     def _exited_as_expected(self, c: Child) -> bool:
         """Exit 0, or the plan's doing, or a death already named (self.unplanned)."""
@@ -282,13 +298,7 @@ class Launcher:
                        dynamic_ncols=True, mininterval=0.2)
         key = None if self.unsigned else load_key(self.key_path)
         codec = Codec(keys.LAUNCHER_ID, 1, key)
-        if sc.faults and self.args.zenoh_mode == "peer":
-            # With a plan, a peer that links to the world and the recorder directly: the plan goes
-            # on (clock, events into the log) when it kills the router. Without one, a client of
-            # the router, as measured in docs/processes.md.
-            cfg = make_config(mode="peer", connect=[self.endpoint], listen=["tcp/127.0.0.1:0"])
-        else:
-            cfg = make_config(mode="client", connect=[self.endpoint])
+        cfg = self.launcher_config()
         try:
             with Bus.open(codec, cfg) as bus:
                 # Progress from the world's AGENT_STATUS (1 Hz, last_step), not from its ticks: a
@@ -530,6 +540,12 @@ def main(argv: list[str] | None = None) -> int:
     signal.signal(signal.SIGINT, _interrupt)
     logging.basicConfig(level=getattr(logging, args.log_level), stream=sys.stderr,
                         format="%(asctime)s launch %(levelname)s %(message)s", datefmt="%H:%M:%S")
+    if args.inventory or args.host or args.print_commands:
+        from deploy.launch_hosts import main_inventory  # several hosts from one inventory: docs/hosts.md
+
+        return main_inventory(args, _CURRENT)
+    args.scenario = args.scenario or "paper_2lm"
+    args.zenoh_mode = args.zenoh_mode or "peer"
     try:
         sc = load(args.scenario)
         if args.faults:

@@ -20,13 +20,13 @@ def build_parser(doc: str) -> argparse.ArgumentParser:
     """The launcher's options; ``doc`` (deploy.launch's docstring) is the help's text."""
     p = argparse.ArgumentParser(prog="python -m deploy.launch", description=doc.split("\n\n")[0],
                                 epilog=doc, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--scenario", default="paper_2lm",
+    p.add_argument("--scenario", default=None,
                    help="shipped scenario name or TOML file (default paper_2lm; see deploy/scenarios/)")
     p.add_argument("--out", metavar="DIR", help="output directory (default runs/<scenario>-<time>)")
     p.add_argument("--duration", type=float, metavar="S", help="override the scenario's duration (s)")
     p.add_argument("--seed", type=int, help="override the scenario's seed")
     p.add_argument("--clock", choices=("lockstep", "realtime"), help="override the scenario's clock mode")
-    p.add_argument("--zenoh-mode", choices=("client", "peer"), default="peer",
+    p.add_argument("--zenoh-mode", choices=("client", "peer"), default=None,
                    help="world, robots and recorder as Zenoh peers that link to each other directly (default; "
                         "the router only introduces them), or as clients of the router (a star: every frame "
                         "crosses the router, as between hosts that only reach each other through routers; "
@@ -61,6 +61,16 @@ def build_parser(doc: str) -> argparse.ArgumentParser:
                         "a vehicle; docs/gcs.md)")
     p.add_argument("--gcs-origin", metavar="LAT,LON[,ALT]",
                    help="the bridge's map origin of the world frame (python -m deploy.gcs --origin)")
+    h = p.add_argument_group("several hosts (docs/hosts.md)")
+    h.add_argument("--inventory", metavar="FILE",
+                   help="an inventory (TOML: hosts, addresses, what runs where, Zenoh mode, security; "
+                        "deploy/hosts.example.toml): with --host, run that host's share of the experiment; the "
+                        "same file on every host is one run, started in any order; the world's host writes the "
+                        "log, the report and the verdict. The scenario, clock, duration and seed come from the file")
+    h.add_argument("--host", metavar="NAME", help="which host of the inventory this is")
+    h.add_argument("--print-commands", nargs="?", const="shell", choices=("shell", "systemd"), default=None,
+                   help="print each host's plain commands (or systemd units) instead of running; with --host, "
+                        "that host's only")
     p.add_argument("--no-report", action="store_true", help="skip the report, and so the verdict, at the end")
     p.add_argument("--timeout", type=float, metavar="S", help="wall-clock limit for the run (default: generous)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")

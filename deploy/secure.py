@@ -39,14 +39,13 @@ import datetime as dt
 import ipaddress
 import json
 import os
-import re
 import secrets
 import sys
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from deploy import inventory
 from protocol import keys
 from protocol.signing import generate_key, save_key
 from protocol.transport.zenoh_transport import load_config_file as load_config  # a config as a dict
@@ -54,14 +53,12 @@ from protocol.transport.zenoh_transport import load_config_file as load_config  
 __all__ = ["Host", "Plan", "parse_hosts", "load_inventory", "make_plan", "acl_config", "router_config",
            "client_config", "load_config", "write", "main"]
 
-DEFAULT_PORT = 7447
-ROLES = ("world", "recorder", "launcher")
-_NAME_RE = re.compile(r"^[A-Za-z0-9](?:[A-Za-z0-9-]{0,61}[A-Za-z0-9])?$")
+ROLES = inventory.ROLES
+DEFAULT_PORT = inventory.DEFAULT_PORT
 _ROBOT_TOPICS = (keys.TOPIC_CMD, keys.TOPIC_ESTIMATE, keys.TOPIC_STATUS, keys.TOPIC_HEARTBEAT)
 
-
-class SecureError(ValueError):
-    """Bad input: one line, printed as ``error: ...``."""
+SecureError = inventory.InventoryError
+"""Bad input: one line, printed as ``error: ...`` (the inventory's error: one parser for both)."""
 
 
 @dataclass(frozen=True)
@@ -88,116 +85,37 @@ class Plan:
     """username -> password, for every process role and every router (``router-<host>``)."""
 
 
-def _check_name(name: str) -> str:
-    if not _NAME_RE.match(name):
-        raise SecureError(f"bad host name {name!r}: letters, digits and '-' (a DNS label), at most 63")
-    return name
-
-
-def _check_address(addr: str, name: str) -> str:
-    try:
-        ipaddress.ip_address(addr)
-        return addr
-    except ValueError:
-        pass
-    if not addr or not all(_NAME_RE.match(p) for p in addr.split(".")):
-        raise SecureError(f"bad address {addr!r} for host {name}: an IP address or a DNS name")
-    return addr
-
-
-def _check_port(port: Any, name: str) -> int:
-    if isinstance(port, bool) or not isinstance(port, int) or not 1 <= port <= 65535:
-        raise SecureError(f"bad port {port!r} for host {name}: an integer in 1..65535")
-    return port
-
-
-def parse_robots(text: str | list[Any] | int) -> tuple[int, ...]:
-    """``"1-4"``, ``"2,4"``, ``[1, "3-5"]`` or ``3`` -> sorted robot ids."""
-    items = text if isinstance(text, list) else [text]
-    out: set[int] = set()
-    for item in items:
-        for part in str(item).split(","):
-            part = part.strip()
-            m = re.fullmatch(r"(\d+)(?:-(\d+))?", part)
-            if not m:
-                raise SecureError(f"bad robot ids {part!r}: e.g. 3, 2-4 or 2,4")
-            lo, hi = int(m[1]), int(m[2] or m[1])
-            if not keys.MIN_ROBOT_ID <= lo <= hi <= keys.MAX_ROBOT_ID:
-                raise SecureError(f"bad robot ids {part!r}: ids are {keys.MIN_ROBOT_ID}..{keys.MAX_ROBOT_ID}, low-high")
-            out.update(range(lo, hi + 1))
-    return tuple(sorted(out))
-
-
-def _default_ports(specs: list[tuple[str, str, int | None]]) -> list[Host]:
-    """Hosts on the same address without a port get 7447, 7448, ... in order."""
-    used: dict[str, int] = {}
-    hosts = []
-    for name, addr, port in specs:
-        if port is None:
-            port = DEFAULT_PORT + used.get(addr, 0)
-        used[addr] = used.get(addr, 0) + 1
-        hosts.append(Host(name, addr, port))
-    return hosts
+parse_robots = inventory.parse_robots
 
 
 def parse_hosts(text: str) -> list[Host]:
     """``A,B`` or ``A=10.99.0.1,B=10.99.0.2:7448``: names, addresses (default 127.0.0.1), ports."""
-    specs = []
+    specs, given = [], []
     for item in [t.strip() for t in text.split(",")]:
         name, _, rest = item.partition("=")
-        name = _check_name(name.strip())
+        name = inventory.check_name(name.strip())
         addr, port = rest.strip() or "127.0.0.1", None
         if rest.count(":") == 1:  # name=address:port (an IPv6 address has several colons: no port)
             addr, p = rest.split(":")
             if not p.isdigit():
                 raise SecureError(f"bad port {p!r} for host {name}: an integer in 1..65535")
-            port = _check_port(int(p), name)
-        specs.append((name, _check_address(addr.strip(), name), port))
-    return _default_ports(specs)
-
-
-def _runs(value: Any, host: str) -> tuple[str, ...]:
-    if not isinstance(value, list):
-        raise SecureError(f"host {host}: runs must be a list, e.g. [\"world\", \"recorder\", \"robots:1-2\"]")
-    out: list[str] = []
-    for item in value:
-        s = str(item)
-        if s in ROLES:
-            out.append(s)
-        elif s.startswith(("robot:", "robots:")):
-            out.extend(f"robot-{i}" for i in parse_robots(s.split(":", 1)[1]))
-        else:
-            raise SecureError(f"host {host}: unknown entry {s!r} in runs (world, recorder, launcher, robot:N, "
-                              f"robots:A-B)")
-    return tuple(dict.fromkeys(out))
+            port = inventory.check_port(int(p), name)
+        specs.append(inventory.HostSpec(name, inventory.check_address(addr.strip(), name), port or DEFAULT_PORT))
+        given.append(port is not None)
+    return [Host(h.name, h.address, h.port) for h in inventory.default_ports(specs, given)]
 
 
 def load_inventory(path: str | os.PathLike[str]) -> tuple[dict[str, Any], list[Host]]:
-    """The minimal inventory: top-level ``swarm``/``scenario`` (optional) and ``[[hosts]]`` tables
-    with ``name``, ``address``, optional ``port`` and ``runs`` (deploy/inventory.example.toml).
-    Returns (``swarm``/``scenario`` if given, hosts)."""
-    p = Path(path)
-    if not p.is_file():
-        raise SecureError(f"inventory file not found: {p}")
-    try:
-        doc = tomllib.loads(p.read_text())
-    except tomllib.TOMLDecodeError as e:
-        raise SecureError(f"inventory {p} is not valid TOML: {e}") from None
-    # other top-level tables (the launcher's) are not this command's business; hosts are checked
-    if not isinstance(doc.get("hosts"), list) or not doc["hosts"]:
-        raise SecureError(f"inventory {p}: no [[hosts]] tables")
-    specs, runs = [], {}
-    for i, h in enumerate(doc["hosts"]):
-        bad = set(h) - {"name", "address", "port", "runs"}
-        if bad or "name" not in h or "address" not in h:
-            raise SecureError(f"inventory {p}: host {i + 1} needs name and address (optional: port, runs)"
-                              + (f"; unknown {', '.join(sorted(bad))}" if bad else ""))
-        name = _check_name(str(h["name"]))
-        port = _check_port(h["port"], name) if "port" in h else None
-        specs.append((name, _check_address(str(h["address"]), name), port))
-        runs[name] = _runs(h["runs"], name) if "runs" in h else ()
-    hosts = [Host(h.name, h.address, h.port, runs[h.name]) for h in _default_ports(specs)]
-    return {k: doc[k] for k in ("swarm", "scenario") if k in doc}, hosts
+    """The ``[[hosts]]`` of an inventory (deploy/inventory.py reads them: ``name``, ``address``,
+    optional ``port``, ``runs`` and ``router``) and its top-level ``swarm``/``scenario``; the
+    launcher's other keys are not this command's business. Returns (``swarm``/``scenario`` if
+    given, hosts)."""
+    doc = inventory.read_toml(path)
+    hosts = [Host(h.name, h.address, h.port, h.runs) for h in inventory.read_hosts(doc, str(Path(path)))]
+    top = {k: doc[k] for k in ("swarm", "scenario") if k in doc}
+    if isinstance(top.get("scenario"), str) and top["scenario"].endswith(".toml"):
+        top["scenario"] = str(inventory._rel(Path(path).resolve().parent, top["scenario"], "scenario"))
+    return top, hosts
 
 
 def make_plan(swarm: str, robots: tuple[int, ...], hosts: list[Host], days: int = 365) -> Plan:
