@@ -429,13 +429,14 @@ def connects(inv: Inventory, host: HostSpec) -> list[str]:
 
 
 def host_plan(inv: Inventory, sc: Any, name: str, out: Path, key_args: list[str],
-              scenario_arg: str | None = None) -> HostPlan:
+              scenario_arg: str | None = None, by_hand: bool = False) -> HostPlan:
     """Host ``name``'s share of the experiment: the processes to start and their arguments.
 
     ``out``: where this host writes (logs, the followers' state; the world's host also the log
     and the report); ``key_args``: the signing flags of a plain run (``--key-file FILE``);
     ``scenario_arg``: what the world is given as --scenario (default: the inventory's scenario
-    with its overrides as flags)."""
+    with its overrides as flags); ``by_hand``: commands for a person, not the launcher (the
+    recorder then finishes its file by itself once the world stops; the launcher stops it)."""
     host = inv.host(name)
     swarm = sc.bus.swarm
     cmds: list[Command] = []
@@ -456,7 +457,8 @@ def host_plan(inv: Inventory, sc: Any, name: str, out: Path, key_args: list[str]
     wait = ["--start-timeout", f"{inv.start_timeout_s:g}"]
     if "recorder" in host.runs or (host.name == inv.world_host.name and inv.where("recorder") is None):
         cmds.append(Command("recorder", "deploy.record",
-                            ("--out", str(out / "bus.mcap"), "--swarm", swarm, "--stop-when-world-stops",
+                            ("--out", str(out / "bus.mcap"), "--swarm", swarm,
+                             *(["--stop-when-world-stops"] if by_hand else []),
                              *bus_args(inv, host, "recorder", key_args)),
                             keys.RECORDER_ID))
     if "world" in host.runs:
@@ -509,6 +511,12 @@ def format_shell(inv: Inventory, plans: list[HostPlan], python: str = "python") 
         lines.extend(f"# {n}" for n in plan.notes)
         for c in plan.commands:
             lines.append(shlex.join(c.argv(python)) + " &")
+        if any(c.name == "world" for c in plan.commands):
+            rec = next((c for c in plan.commands if c.name == "recorder"), None)
+            if rec is not None:
+                mcap = rec.args[rec.args.index("--out") + 1]
+                lines.append(f"# when the world is done: python -m deploy.report {shlex.quote(mcap)} --out "
+                             f"{shlex.quote(str(Path(mcap).parent / 'report'))}")
     return "\n".join(lines) + "\n"
 
 

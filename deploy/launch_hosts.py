@@ -265,7 +265,7 @@ def main_inventory(args: argparse.Namespace, current: list) -> int:
         try:
             for name in ([args.host] if args.host else hosts):
                 o = out_of(name, False).resolve()
-                plans.append(inv_mod.host_plan(inv, sc, name, o, _key_args(policy, o)))
+                plans.append(inv_mod.host_plan(inv, sc, name, o, _key_args(policy, o), by_hand=True))
         except InventoryError as e:
             return _die(str(e))
         if args.print_commands == "systemd":

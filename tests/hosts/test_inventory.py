@@ -73,7 +73,9 @@ def test_router_per_host_clients(tmp_path) -> None:
     f3 = _args(c, "follower3")
     assert f3[f3.index("--mode") + 1] == "client" and f3[f3.index("--connect") + 1] == "tcp/10.99.0.3:7447"
     assert "--listen" not in f3 and "--scenario" not in f3  # robots fetch the world's scenario
-    assert "--stop-when-world-stops" in _args(a, "recorder")
+    assert "--stop-when-world-stops" not in _args(a, "recorder")  # the launcher stops it after the world
+    by_hand = inventory.host_plan(inv, experiment(inv), "A", Path("/out"), [], by_hand=True)
+    assert "--stop-when-world-stops" in _args(by_hand, "recorder")
 
 
 def test_peers_listen_where_the_other_hosts_reach_them(tmp_path) -> None:
