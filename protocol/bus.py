@@ -112,11 +112,14 @@ class Bus:
         self._log_reject(key, sender, e.reason, f"{e} ({where}, {len(data)} bytes)")
 
     # ----------------------------------------------------------------- typed pub/sub
-    def publisher(self, key: str, *, block: bool = True, express: bool = True, priority: int | None = None,
+    def publisher(self, key: str, *, block: bool | None = None, express: bool = True, priority: int | None = None,
                   only_if_heard: bool = False) -> Publisher:
-        """Typed publisher. ``block``: congestion control BLOCK (lockstep loops must not lose
-        frames) rather than DROP (realtime). ``express``: send at once, no batching.
-        ``priority``: 1 (real time) .. 7 (background). ``only_if_heard``: see :class:`Publisher`."""
+        """Typed publisher. ``block``: congestion control BLOCK rather than DROP; None (default):
+        the stream's, from the transport's table (Zenoh: ``STREAM_QOS`` in
+        protocol/transport/zenoh_transport.py: periodic streams drop, so that a dead link to one
+        host never stalls the others; docs/hosts.md). ``express``: send at once, no batching.
+        ``priority``: 1 (real time) .. 7 (background); None: the stream's.
+        ``only_if_heard``: see :class:`Publisher`."""
         tx = self.transport.sender(key, block=block, express=express, priority=priority)
         return self._keep(Publisher(self, key, tx, self._link(key), only_if_heard))
 
@@ -199,7 +202,7 @@ class Bus:
         return self._keep(Inbox(key, rx, self._decoder(key, expected_sender, types)))
 
     # ----------------------------------------------------------------- raw bytes
-    def raw_publisher(self, key: str, *, block: bool = True, express: bool = True) -> RawPublisher:
+    def raw_publisher(self, key: str, *, block: bool | None = None, express: bool = True) -> RawPublisher:
         tx = self.transport.sender(key, block=block, express=express)
         return self._keep(RawPublisher(key, tx, self._link(key)))
 

@@ -128,11 +128,25 @@ def open_bus(args: argparse.Namespace, sysid: int, key: bytes | None) -> Bus:
         die(f"cannot open the Zenoh session: {explain_open_failure(cfg, e)}")
 
 
+def set_stream_clock(bus: Bus, mode: str) -> None:
+    """Tell the bus's transport the run's clock before any publisher is declared: in realtime the
+    periodic streams drop on a full link rather than block (STREAM_QOS in
+    protocol/transport/zenoh_transport.py; docs/hosts.md)."""
+    t = bus.transport
+    while not hasattr(t, "clock") and hasattr(t, "inner"):
+        t = t.inner
+    if hasattr(t, "clock"):
+        t.clock = mode
+
+
 def install_link_faults(bus: Bus, sc: Scenario, sysid: int, log: logging.Logger) -> Any:
     """Wrap ``bus``'s transport in the scenario's link faults that concern this process
     (protocol/transport/faulty.py; each process applies them to what it receives), before any
     subscription is declared. Returns the :class:`SimClock` the node must feed with its steps'
-    times, or None when no rule concerns this process (then nothing is wrapped)."""
+    times, or None when no rule concerns this process (then nothing is wrapped). Every process
+    calls it once it knows its scenario, before its node declares anything: it also sets the
+    transport's clock (:func:`set_stream_clock`)."""
+    set_stream_clock(bus, sc.clock.mode)
     rules = [f.link_fault() for f in sc.faults if f.is_link]
     if not rules:
         return None

@@ -95,11 +95,12 @@ class Transport(ABC):
     name: str = "transport"
 
     @abstractmethod
-    def sender(self, key: str, *, block: bool = True, express: bool = True,
+    def sender(self, key: str, *, block: bool | None = None, express: bool = True,
                priority: int | None = None) -> Sender:
-        """A publisher on ``key``. ``block``: wait on a full link (lockstep) rather than drop
-        (realtime). ``express``: send at once, no batching. ``priority``: 1 (highest, real time)
-        .. 7 (background), Zenoh's scale; None: the transport's default (data, 5)."""
+        """A publisher on ``key``. ``block``: wait on a full link rather than drop; None: the
+        stream's choice (Zenoh: ``zenoh_transport.STREAM_QOS``, else block). ``express``: send
+        at once, no batching. ``priority``: 1 (highest, real time) .. 7 (background), Zenoh's
+        scale; None: the stream's, else the transport's default (data, 5)."""
 
     @abstractmethod
     def put(self, key: str, payload: bytes) -> None:

@@ -492,7 +492,7 @@ class FaultyTransport(Transport):
             log.exception("liveliness callback on %s failed: %s", key, e)
 
     # ---- data ----------------------------------------------------------------------------------
-    def sender(self, key: str, *, block: bool = True, express: bool = True, priority: int | None = None) -> Sender:
+    def sender(self, key: str, *, block: bool | None = None, express: bool = True, priority: int | None = None) -> Sender:
         return self.inner.sender(key, block=block, express=express, priority=priority)
 
     def put(self, key: str, payload: bytes) -> None:

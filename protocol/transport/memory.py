@@ -225,7 +225,7 @@ class MemoryTransport(Transport):
         return _MemHandle(undeclare)
 
     # ---- data ----------------------------------------------------------------------------------
-    def sender(self, key: str, *, block: bool = True, express: bool = True, priority: int | None = None) -> Sender:
+    def sender(self, key: str, *, block: bool | None = None, express: bool = True, priority: int | None = None) -> Sender:
         s = _MemSender(self, key)
         self._ids[id(s)] = self._add("senders", s)
         return s

@@ -24,18 +24,24 @@ import threading
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import zenoh
 
+from protocol import keys as _keys
 from protocol.transport.base import Handle, QueryError, Receiver, Sample, Sender, Transport
 from protocol.transport.keyexpr import is_concrete
 
 log = logging.getLogger(__name__)
 
-__all__ = ["ZenohTransport", "make_config", "load_config_file", "open_session", "free_tcp_endpoint", "LOOPBACK_LISTEN", "ZENOH_RUNTIME_DEFAULT"]
+__all__ = ["ZenohTransport", "STREAM_QOS", "StreamQoS", "stream_qos", "make_config", "load_config_file", "open_session", "free_tcp_endpoint", "LOOPBACK_LISTEN", "ZENOH_RUNTIME_DEFAULT"]
 
 LOOPBACK_LISTEN = "tcp/127.0.0.1:0"
+
+ROUTER_WAIT_BEFORE_DROP_US = 50
+"""A router's ``congestion_control/drop/wait_before_drop`` (us): :func:`make_config` in router mode."""
+ROUTER_LEASE_MS = 2000
+"""A router's ``congestion_control/drop/wait_before_drop`` (us): :func:`make_config` in router mode."""
 
 ZENOH_RUNTIME_DEFAULT = "(rx: (handover: net), acc: (handover: net), net: (worker_threads: 1))"
 """Zenoh's runtime layout for this project's processes (RON, read by Zenoh when its runtimes
@@ -153,6 +159,16 @@ def make_config(
         "scouting": {"multicast": {"enabled": bool(multicast_scouting)}},
         "transport": {"shared_memory": {"enabled": False}},
     }
+    if mode == "router":
+        # a DROP sample waits this long for room in a full link queue before it is dropped
+        # (Zenoh's default 1 ms): a router forwards on one thread per incoming link, so towards a
+        # dead host every periodic frame cost the others a millisecond (docs/hosts.md)
+        # and a link towards a host that is cut off closes after ROUTER_LEASE_MS (Zenoh: 10 s)
+        # rather than holding a full queue and a backed-off TCP stream until the heal, when
+        # draining them stalled the router for seconds; the connecting side links again once the
+        # host is back, on a fresh connection
+        tree["transport"]["link"] = {"tx": {"lease": ROUTER_LEASE_MS, "queue": {"congestion_control": {"drop": {
+            "wait_before_drop": ROUTER_WAIT_BEFORE_DROP_US}}}}}
     connects = bool(connect) or (_has(user, "connect", "endpoints") and bool(user["connect"]["endpoints"]))
     if connects and connect_timeout_ms is not None:
         tree["connect"]["timeout_ms"] = int(connect_timeout_ms)
@@ -195,6 +211,54 @@ def _priority(p: int) -> zenoh.Priority:
 
 def _congestion(block: bool) -> zenoh.CongestionControl:
     return zenoh.CongestionControl.BLOCK if block else zenoh.CongestionControl.DROP
+
+
+class StreamQoS(NamedTuple):
+    realtime_block: bool
+    """Congestion control BLOCK (wait for room in the link's queue) rather than DROP, realtime."""
+    lockstep_block: bool
+    """The same in lockstep (and when the clock is not known)."""
+    priority: int
+    """Zenoh priority, 1 (real time) .. 7 (background): each priority has its own queue per link."""
+
+
+# Why (docs/hosts.md, "Streams across hosts"): a router forwards a sample into each outgoing
+# link's queue with the publisher's congestion control. With BLOCK, a full queue towards a host
+# whose link is down (a partition: TCP keeps the link until the lease runs out) makes the router
+# wait, up to 5 s per sample (Zenoh's block/wait_before_close), and nothing it forwards reaches
+# anyone else meanwhile: host B stopped hearing the world while host C was cut off. DROP drops
+# for that link only. In realtime every periodic stream drops: a frame that waited behind a dead
+# link is stale when it comes. In lockstep they block, as before: the world waits for each
+# step's frames, a dropped one is a missed deadline and a changed run, and DROP also drops on a
+# healthy link whose queue is momentarily full (measured: a 14 s lockstep run on three hosts
+# lost 54 truth frames and missed a deadline with DROP, none with BLOCK). Periodic streams keep
+# one priority (Zenoh's default, DATA): Zenoh keeps order within a priority, so frames of
+# different streams arrive in the order they were sent, as before. What is rare and must not be
+# lost (fault events, operator holds, missions) blocks in both clocks, each at a priority of its
+# own: a queue that periodic frames filled towards a dead link never makes them wait.
+STREAM_QOS: dict[str, StreamQoS] = {
+    _keys.TOPIC_TICK: StreamQoS(False, True, 5),
+    _keys.TOPIC_BEARING: StreamQoS(False, True, 5),
+    _keys.TOPIC_RELOBS: StreamQoS(False, True, 5),
+    _keys.TOPIC_CMD: StreamQoS(False, True, 5),
+    _keys.TOPIC_ESTIMATE: StreamQoS(False, True, 5),
+    _keys.TOPIC_STATUS: StreamQoS(False, True, 5),
+    _keys.TOPIC_HEARTBEAT: StreamQoS(False, False, 5),
+    _keys.SEG_TRUTH: StreamQoS(False, True, 5),
+    _keys.TOPIC_OPERATOR: StreamQoS(True, True, 3),
+    _keys.TOPIC_MISSION: StreamQoS(True, True, 3),
+    _keys.TOPIC_FAULT: StreamQoS(True, True, 4),
+}
+"""The congestion control (per clock) and priority of each of the swarm's streams, by topic (the
+last chunk of ``swarm/<s>/<sysid>/<topic>``; ``truth`` for ``swarm/<s>/truth/<id>``)."""
+
+
+def stream_qos(key: str) -> StreamQoS | None:
+    """The :data:`STREAM_QOS` entry of a swarm key, or None (not a swarm stream: the caller's)."""
+    parts = key.split("/")
+    if len(parts) != 4 or parts[0] != "swarm":
+        return None
+    return STREAM_QOS.get(parts[2] if parts[2] == _keys.SEG_TRUTH else parts[3])
 
 
 class _Declared(Handle):
@@ -416,6 +480,9 @@ class ZenohTransport(Transport):
     def __init__(self, session: zenoh.Session) -> None:
         self.session = session
         self._alarm: _Alarm | None = None
+        self.clock: str | None = None
+        """The run's clock (``realtime``/``lockstep``), once the process knows its scenario
+        (protocol.cli.set_stream_clock): picks each stream's congestion control in :meth:`sender`."""
 
     @classmethod
     def open(cls, config: zenoh.Config | None = None, **config_kwargs: Any) -> "ZenohTransport":
@@ -427,11 +494,25 @@ class ZenohTransport(Transport):
         return cls(open_session(config))
 
     # ---- data ----------------------------------------------------------------------------------
-    def sender(self, key: str, *, block: bool = True, express: bool = True, priority: int | None = None) -> Sender:
+    def sender(self, key: str, *, block: bool | None = None, express: bool = True,
+               priority: int | None = None) -> Sender:
+        """``block`` and ``priority`` None: the stream's (:data:`STREAM_QOS`, for :attr:`clock`),
+        else BLOCK and Zenoh's default priority."""
+        q = stream_qos(key)
+        if block is None:
+            block = True if q is None else q.realtime_block if self.clock == "realtime" else q.lockstep_block
+        if priority is None and q is not None:
+            priority = q.priority
         return ZenohSender(self.session, key, block, express, priority)
 
     def put(self, key: str, payload: bytes) -> None:
-        self.session.put(key, payload, congestion_control=zenoh.CongestionControl.BLOCK, express=True)
+        """One-off put: BLOCK, at the stream's priority (in order with its publishers' frames)."""
+        q = stream_qos(key)
+        if q is None:
+            self.session.put(key, payload, congestion_control=zenoh.CongestionControl.BLOCK, express=True)
+        else:
+            self.session.put(key, payload, congestion_control=zenoh.CongestionControl.BLOCK, express=True,
+                             priority=_priority(q.priority))
 
     def subscribe(self, key: str, callback: Callable[[Sample], None]) -> Handle:
         concrete = is_concrete(key)
