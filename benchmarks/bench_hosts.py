@@ -15,6 +15,7 @@ line per run and a table of medians. Needs root.
 from __future__ import annotations
 
 import argparse
+import signal
 import json
 import shutil
 import statistics
@@ -66,6 +67,7 @@ def main() -> int:
     ap.add_argument("--clock", choices=("lockstep", "realtime", "both"), default="both")
     ap.add_argument("--topologies", default=",".join(TOPOLOGIES))
     a = ap.parse_args()
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))  # the namespaces are deleted on the way out
     why = NetHosts.unavailable()
     if why:
         print(f"error: {why}", file=sys.stderr)

@@ -231,7 +231,10 @@ class StreamQoS(NamedTuple):
 # link is stale when it comes. In lockstep they block, as before: the world waits for each
 # step's frames, a dropped one is a missed deadline and a changed run, and DROP also drops on a
 # healthy link whose queue is momentarily full (measured: a 14 s lockstep run on three hosts
-# lost 54 truth frames and missed a deadline with DROP, none with BLOCK). Periodic streams keep
+# lost 54 truth frames and missed a deadline with DROP, none with BLOCK). Truth blocks in both
+# clocks: only the recorder and monitors read it (never a robot: the ACL denies it), next to the
+# world, and a realtime log that lost truth frames to a lagging recorder (33 steps in a 14 s run
+# on a loaded VM) fails its verdict. Periodic streams keep
 # one priority (Zenoh's default, DATA): Zenoh keeps order within a priority, so frames of
 # different streams arrive in the order they were sent, as before. What is rare and must not be
 # lost (fault events, operator holds, missions) blocks in both clocks, each at a priority of its
@@ -244,7 +247,7 @@ STREAM_QOS: dict[str, StreamQoS] = {
     _keys.TOPIC_ESTIMATE: StreamQoS(False, True, 5),
     _keys.TOPIC_STATUS: StreamQoS(False, True, 5),
     _keys.TOPIC_HEARTBEAT: StreamQoS(False, False, 5),
-    _keys.SEG_TRUTH: StreamQoS(False, True, 5),
+    _keys.SEG_TRUTH: StreamQoS(True, True, 5),
     _keys.TOPIC_OPERATOR: StreamQoS(True, True, 3),
     _keys.TOPIC_MISSION: StreamQoS(True, True, 3),
     _keys.TOPIC_FAULT: StreamQoS(True, True, 4),
