@@ -97,10 +97,10 @@ def main() -> int:
     for topo in topos:
         ls, rt = res.get((topo, "lockstep"), []), res.get((topo, "realtime"), [])
         cell = lambda rs, f: f"{med(r[f] for r in rs):.0f}" if rs else "-"  # noqa: E731
-        speeds = ", ".join(f"{r['speed']:.2f}" for r in ls)
-        print(f"| {topo} | {med(r['speed'] for r in ls):.2f}x ({speeds}) | {cell(ls, 'p50')} / {cell(ls, 'p99')} | "
-              f"{cell(rt, 'p50')} / {cell(rt, 'p99')} | "
-              + (f"{100 * med(r['late'] for r in rt):.2f} %" if rt else "-") + " |" if ls else f"| {topo} | - |")
+        speed = (f"{med(r['speed'] for r in ls):.2f}x (" + ", ".join(f"{r['speed']:.2f}" for r in ls) + ")") if ls else "-"
+        late = f"{100 * med(r['late'] for r in rt):.2f} %" if rt else "-"
+        print(f"| {topo} | {speed} | {cell(ls, 'p50')} / {cell(ls, 'p99')} | {cell(rt, 'p50')} / {cell(rt, 'p99')} | "
+              f"{late} |")
     return 0
 
 
