@@ -54,6 +54,9 @@ def main() -> int:
     ap.add_argument("--rounds", type=int, default=1)
     ap.add_argument("--runs", default="none,3s,forever")
     ap.add_argument("--keep", metavar="DIR", help="keep each run's files under DIR")
+    ap.add_argument("--tcp-retries2", type=int, metavar="N",
+                    help="net.ipv4.tcp_retries2 in every host (Linux: 15; a socket whose data goes unacknowledged "
+                         "that many retransmissions fails, which Zenoh sees as a dead link)")
     a = ap.parse_args()
     signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))  # the namespaces are deleted on the way out
     why = NetHosts.unavailable()
@@ -62,7 +65,8 @@ def main() -> int:
         return 2
     clocks = ["realtime", "lockstep"] if a.clock == "both" else [a.clock]
     cuts = {"none": None, "3s": 3.0, "forever": 0.0}
-    with NetHosts(["A", "B", "C"]) as net:
+    sysctls = {"net.ipv4.tcp_retries2": str(a.tcp_retries2)} if a.tcp_retries2 is not None else None
+    with NetHosts(["A", "B", "C"], sysctls=sysctls) as net:
         for _ in range(a.rounds):
             for clock in clocks:
                 for name in a.runs.split(","):

@@ -35,7 +35,7 @@ def _ip(*args: str, check: bool = True) -> subprocess.CompletedProcess:
 
 
 class NetHosts:
-    def __init__(self, names: Sequence[str], subnet: str = SUBNET) -> None:
+    def __init__(self, names: Sequence[str], subnet: str = SUBNET, sysctls: dict[str, str] | None = None) -> None:
         self.token = secrets.token_hex(3)  # names stay under Linux's 15 characters
         self.names = list(names)
         self.ns = {n: f"bf{self.token}{n}" for n in self.names}
@@ -43,6 +43,8 @@ class NetHosts:
         self.address = {n: f"{subnet}.{i + 1}" for i, n in enumerate(self.names)}
         self._procs: list[subprocess.Popen] = []
         self._logs: list = []
+        self.sysctls = dict(sysctls or {})
+        """Set in every host's namespace (e.g. ``net.ipv4.tcp_retries2``: per namespace)."""
 
     # ---- availability ---------------------------------------------------------------------------
     @staticmethod
@@ -90,6 +92,9 @@ class NetHosts:
             _ip("-n", ns, "link", "set", "eth0", "up")
             _ip("-n", sw, "link", "set", b, "master", "br0")
             _ip("-n", sw, "link", "set", b, "up")
+            for k, v in self.sysctls.items():
+                subprocess.run(["ip", "netns", "exec", ns, "sysctl", "-q", "-w", f"{k}={v}"], check=True,
+                               capture_output=True, timeout=10)
 
     def close(self) -> None:
         for p in self._procs:
