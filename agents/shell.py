@@ -119,6 +119,7 @@ class RobotNode:
         # only when someone listens (a recorder, a viewer): in a run without one an estimate costs
         # its encoding, signing and put for nothing
         self.pub_est = bus.publisher(keys.estimate(s, robot_id), express=False, only_if_heard=True)
+        self.est_every = sc.bus.estimate_every_steps  # estimates on every this-many-th step
         self.pub_status = bus.publisher(keys.status(s, robot_id))
         self.mode = FormationMode.WAITING
         self.realtime = sc.clock.mode == "realtime"
@@ -141,9 +142,11 @@ class RobotNode:
     SENT_KEEP = 64  # steps of own commands remembered (the world may apply one it held)
     HISTORY_S = 30.0  # seconds of commands kept for cmd_history queries (archived frames pass for 60 s)
 
-    def send_cmd(self, k: int, v: float, w: float) -> None:
-        """Publish this robot's command of step ``k`` and keep its frame for the history."""
-        frame = self.pub_cmd.put(UnicycleCommand(k, self.id, v, w))
+    def send_cmd(self, k: int, v: float, w: float, applied: tuple[int, int] = (0, 0)) -> None:
+        """Publish this robot's command of step ``k`` and keep its frame for the history.
+        ``applied`` = (APPLIED_*, step): its odometry from k-1 to k, as its observation of k said
+        (for its followers; (0, 0): not known)."""
+        frame = self.pub_cmd.put(UnicycleCommand(k, self.id, v, w, applied[0], applied[1]))
         self.sent[k] = (v, w)
         self.sent.pop(k - self.SENT_KEEP, None)
         if frame is not None:

@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import math
 import os
 import signal
 import sys
@@ -65,6 +66,9 @@ def add_bus_args(p: argparse.ArgumentParser) -> None:
     g.add_argument("--key-file", metavar="FILE", help="the swarm's 32-byte MAVLink 2 signing key")
     g.add_argument("--no-signing", action="store_true",
                    help="send and accept unsigned frames (debugging only; logged as a warning)")
+    g.add_argument("--signing-clock-offset", type=float, default=0.0, metavar="S",
+                   help="shift this process's signing timestamps by S seconds, as if its host's clock were "
+                        "off (tests of the clock tolerance: receivers refuse a sender more than 60 s behind)")
 
 
 def add_common_args(p: argparse.ArgumentParser) -> None:
@@ -106,7 +110,10 @@ def signing_key(args: argparse.Namespace, scenario: Scenario | None = None) -> b
 
 
 def open_bus(args: argparse.Namespace, sysid: int, key: bytes | None) -> Bus:
-    codec = Codec(sysid, 1, key)
+    offset = getattr(args, "signing_clock_offset", 0.0)
+    if not math.isfinite(offset):
+        die(f"--signing-clock-offset must be a finite number of seconds, got {offset}")
+    codec = Codec(sysid, 1, key, clock_offset_s=offset)
     if args.zenoh_config and not Path(args.zenoh_config).is_file():
         die(f"Zenoh config file not found: {args.zenoh_config}")
     try:
@@ -139,13 +146,14 @@ def set_stream_clock(bus: Bus, mode: str) -> None:
         t.clock = mode
 
 
-def install_link_faults(bus: Bus, sc: Scenario, sysid: int, log: logging.Logger) -> Any:
+def install_link_faults(bus: Bus, sc: Scenario, sysid: int, log: logging.Logger, extrapolate: bool = True) -> Any:
     """Wrap ``bus``'s transport in the scenario's link faults that concern this process
     (protocol/transport/faulty.py; each process applies them to what it receives), before any
     subscription is declared. Returns the :class:`SimClock` the node must feed with its steps'
-    times, or None when no rule concerns this process (then nothing is wrapped). Every process
-    calls it once it knows its scenario, before its node declares anything: it also sets the
-    transport's clock (:func:`set_stream_clock`)."""
+    times, or None when no rule concerns this process (then nothing is wrapped). ``extrapolate``:
+    see :class:`SimClock` (False for the world, which owns the clock). Every process calls it
+    once it knows its scenario, before its node declares anything: it also sets the transport's
+    clock (:func:`set_stream_clock`)."""
     set_stream_clock(bus, sc.clock.mode)
     rules = [f.link_fault() for f in sc.faults if f.is_link]
     if not rules:
@@ -153,7 +161,7 @@ def install_link_faults(bus: Bus, sc: Scenario, sysid: int, log: logging.Logger)
     from protocol.transport.faulty import with_link_faults
     from protocol.transport.link_faults import SimClock
 
-    clock = SimClock()
+    clock = SimClock(extrapolate=extrapolate)
     told: set[tuple[int, str]] = set()
 
     def on_event(rule: Any, what: str, key: str) -> None:  # on transport threads

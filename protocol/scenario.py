@@ -100,6 +100,11 @@ class LeaderSpec:
     waypoint_speed_mps: float = 0.4
     waypoint_radius_m: float = 0.2
     waypoint_gain: float = 1.5
+    # Waypoints: above this position sd (sqrt(P_xx + P_yy) of the leader's estimate) the leader
+    # scales v and w by slow_sigma / sd, down to min_speed_ratio: same path, slower, while it is
+    # unsure where it is (agents/leader/core.py waypoint_command).
+    waypoint_slow_sigma_m: float = 0.3
+    waypoint_min_speed_ratio: float = 0.25
 
 
 @dataclass(frozen=True, slots=True)
@@ -161,6 +166,12 @@ class UKFParams:
     q: tuple[float, float, float] = (1e-4, 3.0e-2, 3.0e-2)
     r: tuple[float, float] = (3.0e-2, 3.0e-2)
     p0: tuple[float, float, float] = (1.13, 1.13, 1.13)
+    # The spread (m/s, rad/s) of a leader command the follower did not hear (a gap its history
+    # could not fill, a restart without it), as an offset that lasts the whole gap plus one more
+    # per unknown_input_hold_s of it: it grows the covariance so the estimate says how little it
+    # knows (RelativeUKF.predict_gap; docs/follower.md has the measurements).
+    unknown_input_sd: tuple[float, float] = (0.25, 0.5)
+    unknown_input_hold_s: float = 0.5
     alpha: float = 0.1
     beta: float = 2.0
     kappa: float = 0.0
@@ -177,6 +188,10 @@ class ControlParams:
     cos_phi_min: float = 0.1
     # Collision guard: below this estimated range the follower will not drive forward.
     rho_min_m: float = 0.15
+    # Yield: a follower whose leader is behind it (cos phi beyond -cos_phi_min on the wrong side of
+    # the singular band, e.g. it starts ahead) drives at this share of its leader's speed, aligned
+    # with its leader's heading and out of its path, until the leader has passed (docs/follower.md).
+    yield_speed_ratio: float = 0.5
 
 
 @dataclass(frozen=True, slots=True)
@@ -184,6 +199,11 @@ class BusSpec:
     swarm: str = "formation"
     signing: bool = True
     key_file: str | None = None
+    # Robots publish their estimate (POSE_ESTIMATE, RELATIVE_STATE_ESTIMATE) on every this-many-th
+    # step: only the recorder (and a healing orphan, which reads the newest) needs them, and at
+    # scale they are a quarter of the bus's deliveries (docs/scale.md). The log and the report
+    # then have estimates on those steps only.
+    estimate_every_steps: int = 1  # >= 1
 
 
 @dataclass(frozen=True, slots=True)
@@ -214,6 +234,9 @@ class FailsafeSpec:
     # control.k1 (the paper's 0.85 1/s needs 4-6 s for a 1.2 m gap); v stays within control.v_max_mps.
     recover_k1: float = 2.5  # >= control.k1, 1/s
     recover_within_m: float = 0.02  # > 0
+    # ... and has stayed there for recover_dwell_s: a follower whose own leader is still catching
+    # up is within tolerance at first, then falls behind as its leader speeds up.
+    recover_dwell_s: float = 0.5  # >= 0
 
 
 @dataclass(frozen=True, slots=True)

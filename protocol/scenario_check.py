@@ -84,6 +84,9 @@ def validate(s: Scenario) -> Scenario:
     need(ld.waypoint_speed_mps > 0, "leader.waypoint_speed_mps", ld.waypoint_speed_mps, "> 0")
     need(ld.waypoint_radius_m > 0, "leader.waypoint_radius_m", ld.waypoint_radius_m, "> 0")
     need(ld.waypoint_gain > 0, "leader.waypoint_gain", ld.waypoint_gain, "> 0")
+    need(ld.waypoint_slow_sigma_m > 0, "leader.waypoint_slow_sigma_m", ld.waypoint_slow_sigma_m, "> 0")
+    need(0 < ld.waypoint_min_speed_ratio <= 1, "leader.waypoint_min_speed_ratio", ld.waypoint_min_speed_ratio,
+         "(0, 1]")
     # ---- robots and the formation graph
     need(len(s.robots) > 0, "robots", [], "at least one robot, exactly one of them the leader")
     ids = [r.id for r in s.robots]
@@ -132,6 +135,8 @@ def validate(s: Scenario) -> Scenario:
     nonneg("ukf.q", u.q)
     positive("ukf.r", u.r)
     positive("ukf.p0", u.p0)
+    nonneg("ukf.unknown_input_sd", u.unknown_input_sd)
+    need(u.unknown_input_hold_s >= 0, "ukf.unknown_input_hold_s", u.unknown_input_hold_s, ">= 0 (0: one offset per gap)")
     need(0 < u.alpha <= 1, "ukf.alpha", u.alpha, "(0, 1]")
     need(u.beta >= 0, "ukf.beta", u.beta, ">= 0")
     need(u.kappa > -3, "ukf.kappa", u.kappa, "> -3 (n + kappa > 0 for the 3-state Merwe points)")
@@ -143,6 +148,8 @@ def validate(s: Scenario) -> Scenario:
         raise bad("control.v_max_mps must be >= control.v_min_mps")
     need(ct.w_max_radps > 0, "control.w_max_radps", ct.w_max_radps, "> 0")
     need(ct.rho_min_m >= 0, "control.rho_min_m", ct.rho_min_m, ">= 0")
+    need(0 <= ct.yield_speed_ratio < 1, "control.yield_speed_ratio", ct.yield_speed_ratio,
+         "[0, 1): slower than the leader, so that it passes")
     # ---- failsafes
     fs = s.failsafe
     need(0 < fs.leader_timeout_s <= 0.5, "failsafe.leader_timeout_s", fs.leader_timeout_s, "(0, 0.5] s")
@@ -153,6 +160,7 @@ def validate(s: Scenario) -> Scenario:
     need(fs.rho_sigmas >= 0, "failsafe.rho_sigmas", fs.rho_sigmas, ">= 0")
     need(fs.recover_k1 >= s.control.k1, "failsafe.recover_k1", fs.recover_k1, f">= control.k1 ({s.control.k1})")
     need(fs.recover_within_m > 0, "failsafe.recover_within_m", fs.recover_within_m, "> 0 m")
+    need(fs.recover_dwell_s >= 0, "failsafe.recover_dwell_s", fs.recover_dwell_s, ">= 0 s")
 
     # ---- expect (the verdict's limits)
     ex = s.expect
@@ -171,6 +179,8 @@ def validate(s: Scenario) -> Scenario:
     # ---- bus
     if not s.bus.swarm or any(c in s.bus.swarm for c in "/*$?#"):
         raise bad(f"bus.swarm must be a non-empty key chunk without / * $ ? #, got {s.bus.swarm!r}")
+    need(type(s.bus.estimate_every_steps) is int and s.bus.estimate_every_steps >= 1, "bus.estimate_every_steps",
+         s.bus.estimate_every_steps, "an integer >= 1")
     if s.bus.key_file is not None:
         need(bool(s.bus.key_file), "bus.key_file", s.bus.key_file, "a non-empty path or absent")
     return s

@@ -298,8 +298,8 @@ class WorldNode:
             if unverified == missing and all(now - first_unverified[u] > UNVERIFIED_GRACE_S for u in unverified):
                 # everyone else is here; these have a token but none of their frames verifies
                 log.warning("starting without %s: alive (token) for %.0f s but no correctly signed frame from it "
-                            "(a wrong key, or --no-signing? its rejected frames are logged by sender); it is "
-                            "admitted if a signed frame comes", keys.role_names(unverified), UNVERIFIED_GRACE_S)
+                            "(a wrong key, --no-signing, or its host's clock over 60 s behind? its rejected frames are "
+                            "logged by sender); it is admitted if a signed frame comes", keys.role_names(unverified), UNVERIFIED_GRACE_S)
                 return
             if now > deadline:
                 die(f"start timeout: {keys.role_names(missing)} never came alive within {self.start_timeout_s:.0f} s",
@@ -544,7 +544,7 @@ def main(argv: list[str] | None = None) -> int:
             window = default_recorder_window(sc) if args.recorder_window is None else args.recorder_window
             if window < 0:
                 die(f"--recorder-window must be >= 0 steps, got {window}")
-            clock = install_link_faults(bus, sc, keys.WORLD_ID, log)
+            clock = install_link_faults(bus, sc, keys.WORLD_ID, log, extrapolate=False)
             node = WorldNode(sc, bus, args.wait_for, args.start_timeout, settle, window)
             node.fault_clock = clock
             rc = node.run()

@@ -8,12 +8,15 @@ Used unchanged by the in-process run (deploy/sim.py) and by the follower process
              measurement; if it is not valid, phi_des and 0 stand in; rho_guess is the scenario's
              rho0_guess, or retarget()'s)
     later:   UKF predict from the previous step to k with u1 = leader_cmd, u2 = own command of
-             the previous step, over dt (a gap of n steps is n predictions with the same inputs)
+             the previous step, over dt (a gap of n steps is n predictions with the same inputs,
+             or the ones the shell knows; a guessed leader input grows P: ukf.unknown_input_sd)
     if valid: UKF update with (phi, alpha)
     command(k) = controller(s^, P, U1 = leader_cmd, rho_des, phi_des), or (0, 0) when told to hold
 
 Recovery (the failsafes' way back): after recover() (and retarget()) the controller's range gain
-is failsafe.recover_k1 instead of control.k1 until |rho^ - rho_des| < failsafe.recover_within_m.
+is failsafe.recover_k1 instead of control.k1 until |rho^ - rho_des| < failsafe.recover_within_m has
+held for failsafe.recover_dwell_s (a follower whose leader is catching up too is within tolerance
+at first, then falls behind as its leader speeds up).
 
 The leader's command of step k is not known at step k; the one of k-1 stands in (the profile is
 piecewise constant, so this is exact except on the step where the leader's input changes).
@@ -70,6 +73,9 @@ class FollowerCore:
         self.phi_des_rad = spec.phi_des_rad  # the set point's bearing (another after retarget())
         self.rho_sigmas = scenario.failsafe.rho_sigmas
         self.recovering = False  # closing a gap with failsafe.recover_k1 (see recover())
+        self._within_steps = 0  # consecutive steps within recover_within_m while recovering
+        self._dwell_steps = max(1, round(scenario.failsafe.recover_dwell_s / self.dt_s))
+        self.unknown_steps = 0  # of the last gap: leader inputs guessed (grew P, see step())
 
     def retarget(self, rho_des_m: float, phi_des_rad: float,
                  via: tuple[tuple[float, ...], ...] | None = None) -> None:
@@ -97,9 +103,11 @@ class FollowerCore:
 
     def recover(self) -> None:
         """Close the gap a loss left with range gain failsafe.recover_k1 until the range estimate
-        is within failsafe.recover_within_m of the set point (then control.k1 again)."""
+        has been within failsafe.recover_within_m of the set point for failsafe.recover_dwell_s
+        (then control.k1 again)."""
         self.controller.k1 = self.scenario.failsafe.recover_k1
         self.recovering = True
+        self._within_steps = 0
 
     def resume(self, step: int, s: FloatArray, P: FloatArray) -> None:
         """Continue from a saved estimate (s (3,), P (3, 3)) of ``step`` (a restarted process's warm
@@ -123,7 +131,9 @@ class FollowerCore:
         the leader's command of step-1; returns this step's command and estimate.
         ``gap_leader_cmds``: across a gap of several steps, ``gap_leader_cmds(j)`` is the leader's
         command of step j for the predictions from j to j + 1 (default: ``leader_cmd`` for all; the
-        last prediction always uses ``leader_cmd``). ``own_cmds(j)``: this robot's input from j to
+        last prediction always uses ``leader_cmd``); None where it is not known: ``leader_cmd``
+        stands in and the covariance grows by ``ukf.unknown_input_sd`` (RelativeUKF.predict_gap;
+        :attr:`unknown_steps` counts them). ``own_cmds(j)``: this robot's input from j to
         j + 1 as the world applied it (its odometry; None: not known, the last command stands in).
         ``hold``: the
         command is (0, 0) whatever the controller says (a failsafe), and the filter knows it."""
@@ -145,22 +155,29 @@ class FollowerCore:
             gap = step - self._last_step
             if gap < 1:
                 raise ValueError(f"steps must increase: got {step} after {self._last_step}")
-            if own_cmds is None:
-                for j in range(self._last_step, step - 1):
-                    self.ukf.predict(u1 if gap_leader_cmds is None else gap_leader_cmds(j), self._last_cmd, self.dt_s)
-                self.ukf.predict(u1, self._last_cmd, self.dt_s)
+            if gap == 1 and own_cmds is None:
+                self.ukf.predict(u1, self._last_cmd, self.dt_s)  # the hot path
             else:
+                inputs = []
                 for j in range(self._last_step, step):
-                    u2 = own_cmds(j)
+                    u2 = None if own_cmds is None else own_cmds(j)
                     u1j = u1 if gap_leader_cmds is None or j == step - 1 else gap_leader_cmds(j)
-                    self.ukf.predict(u1j, self._last_cmd if u2 is None else u2, self.dt_s)
+                    inputs.append((u1 if u1j is None else u1j, self._last_cmd if u2 is None else u2, u1j is not None))
+                u = self.scenario.ukf
+                self.unknown_steps = self.ukf.predict_gap(inputs, self.dt_s, u.unknown_input_sd,
+                                                          round(u.unknown_input_hold_s / self.dt_s))
         if meas_ok:
             self.ukf.update((float(phi_rad), float(alpha_rad)))
         s = self.ukf.x_tuple  # floats: no array round trip on the hot path
         P = self.ukf.P_tuple
-        if self.recovering and abs(s[0] - self.controller.rho_des) < self.scenario.failsafe.recover_within_m:
-            self.controller.k1 = self.scenario.control.k1
-            self.recovering = False
+        if self.recovering:
+            if abs(s[0] - self.controller.rho_des) < self.scenario.failsafe.recover_within_m:
+                self._within_steps += 1
+                if self._within_steps >= self._dwell_steps:
+                    self.controller.k1 = self.scenario.control.k1
+                    self.recovering = False
+            else:
+                self._within_steps = 0
         cmd = (0.0, 0.0) if hold else self.controller.command(s, u1, self._rho_sd(P))
         self._last_cmd = cmd
         self._last_step = step

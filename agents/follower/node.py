@@ -90,6 +90,8 @@ class FollowerNode(RobotNode):
         self._operator_held = False
         self._orphan_snap = None  # (step, s, P) before the leader-loss hold (see step)
         self.lead_applied: dict[int, tuple[int, int, int]] = {}  # obs step -> (leader, applied, its step), unusual ones
+        self.history_answered = False  # did the last _fetch_gap get an answer from the leader
+        self.lead_odo: dict[int, tuple[int, int]] = {}  # leader's step -> its odometry (applied, step), unusual ones
 
     def _take(self) -> None:
         rid, lid = self.id, self.leader_id
@@ -111,9 +113,20 @@ class FollowerNode(RobotNode):
             c = rx.msg
             if c.target_system == lid and math.isfinite(c.v_mps) and math.isfinite(c.w_radps):
                 self.lead[c.step] = (c.v_mps, c.w_radps)
+                self._note_lead_odometry(c)
                 if c.step > self.newest_lead_step:
                     self.newest_lead_step, self.newest_lead_cmd = c.step, (c.v_mps, c.w_radps)
                     self.lead_misses = 0
+
+    def _note_lead_odometry(self, c: UnicycleCommand) -> None:
+        """Keep the leader's own odometry (what the world applied to it from c.step - 1 to c.step,
+        as its observation said) where it is not "its command of the step before": a follower
+        cut off from the world learns from it which of the commands it heard did not move its
+        leader (the world had stopped it: a partition that ended earlier for the leader)."""
+        if c.applied and not (c.applied == APPLIED_COMMAND and c.applied_step == c.step - 1):
+            self.lead_odo[c.step] = (c.applied, c.applied_step)
+            if len(self.lead_odo) > 8192:
+                self.lead_odo.pop(next(iter(self.lead_odo)))
 
     def next_step(self, timeout: float) -> int | None:
         """The oldest step whose observation has arrived (waiting up to `timeout`), or None."""
@@ -178,6 +191,7 @@ class FollowerNode(RobotNode):
         ib.drain()
         self.lead_in = ib
         self.lead.clear()
+        self.lead_odo.clear()
         # the new leader's command is not known yet: (0, 0) stands in until it arrives
         self.newest_lead_step, self.newest_lead_cmd = k - 1, (0.0, 0.0)
         self.lead_misses = 0
@@ -251,6 +265,7 @@ class FollowerNode(RobotNode):
         """Ask the leader for its commands of steps [start, k - 1) (its cmd_history queryable) and
         add the ones we missed; returns how many. 0 when the leader is gone or does not answer."""
         lid = self.leader_id
+        self.history_answered = False
         if lid in self.gone:
             return 0
         try:
@@ -265,6 +280,7 @@ class FollowerNode(RobotNode):
             self.log.warning("leader %d's command history did not answer within %.1f s: predicting the gap "
                              "without it", lid, self.HISTORY_RETRY_S)
             return 0
+        self.history_answered = True
         n = 0
         for rx in got:
             c = rx.msg
@@ -273,6 +289,7 @@ class FollowerNode(RobotNode):
                 continue
             n += c.step not in self.lead
             self.lead[c.step] = (c.v_mps, c.w_radps)
+            self._note_lead_odometry(c)
             if c.step > self.newest_lead_step:
                 self.newest_lead_step, self.newest_lead_cmd = c.step, (c.v_mps, c.w_radps)
                 self.lead_misses = 0
@@ -280,9 +297,9 @@ class FollowerNode(RobotNode):
 
     def _gap_inputs(self, gap_from: int, k: int, restarted: bool):
         """``gap_leader_cmds`` for a prediction from ``gap_from`` to ``k``: the leader's commands
-        as heard, the missing ones fetched from its history; (0, 0) where it sent none (stopped by
-        the world, or cut off with us). None (its last command for every step): a restart that
-        got no history."""
+        as heard, the missing ones fetched from its history; (0, 0) where its history says it sent
+        none (stopped by the world, or cut off with us); None (unknown: its last command stands
+        in and the filter's covariance grows) where it did not answer."""
         heard = sum(1 for j in self.lead if gap_from <= j < k - 1)
         fetched = self._fetch_gap(gap_from, k)
         if restarted and self.newest_lead_step < k - 1:
@@ -291,14 +308,18 @@ class FollowerNode(RobotNode):
             held = self.newest_lead_cmd if fetched else self._saved_lead_cmd
             self.newest_lead_step, self.newest_lead_cmd = k - 1, held
             self.no_wait_until = k + 2
-        lead, la, lid = dict(self.lead), dict(self.lead_applied), self.leader_id
+        lead, la, lo, lid = dict(self.lead), dict(self.lead_applied), dict(self.lead_odo), self.leader_id
+        answered = self.history_answered
         self.log.warning("no input for %d steps (%d -> %d): predicting across the gap with the leader's commands "
-                         "(%d heard, %d from its history, %d missing)", k - gap_from, gap_from, k, heard, fetched,
-                         max(0, k - 1 - gap_from - heard - fetched))
+                         "(%d heard, %d from its history, %d %s)", k - gap_from, gap_from, k, heard, fetched,
+                         max(0, k - 1 - gap_from - heard - fetched),
+                         "not sent" if answered else "unknown: the estimate's covariance grows for them")
         if restarted and not fetched:
-            return None  # the old guess: the leader drove on at its last command
+            # the leader drove on at some command we do not know: its last one stands in, and the
+            # filter's covariance grows for it (FollowerCore.step, ukf.unknown_input_sd)
+            return lambda j: None
 
-        def u1(j: int) -> tuple[float, float]:
+        def u1(j: int) -> tuple[float, float] | None:
             # what the world did with the leader from j to j + 1 (our observation of j + 1 says
             # when it was not its command of j: stopped, or an older one held)
             a = la.get(j + 1)
@@ -308,7 +329,19 @@ class FollowerNode(RobotNode):
                 c = lead.get(a[2])
                 if c is not None:
                     return c
-            return lead.get(j, (0.0, 0.0))
+            b = lo.get(j + 1)  # else the leader's own odometry, in its command of j + 1
+            if b is not None:
+                if b[0] == APPLIED_NOTHING:
+                    return (0.0, 0.0)
+                c = lead.get(b[1])
+                if c is not None:
+                    return c
+            c = lead.get(j)
+            if c is not None:
+                return c
+            # not heard: its history says it sent nothing (stopped by the world), or it did not
+            # answer and the command is unknown
+            return (0.0, 0.0) if answered else None
 
         return u1
 
@@ -404,6 +437,14 @@ class FollowerNode(RobotNode):
         # the leader's command of k - 1 (held: the newest; lost: stopped, as the world stops it)
         u1 = (0.0, 0.0) if k == 0 or self.orphan else self.lead.get(k - 1, self.newest_lead_cmd)
         o = self.obs.get(k)
+        la = self.lead_applied.get(k)
+        if la is not None and la[0] == self.leader_id and not self.orphan and k > 0:
+            # this step's observation says the world did not apply the leader's command of k - 1
+            # (it had stopped the leader, or held an older command): predict with what it did
+            if la[1] == APPLIED_NOTHING:
+                u1 = (0.0, 0.0)
+            elif la[1] == APPLIED_COMMAND and la[2] in self.lead:
+                u1 = self.lead[la[2]]
         recovering = self.core.recovering
         own = self._own_applied(k, previous, gap_from)
         hold = self.orphan or self.operator_hold  # the operator's hold: (0, 0), the leader's u1 as heard
@@ -421,12 +462,13 @@ class FollowerNode(RobotNode):
         for old in [j for j in self.lead if j < k - 1]:
             del self.lead[old]
         if recovering and not self.core.recovering:
-            self.log.info("recovered: range estimate within %.2f m of the set point at step %d", self.sc.failsafe.recover_within_m, k)
+            self.log.info("recovered: range estimate within %.2f m of the set point for %.2f s at step %d",
+                          self.sc.failsafe.recover_within_m, self.sc.failsafe.recover_dwell_s, k)
         v, w = out.command
-        self.send_cmd(k, float(v), float(w))
+        self.send_cmd(k, float(v), float(w), (o.applied, o.applied_step) if o is not None else (0, 0))
         if self.state_file is not None and k % self.SAVE_EVERY == 0:
             self._save_state(k, out)
-        if self.pub_est.wanted():  # else not even the message is built
+        if k % self.est_every == 0 and self.pub_est.wanted():  # else not even the message is built
             x = out.s.tolist()
             self.pub_est.put(RelativeStateEstimate(k, self.leader_id, x[0], x[1], x[2], upper6(out.P)))
 
