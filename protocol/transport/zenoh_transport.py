@@ -41,6 +41,9 @@ LOOPBACK_LISTEN = "tcp/127.0.0.1:0"
 ROUTER_WAIT_BEFORE_DROP_US = 50
 """A router's ``congestion_control/drop/wait_before_drop`` (us): :func:`make_config` in router mode."""
 ROUTER_LEASE_MS = 2000
+"""A router's ``transport/link/tx/lease`` (ms): :func:`make_config` in router mode."""
+DATA_QUEUE_BATCHES = 16
+"""``transport/link/tx/queue/size/data`` of every session (Zenoh's maximum; its default is 2)."""
 """A router's ``congestion_control/drop/wait_before_drop`` (us): :func:`make_config` in router mode."""
 
 ZENOH_RUNTIME_DEFAULT = "(rx: (handover: net), acc: (handover: net), net: (worker_threads: 1))"
@@ -157,7 +160,11 @@ def make_config(
         "listen": {"endpoints": list(default_listen)},
         "connect": {"endpoints": []},
         "scouting": {"multicast": {"enabled": bool(multicast_scouting)}},
-        "transport": {"shared_memory": {"enabled": False}},
+        # 16 batches (Zenoh: 2) in the DATA priority's queue of each link, where every periodic
+        # stream goes: a consumer that lags for a moment (a recorder at nice 19) is absorbed
+        # before realtime's DROP drops for it (docs/hosts.md, "Streams across hosts")
+        "transport": {"shared_memory": {"enabled": False},
+                      "link": {"tx": {"queue": {"size": {"data": DATA_QUEUE_BATCHES}}}}},
     }
     if mode == "router":
         # a DROP sample waits this long for room in a full link queue before it is dropped
@@ -167,8 +174,9 @@ def make_config(
         # rather than holding a full queue and a backed-off TCP stream until the heal, when
         # draining them stalled the router for seconds; the connecting side links again once the
         # host is back, on a fresh connection
-        tree["transport"]["link"] = {"tx": {"lease": ROUTER_LEASE_MS, "queue": {"congestion_control": {"drop": {
-            "wait_before_drop": ROUTER_WAIT_BEFORE_DROP_US}}}}}
+        tree["transport"]["link"]["tx"]["lease"] = ROUTER_LEASE_MS
+        tree["transport"]["link"]["tx"]["queue"]["congestion_control"] = {"drop": {
+            "wait_before_drop": ROUTER_WAIT_BEFORE_DROP_US}}
     connects = bool(connect) or (_has(user, "connect", "endpoints") and bool(user["connect"]["endpoints"]))
     if connects and connect_timeout_ms is not None:
         tree["connect"]["timeout_ms"] = int(connect_timeout_ms)
