@@ -45,6 +45,8 @@ __all__ = ["InventoryError", "HostSpec", "Inventory", "Command", "HostPlan", "pa
            "read_hosts", "load", "host_plan", "format_shell", "format_systemd", "DEFAULT_PORT", "ROLES"]
 
 DEFAULT_PORT = 7447
+MULTIHOST_SETTLE_S = 1.0
+"""The world's --settle when the run spans several hosts (routes cross routers after tokens do)."""
 ROLES = ("world", "recorder", "launcher")
 MODES = ("client", "peer")
 _NAME_RE = re.compile(r"^[A-Za-z0-9](?:[A-Za-z0-9-]{0,61}[A-Za-z0-9])?$")
@@ -473,9 +475,15 @@ def host_plan(inv: Inventory, sc: Any, name: str, out: Path, key_args: list[str]
                 over += ["--seed", str(inv.seed)]
         else:
             over = []
+        # across hosts, a robot's subscriptions reach the other hosts' routers after its token
+        # does: the world waits a little between everyone alive and step 0 so that the first
+        # steps' sensing and commands are not lost on the way (a missed deadline at step 5 of a
+        # three-host run without it)
+        several = sum(1 for h in inv.hosts if h.runs) > 1
+        settle = ("--settle", f"{MULTIHOST_SETTLE_S:g}") if several else ()
         cmds.append(Command("world", "world",
                             ("--scenario", scenario_arg, *over, "--wait-for", str(keys.RECORDER_ID),
-                             "--summary", str(out / "world_summary.json"), *wait,
+                             "--summary", str(out / "world_summary.json"), *wait, *settle,
                              *bus_args(inv, host, "world", key_args)),
                             keys.WORLD_ID))
     for rid in host.robots():
