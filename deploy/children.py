@@ -4,6 +4,7 @@ and the checks made before a run starts (output paths, the router's port)."""
 from __future__ import annotations
 
 import os
+import signal
 import socket
 import subprocess
 import time
@@ -15,24 +16,43 @@ __all__ = ["Child", "check_output_dir", "wait_port"]
 
 def _nice(incr: int) -> None:
     """os.nice in the child before it runs; a raise the launcher could not do (no privilege) is
-    skipped, the launcher decided that beforehand (can_raise_priority) and said so."""
+    skipped, the launcher decided that beforehand (deploy.priorities) and said so."""
     try:
         os.nice(incr)
     except OSError:
         pass
 
 
-def can_raise_priority(n: int) -> bool:
-    """Whether a child may run ``n`` (< 0) nice levels higher than this process: root, or
-    RLIMIT_NICE allows it."""
-    if n >= 0:
-        return True
-    if os.geteuid() == 0:
-        return True
-    import resource
+RUNNING: list = [None]
+"""The launcher (or host runner) this process runs, whose kill_all a second Ctrl-C calls."""
 
-    soft, _ = resource.getrlimit(resource.RLIMIT_NICE)  # the ceiling is 20 - soft
-    return soft == resource.RLIM_INFINITY or 20 - soft <= os.getpriority(os.PRIO_PROCESS, 0) + n
+
+def install_interrupts() -> None:
+    """Ctrl-C and SIGTERM raise KeyboardInterrupt the first time (the launcher's clean stop);
+    from then on another one kills every child at once (:func:`arm_second_interrupt`)."""
+    signal.signal(signal.SIGTERM, _interrupt)
+    signal.signal(signal.SIGINT, _interrupt)
+
+
+def _interrupt(signum, frame) -> None:
+    """The first Ctrl-C (or SIGTERM): from now on another one kills at once, wherever it lands
+    (the clean stop, or the unwinding before it)."""
+    arm_second_interrupt()
+    raise KeyboardInterrupt
+
+
+def arm_second_interrupt() -> None:
+    signal.signal(signal.SIGINT, _second_interrupt)
+    signal.signal(signal.SIGTERM, _second_interrupt)
+
+
+def _second_interrupt(signum, frame) -> None:
+    """Ctrl-C while the first one's clean stop runs: kill every child, one line, exit 130."""
+    launcher = RUNNING[0]
+    if launcher is not None:
+        launcher.kill_all()
+    os.write(2, b"interrupted again: killed every process (the log may be cut: python -m deploy.record --recover)\n")
+    os._exit(130)
 
 
 @dataclass

@@ -46,7 +46,6 @@ import argparse
 import json
 import logging
 import math
-import os
 import shutil
 import signal
 import sys
@@ -56,7 +55,8 @@ from pathlib import Path
 from deploy import mcap_io
 from deploy.faultplan import FaultRunner, child_name, robot_child_name
 from deploy.launch_args import KeyPolicy, build_parser as _build_parser, key_policy
-from deploy.children import Child, can_raise_priority, check_output_dir, wait_port
+from deploy.children import RUNNING, Child, arm_second_interrupt, check_output_dir, install_interrupts, wait_port
+from deploy.priorities import recorder_nice, world_nice
 from protocol import keys
 from protocol.bus import Bus
 from protocol.transport.zenoh_transport import free_tcp_endpoint, make_config
@@ -66,9 +66,6 @@ from protocol.scenario import Scenario, ScenarioError, load, load_fault_plan, to
 from protocol.signing import generate_key, load_key, save_key
 
 log = logging.getLogger("launch")
-
-WORLD_NICE_REALTIME = -10
-"""The world's default nice increment with the realtime clock (see Launcher._world_nice)."""
 
 __all__ = ["main", "Launcher"]
 
@@ -125,24 +122,10 @@ class Launcher:
         return a + self._bus_args(self.args.zenoh_mode)
 
     def _world_nice(self) -> int:
-        """The world's nice increment: --world-nice, else -10 with the realtime clock (it is the
-        physics and the clock: a tick it misses because 20 robots woke first is a late tick for
-        every robot) when this user may raise priority, else 0."""
-        n = self.args.world_nice
-        if n is None:
-            n = WORLD_NICE_REALTIME if self.sc.clock.mode == "realtime" else 0
-            if n < 0 and not can_raise_priority(n):
-                log.info("the world runs at this process's priority (raising it needs root or RLIMIT_NICE)")
-                n = 0
-        elif n < 0 and not can_raise_priority(n):
-            log.warning("--world-nice %d: not permitted for this user (root or RLIMIT_NICE); the world runs at 0", n)
-            n = 0
-        return n
+        return world_nice(self.args.world_nice, self.sc.clock.mode)
 
     def _recorder_nice(self) -> int:
-        if self.args.recorder_nice is not None:
-            return max(0, self.args.recorder_nice)
-        return 10 if self.sc.clock.mode == "realtime" else 19
+        return recorder_nice(self.args.recorder_nice, self.sc.clock.mode)
 
     def plan(self) -> None:
         mode = self.args.zenoh_mode
@@ -533,36 +516,15 @@ class Launcher:
         return 0
 
 
-def _interrupt(signum, frame) -> None:
-    """The first Ctrl-C (or SIGTERM): from now on another one kills at once, wherever it lands
-    (the clean stop below, or the unwinding before it)."""
-    signal.signal(signal.SIGINT, _second_interrupt)
-    signal.signal(signal.SIGTERM, _second_interrupt)
-    raise KeyboardInterrupt
-
-
-def _second_interrupt(signum, frame) -> None:
-    """Ctrl-C while the first one's clean stop runs: kill every child, one line, exit 130."""
-    launcher = _CURRENT[0]
-    if launcher is not None:
-        launcher.kill_all()
-    os.write(2, b"interrupted again: killed every process (the log may be cut: python -m deploy.record --recover)\n")
-    os._exit(130)
-
-
-_CURRENT: list[Launcher | None] = [None]
-
-
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    signal.signal(signal.SIGTERM, _interrupt)
-    signal.signal(signal.SIGINT, _interrupt)
+    install_interrupts()
     logging.basicConfig(level=getattr(logging, args.log_level), stream=sys.stderr,
                         format="%(asctime)s launch %(levelname)s %(message)s", datefmt="%H:%M:%S")
     if args.inventory or args.host or args.print_commands:
         from deploy.launch_hosts import main_inventory  # several hosts from one inventory: docs/hosts.md
 
-        return main_inventory(args, _CURRENT)
+        return main_inventory(args, RUNNING)
     args.scenario = args.scenario or "paper_2lm"
     args.zenoh_mode = args.zenoh_mode or "peer"
     try:
@@ -603,12 +565,11 @@ def main(argv: list[str] | None = None) -> int:
     elif args.gcs_origin is not None:
         return _die("--gcs-origin needs --gcs ENDPOINT")
     launcher = Launcher(args, sc, out, policy)
-    _CURRENT[0] = launcher
+    RUNNING[0] = launcher
     try:
         rc = launcher.run()
     except KeyboardInterrupt:
-        signal.signal(signal.SIGINT, _second_interrupt)  # also if the first came in another way
-        signal.signal(signal.SIGTERM, _second_interrupt)
+        arm_second_interrupt()  # also if the first came in another way
         log.warning("interrupted: stopping every process (Ctrl-C again to kill them at once)")
         launcher.finish_recorder()
         launcher.stop_all()

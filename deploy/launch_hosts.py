@@ -78,13 +78,14 @@ def _policy(args: argparse.Namespace, inv: Inventory, sc: Scenario) -> KeyPolicy
     return key_policy(args, sc)
 
 
-def _children(plan: HostPlan, out: Path, log_level: str, recorder_nice: int) -> list[Child]:
+def _children(plan: HostPlan, out: Path, log_level: str, nice: dict[str, int]) -> list[Child]:
+    """The host's processes; ``nice``: nice increments by process name (recorder, world)."""
     logs = out / "logs"
     kids = []
     for c in plan.commands:
         argv = c.argv(sys.executable) + ["--exit-with-parent", "--log-level", log_level]
         kids.append(Child(c.name, argv, logs / f"{c.name}.log", sysid=c.sysid,
-                          nice=recorder_nice if c.name == "recorder" else 0,
+                          nice=nice.get(c.name, 0),
                           essential=c.name not in ("router", "recorder")))
     return kids
 
@@ -113,7 +114,8 @@ def _make_world_launcher(args: argparse.Namespace, inv: Inventory, sc: Scenario,
             self.host_plan = plan_of(_key_args(self.keys, self.out), str(self.out / "scenario.toml"))
             if self.host_plan.router_endpoint:
                 self.endpoint = self.host_plan.router_endpoint
-            self.children = _children(self.host_plan, self.out, self.args.log_level, self._recorder_nice())
+            self.children = _children(self.host_plan, self.out, self.args.log_level,
+                                      {"recorder": self._recorder_nice(), "world": self._world_nice()})
 
         def start_children(self) -> bool:
             hp = self.host_plan
@@ -148,7 +150,7 @@ class HostRunner:
 
     def __init__(self, args: argparse.Namespace, inv: Inventory, sc: Scenario, out: Path, plan: HostPlan) -> None:
         self.args, self.inv, self.sc, self.out, self.plan = args, inv, sc, out, plan
-        self.children = _children(plan, out, args.log_level, 0)
+        self.children = _children(plan, out, args.log_level, {})
 
     def _report(self, c: Child, what: str) -> None:
         log.error("%s %s; last lines of %s:\n%s", c.name, what, c.log_path, c.tail())

@@ -7,8 +7,8 @@ from dataclasses import replace
 
 import pytest
 
-from deploy.children import can_raise_priority
-from deploy.launch import WORLD_NICE_REALTIME, Launcher
+from deploy.launch import Launcher
+from deploy.priorities import WORLD_NICE_REALTIME, can_raise_priority
 from deploy.launch_args import build_parser
 from protocol.scenario import load
 
