@@ -489,7 +489,7 @@ def host_plan(inv: Inventory, sc: Any, name: str, out: Path, key_args: list[str]
     for rid in host.robots():
         r = sc.robot(rid)
         role = "leader" if r.role == "leader" else "follower"
-        state = ("--state-file", str(out / "state" / f"{role}{rid}.json")) if role == "follower" else ()
+        state = ("--state-file", str(out / "state" / f"{role}{rid}.state")) if role == "follower" else ()
         cmds.append(Command(f"{role}{rid}", f"agents.{role}",
                             ("--id", str(rid), "--swarm", swarm, *state, "--fetch-timeout", f"{inv.start_timeout_s:g}",
                              *bus_args(inv, host, f"robot-{rid}", key_args)),

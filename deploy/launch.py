@@ -150,7 +150,7 @@ class Launcher:
         for r in self.sc.robots:
             mod = "agents.leader" if r.role == "leader" else "agents.follower"
             name = robot_child_name(self.sc, r.id)
-            state = ["--state-file", str(self.out / "state" / f"{name}.json")] if r.role == "follower" else []
+            state = ["--state-file", str(self.out / "state" / f"{name}.state")] if r.role == "follower" else []
             self.children.append(Child(name, [self.py, "-m", mod, "--id", str(r.id), "--swarm", self.sc.bus.swarm]
                                        + state + self._bus_args(mode), L / f"{name}.log", sysid=r.id))
 

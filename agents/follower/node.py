@@ -12,16 +12,16 @@ command up to the deadline; in realtime it uses the newest one it has.
 
 from __future__ import annotations
 
-import json
 import logging
 import math
-import os
 import time
 from pathlib import Path
 
 import numpy as np
 
+from agents import statefile
 from agents.follower.core import FollowerCore
+from agents.statefile import StateWriter
 from agents.shell import RobotNode, agent_main, upper6
 from protocol import keys
 from protocol.bus import Bus
@@ -86,6 +86,7 @@ class FollowerNode(RobotNode):
         # warm restart: the estimate is saved every SAVE_EVERY steps; a restarted process resumes it
         self.state_file = Path(state_file) if state_file else None
         self.saved = self._load_state()
+        self._state_writer: StateWriter | None = None
         self._saved_lead_cmd = (0.0, 0.0)
         self._operator_held = False
         self._orphan_snap = None  # (step, s, P) before the leader-loss hold (see step)
@@ -221,10 +222,12 @@ class FollowerNode(RobotNode):
 
     def _load_state(self) -> dict | None:
         """The saved estimate of this robot in this run, if any (a restarted process)."""
-        if self.state_file is None or not self.state_file.exists():
+        if self.state_file is None:
             return None
         try:
-            st = json.loads(self.state_file.read_text())
+            st = statefile.load(self.state_file)
+            if st is None:
+                return None
             if {k: st.get(k) for k in self._state_id()} != self._state_id():
                 self.log.warning("state file %s is another run's or robot's: cold start", self.state_file)
                 return None
@@ -237,11 +240,11 @@ class FollowerNode(RobotNode):
     def _save_state(self, k: int, out) -> None:
         st = dict(self._state_id(), step=k, leader_id=self.leader_id, s=out.s.tolist(), P=out.P.tolist(),
                   lead_cmd=list(self.newest_lead_cmd))
-        tmp = self.state_file.with_suffix(".tmp")
         try:
-            tmp.write_text(json.dumps(st))
-            os.replace(tmp, self.state_file)  # atomic: a kill mid-write leaves the previous one
-        except OSError as e:
+            if self._state_writer is None:
+                self._state_writer = StateWriter(self.state_file)
+            self._state_writer.save(st)  # in place, torn-write safe (agents/statefile.py): 2 us, not 2 ms
+        except (OSError, ValueError) as e:
             self.log.warning("cannot save state to %s: %s", self.state_file, e)
             self.state_file = None
 
