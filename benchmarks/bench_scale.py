@@ -11,6 +11,9 @@ the launcher (router, recorder, world, N robots as Zenoh peers; --no-report):
   recorder's CPU per step, and max RSS per process (median robot, world, recorder);
 - with ``--estimate-every 1,10``: each N once with every estimate and once with every 10th
   (bus.estimate_every_steps), interleaved: what the estimates cost;
+- with ``--variant NAME="LAUNCHER ARGS"`` (repeatable): each N is run once per variant, the
+  variants interleaved, the launcher given those extra arguments (e.g. ``--variant base=""
+  --variant client="--zenoh-mode client"``): an A/B of a launcher option on one machine phase;
 - lockstep: the world's stepping speed (x real time) against the in-process run of the same
   scenario (deploy.sim.run_in_process, the same cores in one loop, no bus) timed in the same
   benchmark run, right before it: the ratio launcher / in-process.
@@ -23,6 +26,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import shlex
 import statistics
 import subprocess
 import sys
@@ -95,10 +99,10 @@ def make_scenario(n: int, duration: float, out: Path, est_every: int = 1) -> Pat
     return path
 
 
-def launch(scenario: Path, clock: str, out: Path) -> tuple[dict, Sampler, float]:
+def launch(scenario: Path, clock: str, out: Path, extra: list[str] = ()) -> tuple[dict, Sampler, float]:
     """One launcher run; returns the world's summary, the sampler and when the world finished."""
     cmd = [PY, "-m", "deploy.launch", "--scenario", str(scenario), "--clock", clock, "--out", str(out),
-           "--no-report", "--quiet", "--log-level", "WARNING"]
+           "--no-report", "--quiet", "--log-level", "WARNING", *extra]
     proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     s = Sampler(proc.pid)
     s.start()
@@ -124,9 +128,10 @@ def in_process_speed(scenario: Path) -> float:
     return float(r.stdout.strip().splitlines()[-1])
 
 
-def row(n: int, duration: float, tmp: Path, rep: int, est_every: int = 1, lockstep: bool = True) -> dict:
+def row(n: int, duration: float, tmp: Path, rep: int, est_every: int = 1, lockstep: bool = True,
+        variant: tuple[str, list[str]] = ("", [])) -> dict:
     sc = make_scenario(n, duration, tmp, est_every)
-    summ, s, done = launch(sc, "realtime", tmp / f"rt_{n}_{est_every}_{rep}")
+    summ, s, done = launch(sc, "realtime", tmp / f"rt_{n}_{est_every}_{rep}_{variant[0]}", variant[1])
     steps = summ["steps"]
     # the world's stepping, less its last 0.3 s (the robots exit as soon as it stops); per step of it
     span = max(summ["wall_s"] - 0.3, 0.1)
@@ -140,11 +145,11 @@ def row(n: int, duration: float, tmp: Path, rep: int, est_every: int = 1, lockst
         rss[role] = statistics.median(v) / 2**20 if v else float("nan")
     if lockstep:
         ip = in_process_speed(sc)
-        ls, _, _ = launch(sc, "lockstep", tmp / f"ls_{n}_{est_every}_{rep}")
+        ls, _, _ = launch(sc, "lockstep", tmp / f"ls_{n}_{est_every}_{rep}_{variant[0]}", variant[1])
     else:
         ip, ls = float("nan"), {"speed_x_realtime": float("nan")}
     lat = summ["latency_tick_to_cmd_us"]
-    return dict(n=n, k=est_every, rep=rep, steps=steps, late=summ["late_tick_fraction"], stale=summ["stale_commands"],
+    return dict(variant=variant[0], n=n, k=est_every, rep=rep, steps=steps, late=summ["late_tick_fraction"], stale=summ["stale_commands"],
                 cmds=n * steps, p50_ms=lat["p50"] / 1e3, p99_ms=lat["p99"] / 1e3,
                 cpu_robot_us=statistics.median(robots) / (span / summ["dt_s"]) * 1e6 if robots else float("nan"),
                 cpu_world_us=world[0] / (span / summ["dt_s"]) * 1e6 if world else float("nan"),
@@ -153,12 +158,12 @@ def row(n: int, duration: float, tmp: Path, rep: int, est_every: int = 1, lockst
                 lockstep_x=ls["speed_x_realtime"], inproc_x=ip, ratio=ls["speed_x_realtime"] / ip)
 
 
-HEADER = ("| N | est. every | late ticks | stale cmds | p50 ms | p99 ms | CPU/robot/step us | world us/step | recorder us/step "
+HEADER = ("| variant | N | est. every | late ticks | stale cmds | p50 ms | p99 ms | CPU/robot/step us | world us/step | recorder us/step "
           "| RSS robot / world / recorder MB | lockstep x | in-process x | ratio |")
 
 
 def fmt(r: dict) -> str:
-    return (f"| {r['n']} | {r['k']} | {100 * r['late']:.2f} % | {r['stale']} / {r['cmds']} | {r['p50_ms']:.2f} | {r['p99_ms']:.2f} "
+    return (f"| {r['variant']} | {r['n']} | {r['k']} | {100 * r['late']:.2f} % | {r['stale']} / {r['cmds']} | {r['p50_ms']:.2f} | {r['p99_ms']:.2f} "
             f"| {r['cpu_robot_us']:.0f} | {r['cpu_world_us']:.0f} | {r['cpu_rec_us']:.0f} "
             f"| {r['rss_robot_mb']:.0f} / {r['rss_world_mb']:.0f} / {r['rss_rec_mb']:.0f} "
             f"| {r['lockstep_x']:.2f} | {r['inproc_x']:.2f} | {r['ratio']:.2f} |")
@@ -172,21 +177,31 @@ def main() -> None:
     ap.add_argument("--estimate-every", default="1", metavar="K[,K]",
                     help="bus.estimate_every_steps of the runs; several (e.g. 1,10): each N is run with each, "
                          "interleaved (default 1)")
+    ap.add_argument("--variant", action="append", default=[], metavar='NAME="ARGS"',
+                    help="extra launcher arguments of a variant (repeatable); each N runs every variant, "
+                         "interleaved (default: one variant, no extra arguments)")
     ap.add_argument("--no-lockstep", action="store_true", help="realtime only (no lockstep, no in-process run)")
     ap.add_argument("--json", metavar="FILE", help="also write the rows as JSON")
     a = ap.parse_args()
     ns = [int(x) for x in a.n.split(",")]
+    variants = []
+    for v in a.variant or ["-="]:
+        name, sep, args = v.partition("=")
+        if not sep or not name:
+            ap.error(f"--variant {v!r}: expected NAME=\"LAUNCHER ARGS\"")
+        variants.append((name, shlex.split(args)))
     rows = []
     print(f"# {time.strftime('%Y-%m-%d %H:%M')}, load average {psutil.getloadavg()[0]:.1f}, {psutil.cpu_count()} cores")
     print(HEADER)
-    print("|" + "---|" * 13)
+    print("|" + "---|" * 14)
     with tempfile.TemporaryDirectory(prefix="bench_scale_") as d:
         for rep in range(a.reps):
             for n in ns:
                 for k in [int(x) for x in a.estimate_every.split(",")]:
-                    r = row(n, a.duration, Path(d), rep, k, not a.no_lockstep)
-                    rows.append(r)
-                    print(fmt(r), flush=True)
+                    for v in variants:
+                        r = row(n, a.duration, Path(d), rep, k, not a.no_lockstep, v)
+                        rows.append(r)
+                        print(fmt(r), flush=True)
     if a.json:
         Path(a.json).write_text(json.dumps(rows, indent=1))
 
