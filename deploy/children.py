@@ -14,6 +14,15 @@ from pathlib import Path
 __all__ = ["Child", "check_output_dir", "wait_port"]
 
 
+def _fifo(prio: int) -> None:
+    """SCHED_FIFO at ``prio`` in the child before it runs (its threads, Zenoh's among them, inherit
+    it); the launcher checked the privilege beforehand (deploy.priorities.fifo_priorities)."""
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(prio))
+    except (OSError, AttributeError):
+        pass
+
+
 def _nice(incr: int) -> None:
     """os.nice in the child before it runs; a raise the launcher could not do (no privilege) is
     skipped, the launcher decided that beforehand (deploy.priorities) and said so."""
@@ -63,6 +72,7 @@ class Child:
     proc: subprocess.Popen | None = None
     essential: bool = True
     nice: int = 0
+    fifo: int = 0  # SCHED_FIFO priority (0: the normal class), --sched-fifo
     returncode: int | None = None
     # The fault plan ended (or will end) this process: its exit is not a failure of the run.
     planned_exit: bool = False
@@ -80,9 +90,15 @@ class Child:
             self._fh.write(f"---- started again by the fault plan: {' '.join(argv or self.argv)}\n".encode())
             self._fh.flush()
         self.returncode = None
-        incr = self.nice
+        incr, fifo = self.nice, self.fifo
+
+        def pre() -> None:
+            if incr:
+                _nice(incr)
+            if fifo:
+                _fifo(fifo)
         self.proc = subprocess.Popen(argv or self.argv, stdout=self._fh, stderr=subprocess.STDOUT, cwd=cwd,
-                                     stdin=subprocess.DEVNULL, preexec_fn=(lambda: _nice(incr)) if incr else None)
+                                     stdin=subprocess.DEVNULL, preexec_fn=pre if (incr or fifo) else None)
 
     def poll(self) -> int | None:
         if self.proc is None:

@@ -56,7 +56,7 @@ from deploy import mcap_io
 from deploy.faultplan import FaultRunner, child_name, robot_child_name
 from deploy.launch_args import KeyPolicy, build_parser as _build_parser, key_policy
 from deploy.children import RUNNING, Child, arm_second_interrupt, check_output_dir, install_interrupts, wait_port
-from deploy.priorities import recorder_nice, world_nice
+from deploy.priorities import fifo_priorities, recorder_nice, world_nice
 from protocol import keys
 from protocol.bus import Bus
 from protocol.transport.zenoh_transport import free_tcp_endpoint, make_config
@@ -129,6 +129,7 @@ class Launcher:
 
     def plan(self) -> None:
         mode = self.args.zenoh_mode
+        fifo = fifo_priorities(getattr(self.args, "sched_fifo", False))
         L = self.logs
         self.children.append(Child("router", [self.py, "-m", "deploy.router", "--listen", self.endpoint,
                                               "--exit-with-parent", "--log-level", self.args.log_level],
@@ -141,7 +142,7 @@ class Launcher:
                                                 "--swarm", self.sc.bus.swarm, "--scenario", str(self.out / "scenario.toml")]
                                        + self._bus_args(mode), L / "live.log", essential=False))
         self.children.append(Child("world", self._world_argv(), L / "world.log", sysid=keys.WORLD_ID,
-                                   nice=self._world_nice()))
+                                   nice=self._world_nice(), fifo=fifo.get("world", 0)))
         if getattr(self.args, "gcs", None):
             origin = ["--origin", self.args.gcs_origin] if self.args.gcs_origin else []
             argv = [self.py, "-m", "deploy.gcs", self.args.gcs, "--swarm", self.sc.bus.swarm] + origin
@@ -152,7 +153,8 @@ class Launcher:
             name = robot_child_name(self.sc, r.id)
             state = ["--state-file", str(self.out / "state" / f"{name}.state")] if r.role == "follower" else []
             self.children.append(Child(name, [self.py, "-m", mod, "--id", str(r.id), "--swarm", self.sc.bus.swarm]
-                                       + state + self._bus_args(mode), L / f"{name}.log", sysid=r.id))
+                                       + state + self._bus_args(mode), L / f"{name}.log", sysid=r.id,
+                                       fifo=fifo.get("robot", 0)))
 
     def child(self, name: str) -> Child:
         return next(c for c in self.children if c.name == name)

@@ -45,6 +45,14 @@ def build_parser(doc: str) -> argparse.ArgumentParser:
                         "Default: -10 with the realtime clock when permitted (root or RLIMIT_NICE), so that "
                         "the world ticks on time when every core is busy: with 16 robots on this 2-core "
                         "machine, late ticks 9-25 %% -> 3-10 %% (docs/scale.md); 0 in lockstep")
+    p.add_argument("--sched-fifo", action="store_true",
+                   help="run the world and the robots in the real-time class (SCHED_FIFO; the world at 20, "
+                        "above the robots at 10; the router, recorder and GCS bridge stay normal), as a "
+                        "robot's control loop would run: the world's tick is never late behind robots that "
+                        "woke at once, and a robot's step is not preempted by the normal class. Needs root "
+                        "or RLIMIT_RTPRIO >= 20; Linux keeps 5 %% of the CPU for the normal class. 16 and 32 "
+                        "robots in realtime on this 2-core machine: late ticks 17-26 %% -> 3-8 %% and "
+                        "89-92 %% -> 6-7 %% (docs/scale.md). Off by default")
     p.add_argument("--faults", metavar="FILE",
                    help="a fault plan: a TOML file of [[faults]] (and optionally seed, which then replaces the "
                         "scenario's), appended to the scenario's own; docs/faults.md")

@@ -25,6 +25,7 @@ import time
 from pathlib import Path
 
 from deploy import inventory as inv_mod
+from deploy.priorities import fifo_priorities
 from deploy.children import Child, check_output_dir, wait_port
 from deploy.inventory import HostPlan, Inventory, InventoryError
 from deploy.launch_args import KeyPolicy, key_policy
@@ -78,14 +79,18 @@ def _policy(args: argparse.Namespace, inv: Inventory, sc: Scenario) -> KeyPolicy
     return key_policy(args, sc)
 
 
-def _children(plan: HostPlan, out: Path, log_level: str, nice: dict[str, int]) -> list[Child]:
-    """The host's processes; ``nice``: nice increments by process name (recorder, world)."""
+def _children(plan: HostPlan, out: Path, log_level: str, nice: dict[str, int],
+              fifo: dict[str, int] | None = None) -> list[Child]:
+    """The host's processes; ``nice``: nice increments by process name (recorder, world);
+    ``fifo``: SCHED_FIFO priorities by role ("world", "robot": deploy.priorities.fifo_priorities)."""
+    fifo = fifo or {}
     logs = out / "logs"
     kids = []
     for c in plan.commands:
         argv = c.argv(sys.executable) + ["--exit-with-parent", "--log-level", log_level]
         kids.append(Child(c.name, argv, logs / f"{c.name}.log", sysid=c.sysid,
                           nice=nice.get(c.name, 0),
+                          fifo=fifo.get("world" if c.name == "world" else "robot" if c.module.startswith("agents.") else "", 0),
                           essential=c.name not in ("router", "recorder")))
     return kids
 
@@ -115,7 +120,8 @@ def _make_world_launcher(args: argparse.Namespace, inv: Inventory, sc: Scenario,
             if self.host_plan.router_endpoint:
                 self.endpoint = self.host_plan.router_endpoint
             self.children = _children(self.host_plan, self.out, self.args.log_level,
-                                      {"recorder": self._recorder_nice(), "world": self._world_nice()})
+                                      {"recorder": self._recorder_nice(), "world": self._world_nice()},
+                                      fifo_priorities(getattr(self.args, "sched_fifo", False)))
 
         def start_children(self) -> bool:
             hp = self.host_plan
@@ -150,7 +156,7 @@ class HostRunner:
 
     def __init__(self, args: argparse.Namespace, inv: Inventory, sc: Scenario, out: Path, plan: HostPlan) -> None:
         self.args, self.inv, self.sc, self.out, self.plan = args, inv, sc, out, plan
-        self.children = _children(plan, out, args.log_level, {})
+        self.children = _children(plan, out, args.log_level, {}, fifo_priorities(getattr(args, "sched_fifo", False)))
 
     def _report(self, c: Child, what: str) -> None:
         log.error("%s %s; last lines of %s:\n%s", c.name, what, c.log_path, c.tail())

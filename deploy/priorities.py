@@ -11,7 +11,8 @@ from __future__ import annotations
 import logging
 import os
 
-__all__ = ["WORLD_NICE_REALTIME", "can_raise_priority", "world_nice", "recorder_nice"]
+__all__ = ["WORLD_NICE_REALTIME", "FIFO_WORLD", "FIFO_ROBOT", "can_raise_priority", "can_use_fifo", "fifo_priorities",
+           "world_nice", "recorder_nice"]
 
 log = logging.getLogger("launch")
 
@@ -30,6 +31,39 @@ def can_raise_priority(n: int) -> bool:
 
     soft, _ = resource.getrlimit(resource.RLIMIT_NICE)  # the ceiling is 20 - soft
     return soft == resource.RLIM_INFINITY or 20 - soft <= os.getpriority(os.PRIO_PROCESS, 0) + n
+
+
+FIFO_WORLD = 20
+"""The world's SCHED_FIFO priority with --sched-fifo: above every robot, so its tick is never late
+behind a crowd of robots that woke at once."""
+FIFO_ROBOT = 10
+"""Every robot's SCHED_FIFO priority with --sched-fifo. The router, the recorder and the GCS bridge
+stay in the normal (CFS) class: Linux keeps 5 % of each second for it (kernel.sched_rt_runtime_us)
+and gives it whatever the real-time processes leave."""
+
+
+def can_use_fifo(prio: int = FIFO_WORLD) -> bool:
+    """Whether a child may switch itself to SCHED_FIFO at ``prio``: root, or RLIMIT_RTPRIO allows it."""
+    if not hasattr(os, "sched_setscheduler"):
+        return False
+    if os.geteuid() == 0:
+        return True
+    import resource
+
+    soft, _ = resource.getrlimit(resource.RLIMIT_RTPRIO)
+    return soft == resource.RLIM_INFINITY or soft >= prio
+
+
+def fifo_priorities(requested: bool) -> dict[str, int]:
+    """``--sched-fifo``: the SCHED_FIFO priority by role ("world", "robot"); empty when not
+    requested, or (said once) when this user may not (root or RLIMIT_RTPRIO >= FIFO_WORLD)."""
+    if not requested:
+        return {}
+    if not can_use_fifo(FIFO_WORLD):
+        log.warning("--sched-fifo: not permitted for this user (root or RLIMIT_RTPRIO >= %d); normal scheduling",
+                    FIFO_WORLD)
+        return {}
+    return {"world": FIFO_WORLD, "robot": FIFO_ROBOT}
 
 
 def world_nice(requested: int | None, clock_mode: str) -> int:

@@ -8,7 +8,7 @@ from dataclasses import replace
 import pytest
 
 from deploy.launch import Launcher
-from deploy.priorities import WORLD_NICE_REALTIME, can_raise_priority
+from deploy.priorities import FIFO_ROBOT, FIFO_WORLD, WORLD_NICE_REALTIME, can_raise_priority, can_use_fifo
 from deploy.launch_args import build_parser
 from protocol.scenario import load
 
@@ -34,3 +34,37 @@ def test_the_realtime_world_runs_at_a_higher_priority_when_permitted(tmp_path) -
 def test_root_may_raise_the_worlds_priority(tmp_path) -> None:
     assert can_raise_priority(-10)
     assert _world_nice(tmp_path, "lockstep", "--world-nice", "-5") == -5
+
+
+def _fifo(tmp_path, *extra: str) -> dict[str, int]:
+    sc = load("paper_2lm")
+    args = build_parser("launch").parse_args(["--out", str(tmp_path), *extra])
+    launcher = Launcher(args, sc, tmp_path)
+    launcher.plan()
+    return {c.name: c.fifo for c in launcher.children}
+
+
+def test_sched_fifo_puts_the_world_above_the_robots_and_leaves_the_rest_normal(tmp_path) -> None:
+    assert set(_fifo(tmp_path / "a").values()) == {0}  # off by default
+    got = _fifo(tmp_path / "b", "--sched-fifo")
+    if not can_use_fifo(FIFO_WORLD):
+        assert set(got.values()) == {0}  # said and dropped
+        return
+    assert got["world"] == FIFO_WORLD > FIFO_ROBOT
+    assert got["leader1"] == got["follower2"] == got["follower4"] == FIFO_ROBOT
+    assert got["router"] == got["recorder"] == 0
+
+
+@pytest.mark.skipif(os.geteuid() != 0 or not hasattr(os, "sched_setscheduler"), reason="SCHED_FIFO needs root here")
+def test_a_child_started_with_fifo_runs_in_the_real_time_class(tmp_path) -> None:
+    import sys
+
+    from deploy.children import Child
+
+    c = Child("world", [sys.executable, "-c", "import os; print(os.sched_getscheduler(0) == os.SCHED_FIFO, "
+                                              "os.sched_getparam(0).sched_priority)"],
+              tmp_path / "w.log", fifo=FIFO_WORLD)
+    c.start(tmp_path)
+    c.proc.wait(30)
+    c.poll()
+    assert (tmp_path / "w.log").read_text().split() == ["True", str(FIFO_WORLD)]
