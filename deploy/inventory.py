@@ -528,8 +528,15 @@ def format_shell(inv: Inventory, plans: list[HostPlan], python: str = "python") 
     return "\n".join(lines) + "\n"
 
 
-def format_systemd(inv: Inventory, plans: list[HostPlan], python: str, workdir: Path) -> str:
-    """One systemd unit per process (``bf-<host>-<name>.service``), each after its host's router."""
+def _systemd_fifo(prio: int) -> str:
+    return f"CPUSchedulingPolicy=fifo\nCPUSchedulingPriority={prio}\n" if prio else ""
+
+
+def format_systemd(inv: Inventory, plans: list[HostPlan], python: str, workdir: Path,
+                   fifo: dict[str, int] | None = None) -> str:
+    """One systemd unit per process (``bf-<host>-<name>.service``), each after its host's router;
+    ``fifo``: SCHED_FIFO priorities by role ("world", "robot"; the launcher's --sched-fifo)."""
+    fifo = fifo or {}
     out = []
     for plan in plans:
         router = f"bf-{plan.host.name}-router.service"
@@ -543,5 +550,7 @@ def format_systemd(inv: Inventory, plans: list[HostPlan], python: str, workdir: 
                        f"[Service]\nWorkingDirectory={workdir}\nExecStart={shlex.join(c.argv(python))}\n"
                        f"Restart={restart}\nKillSignal=SIGINT\n"
                        + (f"Nice={c.nice}\n" if c.nice else "")
+                       + _systemd_fifo(fifo.get("world" if c.name == "world"
+                                                else "robot" if c.module.startswith("agents.") else "", 0))
                        + "\n[Install]\nWantedBy=multi-user.target\n")
     return "\n".join(out)

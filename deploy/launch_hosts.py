@@ -25,7 +25,7 @@ import time
 from pathlib import Path
 
 from deploy import inventory as inv_mod
-from deploy.priorities import fifo_priorities
+from deploy.priorities import FIFO_ROBOT, FIFO_WORLD, fifo_priorities
 from deploy.children import Child, check_output_dir, wait_port
 from deploy.inventory import HostPlan, Inventory, InventoryError
 from deploy.launch_args import KeyPolicy, key_policy
@@ -277,7 +277,9 @@ def main_inventory(args: argparse.Namespace, current: list) -> int:
         except InventoryError as e:
             return _die(str(e))
         if args.print_commands == "systemd":
-            print(inv_mod.format_systemd(inv, plans, sys.executable, Path.cwd()), end="")
+            # the units' scheduling is the target hosts' business: no privilege check here
+            fifo = {"world": FIFO_WORLD, "robot": FIFO_ROBOT} if getattr(args, "sched_fifo", False) else {}
+            print(inv_mod.format_systemd(inv, plans, sys.executable, Path.cwd(), fifo), end="")
         else:
             print(inv_mod.format_shell(inv, plans), end="")
         return 0

@@ -142,7 +142,11 @@ def test_print_commands_and_one_line_refusals_of_the_launcher(tmp_path) -> None:
     assert all(f"--key-file {tmp_path / 'swarm.key'}" in ln for ln in lines if "deploy.router" not in ln)
     r = _launch("--inventory", str(inv), "--print-commands", "systemd", "--host", "C")
     assert r.returncode == 0 and r.stdout.count("[Service]") == 3 and "bf-C-follower4.service" in r.stdout
-    assert "After=bf-C-router.service" in r.stdout
+    assert "After=bf-C-router.service" in r.stdout and "CPUSchedulingPolicy" not in r.stdout
+    r = _launch("--inventory", str(inv), "--print-commands", "systemd", "--host", "C", "--sched-fifo")
+    units = {u.split(".service")[0]: u for u in r.stdout.split("/etc/systemd/system/bf-C-")[1:]}
+    assert r.returncode == 0 and "CPUSchedulingPolicy=fifo\nCPUSchedulingPriority=10\n" in units["follower4"]
+    assert "CPUSchedulingPolicy" not in units["router"], units["router"]
     for argv, why in [(["--host", "D"], "--host D: not in"),
                       ([], "--inventory needs --host NAME (this host: one of A, B, C)"),
                       (["--host", "A", "--duration", "3"], "--duration with --inventory: set it in the inventory"),
