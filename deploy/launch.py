@@ -479,13 +479,18 @@ class Launcher:
             c.signal(signal.SIGCONT)
             c.signal(signal.SIGKILL)
 
+    judge_detected_outages = False
+    """The verdict judges the outages the world detected outside the fault plan as faults (a run
+    across several hosts, whose links can fail: deploy/launch_hosts.py sets it; docs/hosts.md)."""
+
     def report(self, wall_s: float) -> int:
         from deploy.report import make_report
 
         mcap = self.out / "bus.mcap"
         try:
             # the launcher's own list of fault events: complete even when the recorder was cut
-            metrics = make_report(mcap, self.out, self.faults.executed if self.faults is not None else None)
+            metrics = make_report(mcap, self.out, self.faults.executed if self.faults is not None else None,
+                                  judge_detected=self.judge_detected_outages)
         except Exception as e:
             log.exception("report from %s failed: %s", mcap, e)
             return 1

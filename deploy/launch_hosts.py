@@ -110,6 +110,10 @@ def _make_world_launcher(args: argparse.Namespace, inv: Inventory, sc: Scenario,
     from deploy.launch import Launcher
 
     class _WorldHost(Launcher):
+        # robots on other hosts: a link between hosts can fail, and the world detects it (its
+        # failsafe events); the verdict judges such an outage as a fault, not as lost robots
+        judge_detected_outages = any(h.robots() for h in inv.hosts if h.name != inv.world_host.name)
+
         def plan(self) -> None:
             self.host_plan = plan_of(_key_args(self.keys, self.out), str(self.out / "scenario.toml"))
             if self.host_plan.router_endpoint:

@@ -47,7 +47,7 @@ import numpy as np  # noqa: E402
 from deploy.logread import LogData, LogError, bus_health, fault_events, load_log, run_from_log, sent_ns  # noqa: E402
 from deploy.foxglove.draw import draw as draw_scene  # noqa: E402
 from deploy.sim import RunResult  # noqa: E402
-from deploy.verdict import Check, Series, Verdict, evaluate, faults_from_events  # noqa: E402
+from deploy.verdict import Check, Series, Verdict, detected_outages, evaluate, faults_from_events  # noqa: E402
 from protocol import keys  # noqa: E402
 from protocol.angles import wrap  # noqa: E402
 
@@ -283,18 +283,23 @@ def fig_faults(series: Series, sc: Any, events: list[dict[str, Any]], sp: dict[i
 
 
 def _verdict(run: RunResult | None, bus: dict[str, Any], run_error: str | None,
-             events: list[dict[str, Any]] = ()) -> Verdict:
+             events: list[dict[str, Any]] = (), failsafe_events: list[dict[str, Any]] | None = None) -> Verdict:
     """The run judged against its scenario's [expect], with what its fault plan did (planned
-    losses, outages, fault spans: docs/verdict.md); a log without a run cannot pass."""
+    losses, outages, fault spans: docs/verdict.md), and with ``failsafe_events`` (the world's,
+    None: not judged) the outages the world detected outside the plan; a log without a run
+    cannot pass."""
     if run is None:
         return Verdict([Check("run_in_log", False, None, None, run_error or "no run in the log")])
     fo = faults_from_events(events, run.scenario)
+    detected = None
+    if failsafe_events is not None:
+        detected = detected_outages(failsafe_events, run.scenario.clock.dt_s, [r.id for r in run.scenario.robots])
     return evaluate(Series.from_run(run, bus), run.scenario, fo.planned_losses, fo.fault_spans, fo.outages,
-                    log_cut=fo.log_cut)
+                    log_cut=fo.log_cut, detected=detected)
 
 
 def make_report(mcap_path: str | Path, out_dir: str | Path,
-                events: list[dict[str, Any]] | None = None) -> dict[str, Any]:
+                events: list[dict[str, Any]] | None = None, judge_detected: bool = False) -> dict[str, Any]:
     """Rebuild the run from ``mcap_path``, write the figures and ``metrics.json`` in ``out_dir``.
 
     Returns the metrics dict (JSON-ready): :func:`deploy.metrics.run_metrics` of the rebuilt run,
@@ -303,7 +308,10 @@ def make_report(mcap_path: str | Path, out_dir: str | Path,
     without truth or scenario (e.g. a bus capture of something else) still gets the ``bus``
     section; ``run_error`` then says why there is no run. ``events``: the fault events, if the
     caller knows them better than the log (the launcher, when its recorder was cut); default:
-    the log's FAULT_EVENTs (:func:`deploy.logread.fault_events`).
+    the log's FAULT_EVENTs (:func:`deploy.logread.fault_events`). ``judge_detected``: the
+    verdict also judges the outages the world detected outside the fault plan as faults (its
+    failsafe events in world_summary.json: a host cut off and back; deploy.verdict.evaluate's
+    ``detected``); the launcher of a run across several hosts sets it.
     """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -365,7 +373,8 @@ def make_report(mcap_path: str | Path, out_dir: str | Path,
         pass  # no scene in this log (recorded with --no-scene, or before it existed)
     except Exception as e:  # a figure must not cost the rest of the report
         log.warning("scene figure failed: %s", e)
-    metrics["verdict"] = _verdict(run, bus, metrics.get("run_error"), events).to_dict()
+    fs = _world_summary(logd, out).get("failsafe_events", []) if judge_detected else None
+    metrics["verdict"] = _verdict(run, bus, metrics.get("run_error"), events, fs).to_dict()
     md = logd.metadata
     metrics["log"] = {
         "path": str(mcap_path),
@@ -388,6 +397,10 @@ def main(argv: list[str] | None = None) -> int:
                                 epilog=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("mcap", help="the run's MCAP log (finished, or cut: then what was written is used)")
     p.add_argument("--out", required=True, metavar="DIR", help="directory for the PNGs and metrics.json")
+    p.add_argument("--detected-outages", action="store_true",
+                   help="judge the outages the world detected outside the fault plan (a host cut off and back: "
+                        "world_summary.json next to the log) as faults, as the launcher of a run across several "
+                        "hosts does")
     p.add_argument("--log-level", default="WARNING", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
     args = p.parse_args(argv)
     logging.basicConfig(level=getattr(logging, args.log_level), stream=sys.stderr,
@@ -395,7 +408,7 @@ def main(argv: list[str] | None = None) -> int:
     if not Path(args.mcap).is_file():
         print(f"error: no such file: {args.mcap}", file=sys.stderr)
         return 2
-    m = make_report(args.mcap, args.out)
+    m = make_report(args.mcap, args.out, judge_detected=args.detected_outages)
     b = m["bus"]
     print(f"wrote {len(m['figures'])} figures and metrics.json to {args.out}")
     if "run_error" in m:

@@ -23,7 +23,10 @@ Checks (one line each in ``format()``):
   counted, nor judged on settling;
 - ``recovery`` (only with fault spans): after each (start, end) span, the time until every
   follower is back within ``recover_tol_m`` and stays there until the next span or the end,
-  at most ``recover_s``.
+  at most ``recover_s``;
+- ``detected_outages`` (only with ``detected``, informative): the outages the world detected
+  and the run did not plan (a host cut off: :func:`detected_outages`), each judged as a fault:
+  its missing commands are not lost, its span is one of ``recovery``'s.
 
 True rho and phi are computed here from the poses (phi = bearing of the leader in the follower's
 frame, counter-clockwise from its heading: docs/conventions.md, reading 1).
@@ -45,7 +48,7 @@ from protocol.scenario import Scenario
 
 FloatArray = NDArray[np.float64]
 
-__all__ = ["Check", "Verdict", "Series", "evaluate", "outage_ends", "FaultOutcome", "faults_from_events", "recovery_times", "relative_range_bearing", "V_TOL_MPS"]
+__all__ = ["Check", "Verdict", "Series", "evaluate", "outage_ends", "FaultOutcome", "faults_from_events", "detected_outages", "recovery_times", "relative_range_bearing", "V_TOL_MPS"]
 
 # Commands are clipped to exactly control.v_min_mps; this only absorbs rounding of a limit the
 # expectation states in other units or arithmetic.
@@ -267,6 +270,69 @@ class FaultOutcome:
 _DOWN = ("kill", "term", "stop", "restart", "misconfigure")
 
 
+_LOSS_KINDS = ("lost", "stopped", "gone")
+_BACK_KINDS = ("back", "admitted")
+
+
+def detected_outages(failsafe_events: Iterable[Mapping[str, Any]], dt_s: float,
+                     robot_ids: Iterable[int] | None = None) -> dict[int, list[tuple[float, float]]]:
+    """The outages the world detected, from its failsafe events (world_summary.json's
+    ``failsafe_events``: kind, sysid, step): per robot, (start_s, end_s) from each loss (``lost``:
+    lockstep deadlines missed, ``stopped``: realtime commands too old, ``gone``: its liveliness
+    token vanished) to the world taking it back (``back``, or ``admitted`` again after ``gone``).
+    Only outages the robot came back from: one lost for good stays lost. ``robot_ids``: the
+    scenario's robots (other sysids are ignored)."""
+    ids = None if robot_ids is None else set(robot_ids)
+    down: dict[int, int] = {}
+    out: dict[int, list[tuple[float, float]]] = {}
+    for e in sorted(failsafe_events, key=lambda e: int(e.get("step", 0))):
+        try:
+            rid, step, kind = int(e["sysid"]), int(e["step"]), str(e["kind"])
+        except (KeyError, TypeError, ValueError):
+            continue
+        if ids is not None and rid not in ids:
+            continue
+        if kind in _LOSS_KINDS:
+            down.setdefault(rid, step)
+        elif kind in _BACK_KINDS and rid in down:
+            out.setdefault(rid, []).append((down.pop(rid) * dt_s, step * dt_s))
+    return out
+
+
+def _unplanned(detected: Mapping[int, Sequence[tuple[float, float]]], planned: set[int],
+               outages: Mapping[int, Sequence[tuple[float, float]]],
+               fault_spans: Sequence[tuple[float, float]], grace_s: float) -> dict[int, list[tuple[float, float]]]:
+    """``detected`` without what the plan explains: robots it takes down for good, and outages
+    that overlap one of its faults or of its outages of that robot (widened by ``grace_s``: the
+    world detects a loss some steps after it starts, and takes the robot back after it ends)."""
+    out: dict[int, list[tuple[float, float]]] = {}
+    for rid, spans in detected.items():
+        if rid in planned:
+            continue
+        plan = list(fault_spans) + list(outages.get(rid, ()))
+        for a, b in spans:
+            if not any(a <= e + grace_s and s - grace_s <= b for s, e in plan):
+                out.setdefault(rid, []).append((a, b))
+    return out
+
+
+def _from_last_command(series: Series, spans: Mapping[int, Sequence[tuple[float, float]]]) -> dict[int, list[tuple[float, float]]]:
+    """Each outage started at the robot's first missing command before the world's detection (it
+    detects a loss a timeout after the last command came)."""
+    t = series.t_s
+    col = {rid: i for i, rid in enumerate(series.ids)}
+    out: dict[int, list[tuple[float, float]]] = {}
+    for rid, v in spans.items():
+        have = ~np.isnan(series.commands[:, col[rid], 0]) if rid in col else None
+        for a, b in v:
+            if have is not None:
+                idx = np.nonzero(have & (t < a - 1e-9))[0]
+                if idx.size and idx[-1] + 1 < len(t):
+                    a = min(a, float(t[idx[-1] + 1]))
+            out.setdefault(rid, []).append((a, b))
+    return out
+
+
 def faults_from_events(events: Sequence[dict[str, Any]], scenario: Scenario) -> FaultOutcome:
     """The verdict's inputs from the FAULT_EVENTs of a run (``deploy.logread.fault_events``, or
     the launcher's own list): robots taken down for good (kill, term, a misconfigure without a
@@ -329,7 +395,8 @@ def _link_robots(spec: Any, scenario: Scenario) -> set[int]:
 def evaluate(series: Series, scenario: Scenario, planned_losses: Iterable[int] = (),
              fault_spans: Sequence[tuple[float, float]] = (),
              outages: Mapping[int, Sequence[tuple[float, float]]] | None = None,
-             log_cut: bool = False) -> Verdict:
+             log_cut: bool = False,
+             detected: Mapping[int, Sequence[tuple[float, float]]] | None = None) -> Verdict:
     """Judge ``series`` against ``scenario.expect`` (module docstring for each check).
 
     planned_losses: robot ids a fault plan takes down on purpose for good (not lost, not judged on
@@ -340,9 +407,23 @@ def evaluate(series: Series, scenario: Scenario, planned_losses: Iterable[int] =
     (stop, restart, a misconfigure with a duration): its missing commands from start_s until it
     is back (:func:`outage_ends`) are not lost, and each such span counts as a fault span that
     ends when the robot is back. log_cut: the plan stopped the recorder for good, so the series
-    may end early: settling and recovery are judged up to its last step with truth."""
+    may end early: settling and recovery are judged up to its last step with truth.
+    detected: outages the world detected (:func:`detected_outages`); those the plan does not
+    explain are judged as outages too (a host cut off: its robots' missing commands are not
+    lost, the formation must recover after they are back) and listed by ``detected_outages``;
+    None: not judged (a robot the world lost and took back fails ``robots_lost``)."""
     ex = scenario.expect
     planned = set(planned_losses)
+    unplanned: dict[int, list[tuple[float, float]]] = {}
+    if detected is not None:
+        grace = max(scenario.failsafe.command_timeout_s, scenario.clock.deadline_s * 2) + ex.recover_s
+        unplanned = _unplanned(detected, planned, outages or {}, fault_spans, grace)
+        unplanned = _from_last_command(series, unplanned)
+        if unplanned:
+            merged = {r: list(v) for r, v in (outages or {}).items()}
+            for r, v in unplanned.items():
+                merged.setdefault(r, []).extend(v)
+            outages = merged
     cut = None  # where a log cut short by its recorder's death ends: judged up to there
     if log_cut:
         have = np.isfinite(series.poses[: len(series.t_s), :, 0]).all(axis=1)
@@ -377,7 +458,8 @@ def evaluate(series: Series, scenario: Scenario, planned_losses: Iterable[int] =
     checks.append(_separation(series, rho_min))
     v_min = ex.v_min_mps if ex.v_min_mps is not None else min(0.0, scenario.control.v_min_mps)
     checks.append(_backwards(series, v_min))
-    checks.append(_lost(series, planned, back, lost_after))
+    checks.append(_lost(series, planned, back, lost_after,
+                        "planned and detected outages" if unplanned else "planned outages"))
     if spans:
         rec = _recovery(t, rho_err, spans, ex.recover_s, ex.recover_tol_m)
         if cut is not None and (not len(t) or t[-1] < max(e for _, e in spans) + ex.recover_s):
@@ -387,6 +469,13 @@ def evaluate(series: Series, scenario: Scenario, planned_losses: Iterable[int] =
     if cut is not None:
         checks[0] = dataclasses.replace(checks[0], detail=checks[0].detail + f"; the log ends at {cut:.2f} s "
                                         "(its recorder stopped): judged up to there")
+    if detected is not None:
+        n = sum(len(v) for v in unplanned.values())
+        what = "; ".join(f"R{r} {a:.2f}-{b:.2f} s (commanding again from {back_s:.2f} s)"
+                         for r in sorted(unplanned)
+                         for (a, b), (_, back_s) in zip(unplanned[r], back.get(r, [])[-len(unplanned[r]):]))
+        checks.append(Check("detected_outages", True, n, None,
+                            ("judged as faults: " + what) if n else "none outside the fault plan", judged=False))
     return Verdict(checks)
 
 
@@ -455,7 +544,7 @@ def _backwards(series: Series, v_min: float) -> Check:
 
 
 def _lost(series: Series, planned: set[int], back: Mapping[int, Sequence[tuple[float, float]]] = {},
-          lost_after: int = 1) -> Check:
+          lost_after: int = 1, what: str = "planned outages") -> Check:
     """Steps in runs of more than ``lost_after`` consecutive steps without a command (the world
     stops a robot whose newest command is that old: failsafe.command_timeout_s). Shorter runs are
     steps a realtime robot skipped to take the newest one, not a loss."""
@@ -490,7 +579,7 @@ def _lost(series: Series, planned: set[int], back: Mapping[int, Sequence[tuple[f
     if planned:
         parts.append(f"planned losses {sorted(planned)}")
     if excused:
-        parts.append(f"{excused} steps of planned outages not counted")
+        parts.append(f"{excused} steps of {what} not counted")
     if not parts:
         parts.append("every robot's command at every step")
     return Check("robots_lost", value == 0, value, 0, "; ".join(parts))

@@ -147,3 +147,37 @@ def test_a_robot_is_back_when_it_commands_steadily_again():
     assert outage_ends(s, {3: [(3.0, 3.5)]}) == {3: [(3.0, 4.5)]}
     assert outage_ends(s, {3: [(3.0, 3.5)]}, steady=3) == {3: [(3.0, 5.0)]}
     assert outage_ends(s, {3: [(3.0, 3.5)]}, steady=10**6) == {3: [(3.0, 5.0)]}  # a run to the end counts
+
+
+def test_the_outages_the_world_detected_are_read_from_its_failsafe_events():
+    from deploy.verdict import detected_outages
+
+    events = [{"kind": "admitted", "sysid": 3, "step": 0}, {"kind": "stopped", "sysid": 3, "step": 32},
+              {"kind": "back", "sysid": 3, "step": 45},
+              {"kind": "gone", "sysid": 2, "step": 50}, {"kind": "admitted", "sysid": 2, "step": 60},
+              {"kind": "lost", "sysid": 1, "step": 80},  # never back: lost for good, not an outage
+              {"kind": "stopped", "sysid": 250, "step": 10}, {"kind": "back", "sysid": 250, "step": 12},
+              {"kind": "retarget", "sysid": 3, "step": 33, "detail": "leader 1"}]
+    got = detected_outages(events, DT, (1, 2, 3))
+    assert {r: [(round(a, 6), round(b, 6)) for a, b in v] for r, v in got.items()} == {3: [(3.2, 4.5)], 2: [(5.0, 6.0)]}
+
+
+def test_an_outage_the_world_detected_is_judged_as_a_fault_not_as_lost_robots():
+    gap = (T >= 3.0) & (T < 4.5)  # R3's host cut off from 3.0 s; the world stops R3 at 3.2 s, back at 4.5 s
+    s = _series(np.where(gap, 0.2, 0.0), gap)
+    detected = {3: [(3.2, 4.5)]}
+    assert "robots_lost" in evaluate(s, _scenario()).failed  # not judged: lost
+    v = evaluate(s, _scenario(), detected=detected)
+    assert v.passed, v.format()
+    d = _check(v, "detected_outages")
+    assert d.value == 1 and not d.judged and "R3 3.00-4.50 s" in d.detail  # from its first missing command
+    assert "planned and detected outages not counted" in _check(v, "robots_lost").detail
+    rec = _check(v, "recovery")
+    assert rec.value == 0.0 and "fault 3-4.5 s" in rec.detail
+    # ... and judged: a formation that does not recover after the robot is back fails
+    off = np.where(T >= 3.0, 0.2, 0.0)
+    v = evaluate(_series(off, gap), _scenario(), detected=detected)
+    assert "recovery" in v.failed, v.format()
+    # an outage the fault plan explains is not listed again
+    v = evaluate(s, _scenario(), outages={3: [(3.0, 3.5)]}, detected=detected)
+    assert v.passed and _check(v, "detected_outages").value == 0
