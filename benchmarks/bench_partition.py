@@ -8,7 +8,11 @@ down (``ip link set ... down`` on the bridge side) at 4 s of simulation for 3 wa
 at 4 s for good. Prints, per run: each robot's late and missing commands from the cut to 1 s
 after the heal (the same window in the run without a cut), when C's followers held, the verdict's
 recovery (every follower within 5 cm of rho_des within 5 s of the heal), and, for the permanent
-cut, whether hosts A and B finished and A's log is whole for A's and B's processes.
+cut, whether hosts A and B finished and A's log is whole for A's and B's processes. Also: B's
+longest stretch without a command in simulation time from the cut to the end (``gap_B_s``) and in
+wall time (``wall_gap_B_s``: in lockstep simulation time waits with the world), C's robots' first
+command after the heal (``C_again_s``) and the frames missing from A's log by sequence number
+(``frames_lost``, every key).
 """
 
 from __future__ import annotations
@@ -41,6 +45,19 @@ def report(name: str, tmp: Path, res: dict, window: tuple[float, float]) -> dict
         cut = (res["cut"]["cut_sim_s"], res["cut"].get("heal_s", res["cut"]["cut_sim_s"])) if res["cut"] else None
         v = P.verdict(mcap, cut)
         out["verdict"] = {c.name: (c.passed, c.value, c.detail) for c in v.checks}
+        start = window[0]
+        end = res.get("duration_s", window[1])
+        out["gap_B_s"] = {rid: round(P.longest_gap_s(mcap, rid, start, end), 2) for rid in (1, 2)}
+        t_cut = res["cut"]["cut_unix_s"] if res["cut"] else None
+        if t_cut is not None:
+            out["wall_gap_B_s"] = {rid: P.wall_gap_s(mcap, rid, t_cut) for rid in (1, 2)}
+        if res["cut"] and res["cut"].get("heal_s") is not None and res["cut"].get("for_s"):
+            out["C_again_s"] = P.commands_again_after(mcap, (3, 4), res["cut"]["heal_s"])
+        out["frames_lost"] = P.frames_lost(mcap)
+        mj = tmp / "A" / "metrics.json"
+        if mj.exists():  # host A's own verdict (its launcher's report), the one its exit code says
+            own = json.loads(mj.read_text()).get("verdict", {})
+            out["own_verdict_failed"] = own.get("failed")
         s = json.loads((tmp / "A" / "world_summary.json").read_text()) if (tmp / "A" / "world_summary.json").exists() else {}
         out["world"] = {k: s.get(k) for k in ("missed_deadlines", "stale_commands", "late_ticks", "speed_x_realtime")}
     print(json.dumps(out, default=str), flush=True)
@@ -74,6 +91,7 @@ def main() -> int:
                     try:
                         cut_for = cuts[name]
                         res = P.run(net, tmp, clock, a.duration, None if cut_for is None else 4.0, cut_for)
+                        res["duration_s"] = a.duration
                         heal = 4.0 + (cut_for or 0.0) if cut_for else a.duration
                         if res["cut"] and "heal_sim_s" in res["cut"]:
                             # realtime: simulation time is wall time (the cutter's own ticks may

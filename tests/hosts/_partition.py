@@ -130,3 +130,39 @@ def longest_gap_s(mcap: Path, rid: int, t0: float, t1: float) -> float:
         cur = cur + 1 if missing else 0
         best = max(best, cur)
     return best * run.scenario.clock.dt_s
+
+
+def commands_again_after(mcap: Path, rids: tuple[int, ...], heal_s: float) -> dict[int, float | None]:
+    """Per robot, simulation seconds from the heal to its first command in the log after it."""
+    from deploy.logread import load_run
+
+    run = load_run(mcap)
+    out: dict[int, float | None] = {}
+    for rid in rids:
+        col = run.ids.index(rid)
+        after = np.flatnonzero((run.t_s >= heal_s) & ~np.isnan(run.commands[:, col, 0]))
+        out[rid] = round(float(run.t_s[after[0]] - heal_s), 2) if len(after) else None
+    return out
+
+
+def frames_lost(mcap: Path) -> int:
+    """Frames missing from the log by MAVLink sequence numbers (deploy.logread.bus_health), all keys."""
+    from deploy.logread import bus_health, load_log
+
+    return int(bus_health(load_log(mcap))["lost"])
+
+
+def wall_gap_s(mcap: Path, rid: int, from_unix_s: float) -> float:
+    """The longest wall-clock stretch between two commands of robot ``rid`` sent after
+    ``from_unix_s`` - 1 s (their signing timestamps; the hosts share this machine's clock). In
+    lockstep simulation time waits with the world, so a stall shows here, not in steps."""
+    from deploy.logread import load_log, sent_ns
+    from protocol import keys
+    from protocol import messages as m
+
+    log = load_log(mcap)
+    sw = log.scenario().bus.swarm
+    t0 = (from_unix_s - 1.0) * 1e9
+    ts = sorted(t for t in (sent_ns(f) for f in log.frames.get(keys.cmd(sw, rid), ())
+                            if isinstance(f.msg, m.UnicycleCommand)) if t >= t0)
+    return round(max((b - a for a, b in zip(ts, ts[1:])), default=0) / 1e9, 2)
