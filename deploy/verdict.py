@@ -277,13 +277,17 @@ _BACK_KINDS = ("back", "admitted")
 def detected_outages(failsafe_events: Iterable[Mapping[str, Any]], dt_s: float,
                      robot_ids: Iterable[int] | None = None) -> dict[int, list[tuple[float, float]]]:
     """The outages the world detected, from its failsafe events (world_summary.json's
-    ``failsafe_events``: kind, sysid, step): per robot, (start_s, end_s) from each loss (``lost``:
+    ``failsafe_events``: kind, sysid, step): per robot, (start_s, end_s) from a loss (``lost``:
     lockstep deadlines missed, ``stopped``: realtime commands too old, ``gone``: its liveliness
-    token vanished) to the world taking it back (``back``, or ``admitted`` again after ``gone``).
-    Only outages the robot came back from: one lost for good stays lost. ``robot_ids``: the
+    token vanished) to the world taking it back (``back``, or ``admitted`` again), where its token
+    vanished on the way (``gone``: the routers closed its link, its host was cut off longer than
+    their lease, or its process went and came back). Not outages: a robot lost for good (it stays
+    lost), and one stopped and back with its token up all along (its commands were late: a
+    stalled process or machine, which ``robots_lost`` judges as before). ``robot_ids``: the
     scenario's robots (other sysids are ignored)."""
     ids = None if robot_ids is None else set(robot_ids)
     down: dict[int, int] = {}
+    gone: set[int] = set()
     out: dict[int, list[tuple[float, float]]] = {}
     for e in sorted(failsafe_events, key=lambda e: int(e.get("step", 0))):
         try:
@@ -294,8 +298,13 @@ def detected_outages(failsafe_events: Iterable[Mapping[str, Any]], dt_s: float,
             continue
         if kind in _LOSS_KINDS:
             down.setdefault(rid, step)
+            if kind == "gone":
+                gone.add(rid)
         elif kind in _BACK_KINDS and rid in down:
-            out.setdefault(rid, []).append((down.pop(rid) * dt_s, step * dt_s))
+            start = down.pop(rid)
+            if rid in gone:
+                out.setdefault(rid, []).append((start * dt_s, step * dt_s))
+            gone.discard(rid)
     return out
 
 

@@ -153,10 +153,12 @@ def test_the_outages_the_world_detected_are_read_from_its_failsafe_events():
     from deploy.verdict import detected_outages
 
     events = [{"kind": "admitted", "sysid": 3, "step": 0}, {"kind": "stopped", "sysid": 3, "step": 32},
-              {"kind": "back", "sysid": 3, "step": 45},
+              {"kind": "gone", "sysid": 3, "step": 40}, {"kind": "admitted", "sysid": 3, "step": 45},
+              {"kind": "back", "sysid": 3, "step": 46},
               {"kind": "gone", "sysid": 2, "step": 50}, {"kind": "admitted", "sysid": 2, "step": 60},
-              {"kind": "lost", "sysid": 1, "step": 80},  # never back: lost for good, not an outage
-              {"kind": "stopped", "sysid": 250, "step": 10}, {"kind": "back", "sysid": 250, "step": 12},
+              {"kind": "stopped", "sysid": 2, "step": 70}, {"kind": "back", "sysid": 2, "step": 72},  # late, token up
+              {"kind": "lost", "sysid": 1, "step": 80}, {"kind": "gone", "sysid": 1, "step": 90},  # never back
+              {"kind": "gone", "sysid": 250, "step": 10}, {"kind": "admitted", "sysid": 250, "step": 12},
               {"kind": "retarget", "sysid": 3, "step": 33, "detail": "leader 1"}]
     got = detected_outages(events, DT, (1, 2, 3))
     assert {r: [(round(a, 6), round(b, 6)) for a, b in v] for r, v in got.items()} == {3: [(3.2, 4.5)], 2: [(5.0, 6.0)]}
