@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from protocol.cli import setup_logging
+from protocol.transport.sockets import Unlinger
 from protocol.transport.zenoh_transport import make_config, open_session
 
 if TYPE_CHECKING:
@@ -40,6 +41,10 @@ def build_parser() -> argparse.ArgumentParser:
                         "and shared memory off): it wins for the keys it sets, --listen/--connect win over it")
     p.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
     p.add_argument("--exit-with-parent", action="store_true", help="stop when the parent process dies")
+    p.add_argument("--tcp-linger", choices=("off", "zenoh"), default="off",
+                   help="off (default): switch off the 10 s SO_LINGER Zenoh puts on its TCP links, so that closing "
+                        "a link to a host that was cut off does not hold a thread of the router for 10 s "
+                        "(protocol/transport/sockets.py); zenoh: keep it")
     return p
 
 
@@ -73,6 +78,7 @@ def main(argv: list[str] | None = None) -> int:
 
         die(f"cannot start the router (listening on {', '.join(listen) or 'nothing'}): {explain_open_failure(cfg, e)}")
     stop = threading.Event()
+    unlinger = Unlinger().start() if args.tcp_linger == "off" else None
     try:
         log.info("router up: listening on %s%s", ", ".join(listen) or "nothing",
                  f", connecting to {', '.join(connect)}" if connect else "")
@@ -81,6 +87,8 @@ def main(argv: list[str] | None = None) -> int:
     except StopRequested as e:
         log.info("router stopping (%s)", e)
     finally:
+        if unlinger is not None:
+            unlinger.stop()
         session.close()
     return 0
 
