@@ -1,6 +1,8 @@
 """Host C cut off (its link down) during a realtime run on three netns hosts, one inventory:
 host B keeps hearing the world, C's followers hold within their timeout, C's robots command
 again after the heal; cut off for good, A and B run to the end and A's log is whole for them.
+Lockstep, a 3 s cut: the world waits its two deadlines for C's robots and goes on with B's, C's
+robots are back after the heal, and host A's verdict judges the outage as a fault (exit 0).
 tests/hosts/_partition.py measures; benchmarks/bench_partition.py prints the figures (docs/hosts.md)."""
 
 from __future__ import annotations
@@ -83,3 +85,27 @@ def test_a_host_cut_for_good_leaves_the_others_a_whole_run(net, tmp_path) -> Non
         # cut) host A's router stops forwarding for about 10 s; B's robots may then miss the end
         pytest.xfail(f"known: host B's robots went {max(gaps.values()):.2f} s without a command when the "
                      f"dead link to C was closed (host B exit {res['rc']['B']})")
+
+
+def test_lockstep_a_host_cut_for_3_s_costs_the_others_only_the_deadlines(net, tmp_path) -> None:
+    res = P.run(net, tmp_path, "lockstep", DURATION, cut_at=3.0, cut_for=3.0)
+    assert res["cut"] is not None and "heal_unix_s" in res["cut"], res
+    mcap = tmp_path / "A" / "bus.mcap"
+    run = run_from_log(load_log(mcap))
+    sc = run.scenario
+    col = {rid: i for i, rid in enumerate(run.ids)}
+    # B's robots: a command at every step the world ran (it waits for them), and never longer
+    # without one in wall time than the world's wait for C's robots (lost after two deadlines)
+    for rid in (1, 2):
+        assert not np.isnan(run.commands[:-1, col[rid], 0]).any(), f"robot {rid} on host B missed a step"
+        wall = P.wall_gap_s(mcap, rid, res["cut"]["cut_unix_s"])
+        assert wall < sc.clock.deadline_s * sc.failsafe.lost_after_misses + 1.0, (
+            f"robot {rid} on host B went {wall:.2f} s (wall) without a command while C was cut off")
+    # C's robots command again after the heal (the last tick the cutter saw before it)
+    again = P.commands_again_after(mcap, (3, 4), res["cut"]["heal_sim_s"])
+    assert all(v is not None and v < 5.0 for v in again.values()), again
+    # host A's own verdict: the outage the world detected is a fault it recovered from, not lost robots
+    verdict = json.loads((tmp_path / "A" / "metrics.json").read_text())["verdict"]
+    outages = next(c for c in verdict["checks"] if c["name"] == "detected_outages")
+    assert outages["value"] == 2, outages
+    assert res["rc"] == {"A": 0, "B": 0, "C": 0, "cutter": 0}, (res["rc"], verdict["failed"])
