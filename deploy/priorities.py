@@ -3,7 +3,11 @@
 The world is the physics and the clock: with the realtime clock a tick it misses because a crowd
 of robots woke first is late for every robot, so it runs higher when permitted (docs/scale.md:
 16 robots, late ticks 9-25 % -> 3-10 %). The recorder runs lower, so that a robot or the world
-that wakes always gets a core first (docs/processes.md).
+that wakes always gets a core first (docs/processes.md). With ``--sched-fifo`` the world and
+the robots leave the normal class for SCHED_FIFO (the world above the robots), as control loops
+run on real robots: the tick is on time however many robots wake at once (docs/scale.md).
+Nice levels act only between processes of one session when the kernel groups by session
+(``kernel.sched_autogroup_enabled``); the launcher keeps its children in its own session.
 """
 
 from __future__ import annotations
