@@ -11,7 +11,8 @@ tick and truth are sent only while someone subscribes to them. Then it collects 
 UNICYCLE_COMMAND for step k:
 
 - lockstep: waits for each live robot's command of step k until the scenario's deadline; a miss is
-  counted and that robot's last command is held;
+  counted and that robot's last command is held; when every robot is lost or gone, the clock
+  waits at that step (up to NOBODY_WAIT_S, once per such episode) for one to answer;
 - realtime: sleeps to the next wall-clock tick and uses the newest command of each robot
   (zero-order hold); a command older than step k at that moment is counted stale.
 
@@ -153,6 +154,7 @@ class WorldNode:
         self.fault_sub = (bus.subscribe(keys.fault(s), maxlen=64, types=(FaultEvent,))
                           if sc.clock.mode == "lockstep" else None)
         self._restarting: dict[int, float] = {}  # robot -> wall deadline of the wait
+        self._nobody_waited = False  # lockstep: waited once for anyone since every robot was lost
         fs = sc.failsafe
         self.watch = Watchdog(tuple(self.robot_ids), fs.lost_after_misses,
                               max(1, math.ceil(fs.command_timeout_s / sc.clock.dt_s - 1e-9)))
@@ -190,6 +192,7 @@ class WorldNode:
         self.recorder_window = recorder_window if (keys.RECORDER_ID in wait_for and sc.clock.mode == "lockstep") else 0
         self.recorder_step = -1
         self.recorder_wait_s = 0.0
+        self.nobody_wait_s = 0.0  # lockstep: wall time the clock waited with every robot lost
         self.recorder_waits = 0
         self._rec_status = (bus.subscribe(keys.status(s, keys.RECORDER_ID), maxlen=64, types=(AgentStatus,))
                             if self.recorder_window > 0 else None)
@@ -407,6 +410,37 @@ class WorldNode:
             # drained above, so each missing command adds one item: sleep until that many arrived
             self.cmd_sub.wait(min(remaining, 0.05 if asked else self.ASK_AFTER_S), min_items=len(waiting))
 
+    NOBODY_WAIT_S = 10.0
+    """Lockstep: how long the clock waits at a step where every robot is lost or gone (under the
+    robots' 15 s world timeout, so that a robot back from a stall still finds the world)."""
+
+    def _await_anyone(self, k: int) -> None:
+        """Lockstep: when every robot is lost or gone (a host whose link stalled or was cut, a
+        machine that froze the robots), the clock waits at step k, up to NOBODY_WAIT_S, for one of
+        them to answer. Simulated time would otherwise run on at full speed with nobody in it, and
+        the robots, back a moment later, would find the run over. Once per such episode: if nobody
+        comes back, the world steps on (and does not wait again until a robot was back)."""
+        if any(self.watch.awaited(r) for r in self.robot_ids):
+            self._nobody_waited = False
+            return
+        if self._nobody_waited:
+            return
+        self._nobody_waited = True
+        t0 = time.monotonic()
+        log.warning("step %d: every robot is lost or gone; the clock waits for one to answer (up to %.0f s)", k,
+                    self.NOBODY_WAIT_S)
+        while time.monotonic() - t0 < self.NOBODY_WAIT_S:
+            self._take_commands(k)
+            self._poll_alive()
+            back = [r for r in self.robot_ids if self.watch.awaited(r)]
+            if back:
+                log.info("step %d: %s back after %.2f s: stepping on", k, keys.role_names(back), time.monotonic() - t0)
+                self.nobody_wait_s += time.monotonic() - t0
+                return
+            self.cmd_sub.wait(0.05)
+        self.nobody_wait_s += time.monotonic() - t0
+        log.warning("step %d: no robot back within %.0f s: stepping on without any", k, self.NOBODY_WAIT_S)
+
     def _collect_realtime(self, k: int, t_next: float) -> None:
         # Sleep to the next tick, then take the newest command of each robot: waking for every
         # command would only spend the robots' CPU in the busiest part of the step.
@@ -491,6 +525,7 @@ class WorldNode:
             self._publish_step(k)
             if sc.clock.mode == "lockstep":
                 self._collect_lockstep(k)
+                self._await_anyone(k)
             else:
                 self._collect_realtime(k, t_tick + dt)
             self.core.advance({r: self.held[r] for r in self.robot_ids})
@@ -518,7 +553,7 @@ class WorldNode:
             "latency_tick_to_cmd_us": {"p50": p(0.5), "p99": p(0.99), "max": lat[-1] / 1e3 if lat else float("nan"),
                                        "count": len(lat)},
             "recorder_window_steps": self.recorder_window, "recorder_waits": self.recorder_waits,
-            "recorder_wait_s": self.recorder_wait_s, "stalls": self.stalls,
+            "recorder_wait_s": self.recorder_wait_s, "nobody_wait_s": self.nobody_wait_s, "stalls": self.stalls,
             "failsafe_events": self.failsafe_events,
             "codec": self.bus.counters()["codec"],
         }

@@ -7,6 +7,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 import threading
+import time
 
 import numpy as np
 import pytest
@@ -28,14 +29,16 @@ KEY = bytes(range(32))
 def _run_on_hub(sc, kill: tuple[int, int] | None = None, hang: tuple[int, int, int] | None = None,
                 operator: list[tuple[int, int, bool]] | None = None,
                 mission: tuple[int, list[tuple[float, float]]] | None = None,
-                est_steps: dict[int, list[int]] | None = None):
+                est_steps: dict[int, list[int]] | None = None, stall: tuple[int, float] | None = None):
     """Run ``sc`` on one hub; ``kill = (robot_id, step)``: that robot dies as by SIGKILL (its node
     stops, its session closes and its token vanishes) once the world's truth reaches ``step``;
     ``hang = (robot_id, step, until)``: that robot's node blocks in its step ``step`` until the
     world's tick reaches step ``until``, as a SIGSTOPped process (its frames wait in its rings).
     ``operator``: (step, target_system, hold) requests sent as the GCS bridge would, at those ticks;
     ``mission``: (step, waypoints) for robot 1, sent as the bridge would at that tick;
-    ``est_steps``: filled with each robot's estimate steps as published."""
+    ``est_steps``: filled with each robot's estimate steps as published;
+    ``stall = (step, seconds)``: every robot's node blocks in its step ``step`` for that many wall
+    seconds (a host whose link stalled, a machine that froze the robots)."""
     hub = MemoryHub()
     tap = Bus(Codec(keys.LAUNCHER_ID, 9, KEY), hub.session())
     s = sc.bus.swarm
@@ -77,6 +80,15 @@ def _run_on_hub(sc, kill: tuple[int, int] | None = None, hang: tuple[int, int, i
             inner(k, previous)
 
         node.step = hung_step
+    if stall is not None:
+        at_stall, stall_s = stall
+        for node in nodes.values():
+            def stalled(k: int, previous: int, inner=node.step, done=[]) -> None:  # noqa: B006 (per node)
+                if k >= at_stall and not done:
+                    done.append(k)
+                    time.sleep(stall_s)
+                inner(k, previous)
+            node.step = stalled
     if kill is not None:
         victim, at_step = kill
         seen = tap.subscribe(keys.tick(s), maxlen=1_000_000)
@@ -225,6 +237,26 @@ def test_a_hung_follower_comes_back_and_closes_its_gap() -> None:
         assert err[k5:].max() < 0.05, f"robot {f} {err[k5:].max():.3f} m off 5 s after robot 3 is back"
     assert not nodes[3].core.recovering  # the catch-up ended
     for a, b in ((1, 2), (2, 3), (3, 4), (2, 4), (1, 3)):
+        assert _rho(poses, ids, a, b).min() >= sc.control.rho_min_m, (a, b)
+
+
+def test_when_every_robot_stalls_the_lockstep_clock_waits_for_them() -> None:
+    """Every robot blocks in its step 300 for 2 s (twice the two deadlines that make a robot lost):
+    the world declares them all lost, then waits at that step instead of running the remaining
+    steps with nobody in it; they come back, and the run ends with every robot commanding to its
+    last step and the formation whole."""
+    sc = load("paper_2lm")
+    sc = sc.replace(clock=dataclasses.replace(sc.clock, duration_s=6.0, mode="lockstep"))
+    results, alive, poses, commands, world, nodes = _run_on_hub(sc, stall=(300, 2.0))
+    assert not alive and results["world"] == 0, results
+    lost = {e["sysid"] for e in world.failsafe_events if e["kind"] == "lost"}
+    back = {e["sysid"] for e in world.failsafe_events if e["kind"] == "back"}
+    ids = [r.id for r in sc.robots]
+    assert lost == back == set(ids), world.failsafe_events
+    assert world.nobody_wait_s > 0.3, world.nobody_wait_s
+    missing = np.isnan(commands[:, :, 0]).any(axis=1)  # steps without some robot's command
+    assert missing.sum() <= 3 and not missing[310:].any(), np.nonzero(missing)[0]
+    for a, b in ((1, 2), (2, 3), (3, 4)):
         assert _rho(poses, ids, a, b).min() >= sc.control.rho_min_m, (a, b)
 
 
