@@ -89,7 +89,9 @@ def test_a_host_cut_for_good_leaves_the_others_a_whole_run(net, tmp_path) -> Non
 
 @pytest.mark.slow  # fails with the machine's load (docs/hosts.md, "What is not done"): run by hand
 def test_lockstep_a_host_cut_for_3_s_costs_the_others_only_the_deadlines(net, tmp_path) -> None:
-    res = P.run(net, tmp_path, "lockstep", DURATION, cut_at=3.0, cut_for=3.0)
+    # 16 s: the cut lasts 3 wall seconds, which lockstep runs through at 1.5-3x real time, and C's
+    # robots need a few simulated seconds after the heal to link again; recovery needs 5 s after that
+    res = P.run(net, tmp_path, "lockstep", 16.0, cut_at=3.0, cut_for=3.0)
     assert res["cut"] is not None and "heal_unix_s" in res["cut"], res
     mcap = tmp_path / "A" / "bus.mcap"
     run = run_from_log(load_log(mcap))
