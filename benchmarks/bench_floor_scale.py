@@ -16,9 +16,11 @@ OS process per robot can reach here:
   (the world and its follower take it);
 - with ``--recorder``: one more process takes every message (as the deployed recorder does).
 
+The world runs at nice -10 when root (``--world-nice``, the launcher's default in realtime).
 Transports: ``zenoh`` (zenoh-python peers, the project's runtime layout ZENOH_RUNTIME_DEFAULT,
 express, DROP, 40-byte payloads, receive on the main thread with RingChannel.recv() as
-protocol.bus does) and ``udp`` (plain UDP datagrams on 127.0.0.1, blocking recv: one wake-up per
+protocol.bus does, the world's deadline by an alarm thread that puts a wake-up, as
+protocol.transport.zenoh_transport does) and ``udp`` (plain UDP datagrams on 127.0.0.1, blocking recv: one wake-up per
 message and nothing else, the operating system's floor).
 
 Prints per transport and N: late-tick fraction, stale commands, tick-to-command latency p50/p99
@@ -37,6 +39,7 @@ import struct
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 
@@ -46,6 +49,7 @@ sys.path.insert(0, str(ROOT))
 _CMD = struct.Struct("<iiq")  # robot id, step, send time (ns, CLOCK_MONOTONIC)
 _SENSE = struct.Struct("<iq")  # step (-1: stop), padding to a realistic size below
 PAD = b"\0" * 28
+WAKE = b"W"
 
 
 def _busy(us: float) -> None:
@@ -182,15 +186,43 @@ def run_world(transport: str, ep: str, n: int, steps: int, dt: float, world_us: 
         while len(seen) < need:
             seen.add(str(ready.recv().key_expr))
         try_recv = net.try_recv
+        # a blocking receive with a deadline, as protocol.transport.zenoh_transport does it (Zenoh's
+        # recv has no timeout): an alarm thread puts a wake-up on the commands' key at the deadline
+        wake_pub = net.pub("fl/0/cmd")
+        cond = threading.Condition()
+        alarm = {"deadline": None}
 
-        def recv_until(deadline):  # a blocking recv with a deadline: poll (Zenoh has no timeout)
+        def alarm_loop():
+            with cond:
+                while True:
+                    d = alarm["deadline"]
+                    if d is None:
+                        cond.wait()
+                        continue
+                    t = d - time.monotonic()
+                    if t > 0:
+                        cond.wait(t)
+                        continue
+                    alarm["deadline"] = None
+                    wake_pub.put(WAKE)
+        threading.Thread(target=alarm_loop, daemon=True).start()
+
+        def recv_until(deadline):
+            b = try_recv(cmds)
+            if b is not None and b != WAKE:
+                return b
+            if time.monotonic() >= deadline:
+                return None
+            with cond:
+                alarm["deadline"] = deadline
+                cond.notify()
             while True:
-                b = try_recv(cmds)
-                if b is not None:
-                    return b
-                if time.monotonic() >= deadline:
-                    return None
-                time.sleep(0.0005)
+                b = net.recv(cmds)
+                if b == WAKE:
+                    if time.monotonic() >= deadline:
+                        return None
+                    continue  # an earlier deadline's
+                return b
         stop_sink = (lambda: net.s.put("fl/0/end", b"E")) if recorder else (lambda: None)
     else:
         base = int(ep)
@@ -260,8 +292,10 @@ def run_world(transport: str, ep: str, n: int, steps: int, dt: float, world_us: 
             lat.append(ts - int((t0 + ks * dt) * 1e9))
         stale += sum(1 for r in range(1, n + 1) if newest[r] < k)
     cpu = (time.process_time() - c0) / steps * 1e6
-    for p in puts:
-        p(_SENSE.pack(-1, 0) + PAD)
+    for _ in range(3):  # DROP may drop one
+        for p in puts:
+            p(_SENSE.pack(-1, 0) + PAD)
+        time.sleep(0.05)
     stop_sink()
     lat.sort()
     q = lambda f: lat[min(len(lat) - 1, int(f * len(lat)))] / 1e6 if lat else float("nan")  # noqa: E731
@@ -280,8 +314,10 @@ def one(transport: str, n: int, seconds: float, dt: float, recorder: bool, a) ->
             ep = str(20000 + (os.getpid() % 20) * 2000)
         me = [sys.executable, __file__, "--role"]
         steps = int(round(seconds / dt))
+        nice = a.world_nice if os.geteuid() == 0 else 0
         procs = [subprocess.Popen(me + ["world", transport, ep, str(n), str(steps), str(dt), str(a.world_us),
-                                        str(int(recorder)), f"{d}/world.json"])]
+                                        str(int(recorder)), f"{d}/world.json"],
+                                  preexec_fn=(lambda: os.nice(nice)) if nice else None)]
         time.sleep(0.5)
         if recorder:
             procs.append(subprocess.Popen(me + ["sink", transport, ep, f"{d}/sink.json"]))
@@ -292,6 +328,9 @@ def one(transport: str, n: int, seconds: float, dt: float, recorder: bool, a) ->
         try:
             for p in procs:
                 p.wait(120 + seconds * 5)
+        except subprocess.TimeoutExpired:
+            return {"late": float("nan"), "stale": -1, "cmds": 0, "p50_ms": float("nan"), "p99_ms": float("nan"),
+                    "cpu_world_us": float("nan"), "cpu_robot_us": float("nan")}
         finally:
             for p in procs:
                 if p.poll() is None:
@@ -320,6 +359,8 @@ def main() -> int:
     ap.add_argument("--transport", default="zenoh,udp", help="zenoh, udp or both, interleaved (default both)")
     ap.add_argument("--recorder", action="store_true", help="also a process that takes every message")
     ap.add_argument("--reps", type=int, default=1)
+    ap.add_argument("--world-nice", type=int, default=-10,
+                    help="the world's nice increment when root (default -10, the launcher's in realtime)")
     ap.add_argument("--world-us", type=float, default=300.0, help="the world's work per tick after sending (us)")
     ap.add_argument("--leader-us", type=float, default=60.0, help="the leader's work per step (us)")
     ap.add_argument("--follower-us", type=float, default=54.0, help="a follower's work per step (us)")
