@@ -263,33 +263,29 @@ def run_world(transport: str, ep: str, n: int, steps: int, dt: float, world_us: 
     late = stale = 0
     lat = []
     t0 = time.monotonic() + 0.1
+    def take_until(deadline: float) -> None:
+        """Take commands until ``deadline``: each robot's newest step, and each one's latency."""
+        while True:
+            b = recv_until(deadline)
+            if b is None:
+                return
+            rid, ks, ts = _CMD.unpack_from(b)
+            newest[rid] = max(newest[rid], ks)
+            lat.append(ts - int((t0 + ks * dt) * 1e9))
+
     c0 = time.process_time()
     for k in range(steps):
         t_tick = t0 + k * dt
         now = time.monotonic()
         if now < t_tick:
-            # sleep to the tick (the deployed world waits in its command receive until then)
-            while True:
-                b = recv_until(t_tick)
-                if b is None:
-                    break
-                rid, ks, ts = _CMD.unpack_from(b)
-                newest[rid] = max(newest[rid], ks)
-                lat.append(ts - int((t0 + ks * dt) * 1e9))
+            take_until(t_tick)  # sleep to the tick (the deployed world waits in its command receive)
         elif now - t_tick > 0.2 * dt:
             late += 1
         msg = _SENSE.pack(k, 0) + PAD
         for p in puts:
             p(msg)
         _busy(world_us)
-        deadline = t_tick + dt
-        while True:
-            b = recv_until(deadline)
-            if b is None:
-                break
-            rid, ks, ts = _CMD.unpack_from(b)
-            newest[rid] = max(newest[rid], ks)
-            lat.append(ts - int((t0 + ks * dt) * 1e9))
+        take_until(t_tick + dt)
         stale += sum(1 for r in range(1, n + 1) if newest[r] < k)
     cpu = (time.process_time() - c0) / steps * 1e6
     for _ in range(3):  # DROP may drop one
